@@ -1,0 +1,61 @@
+"""The one device interface every driver implements (webcam, oak, replay, twin, fault).
+
+A device has one or more streams (sensors). ``read`` blocks until the device's next frame(s)
+and returns one ``Frame`` per sensor that produced one; a disconnect raises
+:class:`DeviceError` (the capture thread turns it into health state and reconnects).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from typing import Literal
+
+from gazetable.core.types import Frame
+
+StreamRole = Literal["face_cam", "child_depth", "table_depth"]
+
+
+class DeviceError(RuntimeError):
+    """A device that cannot be opened or read; the message names the device (and sensor)."""
+
+
+@dataclass(frozen=True, slots=True)
+class StreamInfo:
+    """What a stream actually delivers (after negotiation with the hardware)."""
+
+    sensor_id: str
+    role: StreamRole
+    width: int
+    height: int
+    fps: float
+    has_depth: bool = False
+
+
+class Device(abc.ABC):
+    """A source of per-sensor frames stamped with host-monotonic capture time (ns)."""
+
+    device_id: str
+
+    @abc.abstractmethod
+    def open(self) -> None:
+        """Open (or reopen after a failure). Raises :class:`DeviceError` naming the device."""
+
+    @abc.abstractmethod
+    def streams(self) -> list[StreamInfo]:
+        """The streams this device delivers; valid after :meth:`open`."""
+
+    @abc.abstractmethod
+    def read(self, timeout_s: float = 1.0) -> list[Frame]:
+        """The next frame(s); ``[]`` when nothing arrived within ``timeout_s``."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the device; safe to call twice or after a failed open."""
+
+    def __enter__(self) -> "Device":
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,3 @@
+from gazetable.cli.main import main
+
+main()

@@ -1,0 +1,47 @@
+"""``gazetable``: the console script. Each command group lives in its own module."""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+
+import typer
+
+import gazetable.cli  # noqa: F401  (sets the depthai environment first)
+
+app = typer.Typer(help="gazetable: where a child looks at a therapy intervention table.",
+                  no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+
+# (module, kind, name): "group" adds module.app as `gazetable NAME ...`; "commands" calls
+# module.register(app) which adds top-level commands.
+COMMAND_MODULES: list[tuple[str, str, str]] = [
+    ("gazetable.cli.models_cmd", "group", "models"),
+]
+
+
+def _register() -> None:
+    for mod_name, kind, name in COMMAND_MODULES:
+        mod = importlib.import_module(mod_name)
+        if kind == "group":
+            app.add_typer(mod.app, name=name)
+        else:
+            mod.register(app)
+
+
+_register()
+
+
+def setup_logging(level: str = "INFO") -> None:
+    """Journald-friendly lines on stderr: no timestamps (journald adds them), level and logger."""
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO), stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s", force=True)
+
+
+def main() -> None:
+    setup_logging()
+    app()
+
+
+if __name__ == "__main__":
+    main()

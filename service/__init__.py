@@ -1,0 +1,1 @@
+"""gazetable.service layer."""
