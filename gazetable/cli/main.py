@@ -17,6 +17,15 @@ app = typer.Typer(help="gazetable: where a child looks at a therapy intervention
 # module.register(app) which adds top-level commands.
 COMMAND_MODULES: list[tuple[str, str, str]] = [
     ("gazetable.cli.models_cmd", "group", "models"),
+    ("gazetable.cli.twin_cmd", "group", "twin"),
+    ("gazetable.cli.run_cmd", "commands", "run/demo"),
+    ("gazetable.cli.record_cmd", "commands", "record/replay"),
+    ("gazetable.cli.config_cmd", "group", "config"),
+    ("gazetable.robot.app", "commands", "robot"),
+    ("gazetable.cli.bus_cmd", "commands", "listen"),
+    ("gazetable.cli.dream_cmd", "commands", "import-dream/export"),
+    ("gazetable.cli.web_cmd", "commands", "user/child/report"),
+    ("gazetable.cli.calibrate_cmd", "group", "calibrate"),
 ]
 
 

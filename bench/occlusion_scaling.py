@@ -1,0 +1,133 @@
+"""Occlusion test: blocked-numpy reference vs the fast depth-buffer version (issue 5 item 3).
+
+Clouds: a table top and boxes (occluders) seen from the child's eye, the visible set S taken at
+1k, 5k, 20k and 200k points, snapped to voxel centres as the map stores them (4 mm, finer when
+needed for N); ``--raw`` uses the raw random points instead. The reference is O(N^2); its rows (one per tested point) are
+independent, so beyond ``--ref-full`` points it is run on a random subset of rows against the
+whole S and its time scaled by N / rows (said in the output). Agreement is on those rows.
+Goal: 200k points <= 5 ms; >= 100x the reference at 20k; agreement >= 99%.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["DEPTHAI_PROTOCOL"] = "usb"
+os.environ["DEPTHAI_TELEMETRY"] = "0"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from gazetable.service.attention.visibility import (occluded_fast, occluded_reference,  # noqa: E402
+                                                    visible_mask)
+
+EYE = np.array([-650.0, 0.0, 300.0])
+D = np.array([900.0, 0.0, -300.0]) / np.linalg.norm([900.0, 0.0, -300.0])
+
+
+def cloud(rng: np.random.Generator, n_visible: int, *, voxel_mm: float = 0.0) -> np.ndarray:
+    """Dense table + 8 boxes; returns exactly ``n_visible`` points of the visible set S.
+
+    ``voxel_mm`` > 0 snaps the cloud to voxel centres first, as the map stores it (the voxel
+    size shrinks with N so the cloud stays that large)."""
+    pts: list[np.ndarray] = []
+    total = 0
+    boxes = [(np.r_[rng.uniform(-300, 500), rng.uniform(-250, 250), 0.0], rng.uniform(40, 140, 3)) for _ in range(8)]
+    while total < n_visible:
+        k = max(4 * n_visible, 4000)
+        table = np.c_[rng.uniform(-600, 600, k), rng.uniform(-400, 400, k), np.zeros(k)]
+        parts = [table]
+        for c, s in boxes:
+            m = k // 8
+            p = rng.uniform(-0.5, 0.5, (m, 3)) * s
+            f = rng.integers(0, 3, m)
+            p[np.arange(m), f] = np.sign(p[np.arange(m), f]) * s[f] / 2
+            parts.append(p + c + [0, 0, s[2] / 2])
+        allp = np.concatenate(parts)
+        if voxel_mm > 0:
+            allp = np.unique(np.round(allp / voxel_mm), axis=0) * voxel_mm
+        S = allp[visible_mask(allp, EYE, D, epsilon_deg=15)]
+        pts.append(S)
+        total += S.shape[0]
+        if voxel_mm > 0 and total < n_visible:  # too coarse for this many points: start finer
+            voxel_mm *= 0.8
+            pts, total = [], 0
+    S = np.unique(np.concatenate(pts), axis=0) if voxel_mm > 0 else np.concatenate(pts)
+    return S[rng.choice(S.shape[0], n_visible, replace=False)]
+
+
+def time_best(fn, repeats: int) -> tuple[float, object]:
+    """Best-of CPU time of this thread (the machine is shared: wall time counts others' load)."""
+    best, out = float("inf"), None
+    for _ in range(repeats):
+        t = time.thread_time()
+        out = fn()
+        best = min(best, time.thread_time() - t)
+    return best, out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer reference rows and repeats (< 60 s)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--theta-deg", type=float, default=5.0)
+    ap.add_argument("--raw", action="store_true", help="raw random clouds instead of voxel-map clouds")
+    a = ap.parse_args()
+    rng = np.random.default_rng(a.seed)
+    ref_full = 5000 if a.quick else 20000
+    rows = 1000 if a.quick else 4000
+    out: dict[str, float] = {}
+    agreements = []
+    for n in (1000, 5000, 20000, 200000):
+        S = cloud(rng, n, voxel_mm=0.0 if a.raw else 4.0)
+        tf, fast = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
+        line = f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU  hidden {np.mean(fast):.3f}"
+        if n <= ref_full:
+            tr, ref = time_best(lambda: occluded_reference(S, EYE, D, theta_deg=a.theta_deg), 1)
+            agree = float(np.mean(ref == fast))
+            line += f"  reference {tr * 1e3:9.1f} ms (full)"
+        elif n <= 20000:
+            idx = rng.choice(n, rows, replace=False)
+            # the reference's rows against the whole S: rows are independent, so time scales by n/rows
+            t0 = time.thread_time()
+            sub = _rows_reference(S, idx, a.theta_deg)
+            tr = (time.thread_time() - t0) * n / rows
+            agree = float(np.mean(sub == fast[idx]))
+            line += f"  reference ~{tr * 1e3:9.1f} ms (from {rows} rows, scaled)"
+        else:
+            tr, agree = float("nan"), float("nan")
+            line += "  reference: not run (O(N^2))"
+        if np.isfinite(agree):
+            agreements.append(agree)
+            line += f"  speedup {tr / tf:7.1f}x  agreement {agree:.4f}"
+        print(line)
+        if n == 20000:
+            out["speedup_20k"] = round(tr / tf, 1)
+        if n == 200000:
+            out["fast_ms_200k"] = round(tf * 1e3, 2)
+    out["agreement"] = round(min(agreements), 4)
+    print(f"goals: fast_ms_200k <= 5 ({out['fast_ms_200k']}), speedup_20k >= 100 ({out['speedup_20k']}),"
+          f" agreement >= 0.99 ({out['agreement']})")
+    print(json.dumps({"fast_ms_200k": out["fast_ms_200k"], "speedup_20k": out["speedup_20k"],
+                      "agreement": out["agreement"]}))
+
+
+def _rows_reference(S: np.ndarray, idx: np.ndarray, theta_deg: float) -> np.ndarray:
+    """The reference definition for the rows ``idx`` of S against all of S (blocked)."""
+    from gazetable.service.attention.visibility import sightline_coords
+    c = sightline_coords(S, EYE, D).astype(np.float64)
+    tan_t = np.tan(np.radians(theta_deg))
+    out = np.zeros(idx.size, dtype=bool)
+    for i0 in range(0, idx.size, 256):
+        q = c[idx[i0:i0 + 256]]
+        da = q[:, None, 0] - c[None, :, 0]
+        dw2 = (q[:, None, 1] - c[None, :, 1]) ** 2 + (q[:, None, 2] - c[None, :, 2]) ** 2
+        out[i0:i0 + 256] = ((da > 0) & (dw2 < (tan_t * da) ** 2)).any(axis=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,136 @@
+"""Pre-rendered twin sessions with ground truth for the perception benchmarks.
+
+Each (scenario, seed, fps, seconds) is rendered once with the twin's ``render_session`` into a
+cache folder and replayed with ``ReplayDevice`` as fast as it decodes; frames are regrouped
+into FrameSets by their frame number (the twin stamps each sensor with its own latency).
+Stages get the FrameSet without truth; the benchmark keeps the truth beside it.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
+os.environ.setdefault("DEPTHAI_TELEMETRY", "0")
+
+import logging  # noqa: E402
+import shutil  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, Iterator  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from gazetable.core.models import default_data_dir  # noqa: E402
+from gazetable.core.rig import Rig  # noqa: E402
+from gazetable.core.types import Frame, FrameSet  # noqa: E402
+
+logger = logging.getLogger(__name__)
+
+FACE_CAMS = ("face_right", "face_centre", "face_left")
+SENSORS = FACE_CAMS + ("oak_child",)
+
+
+def cache_dir() -> Path:
+    return default_data_dir() / "bench_cache"
+
+
+def ensure_session(scenario: str, *, rig: Rig, seed: int, fps: float, seconds: float | None,
+                   root: Path | None = None, sensors: tuple[str, ...] = SENSORS) -> Path:
+    """The session folder of this render, rendering it (without id buffers) when not cached."""
+    from gazetable.drivers.twin.session import render_session
+
+    name = f"{Path(scenario).stem}_s{seed}_f{fps:g}_d{seconds if seconds is not None else 'all'}_{len(sensors)}"
+    out = (root or cache_dir()) / name
+    if (out / "manifest.json").is_file() and (out / ".complete").is_file():
+        return out
+    if out.exists():
+        shutil.rmtree(out)  # a half-written render from an interrupted run
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    render_session(scenario, out, rig=rig, seed=seed, fps=fps, seconds=seconds, with_ids=False,
+                   sensor_ids=list(sensors))
+    (out / ".complete").write_text("ok\n")
+    logger.info("rendered %s in %.1f s", out, time.perf_counter() - t0)
+    return out
+
+
+def framesets(session: Path, *, sensors: tuple[str, ...] = SENSORS
+              ) -> Iterator[tuple[FrameSet, dict[str, Any]]]:
+    """(FrameSet without truth, truth by sensor) in frame order, streaming (bounded memory)."""
+    from gazetable.drivers.replay import ReplayDevice
+    from gazetable.drivers.session_format import EndOfStream
+
+    dev = ReplayDevice(session, realtime=False)
+    dev.open()
+    pending: dict[int, dict[str, Frame]] = {}
+
+    def emit(seq: int) -> tuple[FrameSet, dict[str, Any]]:
+        frames = pending.pop(seq)
+        t_ref = min(f.t_ns for f in frames.values())
+        fs = FrameSet(seq, t_ref, frames, tuple(s for s in sensors if s not in frames))
+        return fs.without_truth(), {s: f.truth for s, f in frames.items()}
+
+    try:
+        while True:
+            try:
+                got = dev.read(timeout_s=1.0)
+            except EndOfStream:
+                break
+            for f in got:
+                if f.sensor_id in sensors:
+                    pending.setdefault(f.seq, {})[f.sensor_id] = f
+            done = [s for s, fr in pending.items() if len(fr) == len(sensors)]
+            stale = [s for s in pending if pending and s < max(pending) - 2 and s not in done]
+            for s in sorted(done + stale):
+                yield emit(s)
+        for s in sorted(pending):
+            yield emit(s)
+    finally:
+        dev.close()
+
+
+def common(truth: dict[str, Any]) -> dict[str, Any]:
+    """Any one sensor's truth (the sensor-independent keys are the same in all)."""
+    return next(iter(truth.values()))
+
+
+def gaze_truth(truth: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(origin, direction) of the true gaze ray (visual axis), or None when the child is away."""
+    g = common(truth).get("gaze")
+    if not g:
+        return None
+    return np.asarray(g["origin_mm"], dtype=float), np.asarray(g["direction"], dtype=float)
+
+
+def head_yaw_deg(truth: dict[str, Any]) -> float | None:
+    """Head yaw from the child's forward axis (table +x), degrees, or None when away."""
+    h = common(truth).get("head")
+    if not h:
+        return None
+    R = np.asarray(h["R"], dtype=float)
+    return float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+
+
+def fixation_ids(truths: list[dict[str, Any]], *, fps: float, min_ms: float = 200.0) -> np.ndarray:
+    """A fixation number per frame (-1 in saccades/blinks/away), runs of one fixation point
+    lasting at least ``min_ms``."""
+    keys = []
+    for t in truths:
+        c = common(t)
+        g = c.get("gaze")
+        if not g or c.get("in_saccade") or g.get("fixation_point_mm") is None or float(c.get("blink") or 0) > 0.2:
+            keys.append(None)
+        else:
+            keys.append(tuple(np.round(g["fixation_point_mm"], 1)))
+    ids = np.full(len(keys), -1)
+    k, start, n = 0, 0, len(keys)
+    while start < n:
+        end = start
+        while end + 1 < n and keys[end + 1] == keys[start]:
+            end += 1
+        if keys[start] is not None and (end - start + 1) * 1000.0 / fps >= min_ms:
+            ids[start:end + 1] = k
+            k += 1
+        start = end + 1
+    return ids

@@ -1,0 +1,179 @@
+"""Joint refinement of all sensors and board placements: bundle adjustment, robust loss.
+
+Unknowns: each sensor's ``T_sensor_table``, each placement's ``T_table_board`` (the anchor
+placement is fixed: it defines the table frame) and, for the webcams, fx, fy, cx, cy, k1, k2,
+p1, p2. Residuals are reprojection errors of every detected corner, all at once (vectorised),
+with a sparse Jacobian pattern so ``least_squares`` stays fast with hundreds of placements.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+
+from gazetable.calibration.board import BoardSpec, corner_points_mm
+from gazetable.calibration.detect import BoardView
+from gazetable.calibration.posegraph import ANCHOR_VIEW
+from gazetable.core.camera import CameraModel
+from gazetable.core.geometry import Pose
+
+logger = logging.getLogger(__name__)
+
+N_INTR = 8  # fx fy cx cy k1 k2 p1 p2
+
+
+def rodrigues_batch(rvecs: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) from rotation vectors (N, 3)."""
+    theta = np.linalg.norm(rvecs, axis=1)
+    small = theta < 1e-12
+    k = rvecs / np.where(small, 1.0, theta)[:, None]
+    K = np.zeros((rvecs.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    return np.eye(3)[None] + s * K + (1 - c) * (K @ K)
+
+
+@dataclass(slots=True)
+class BundleResult:
+    """Refined poses and lenses, with per-sensor reprojection RMS before and after."""
+
+    T_table_sensor: dict[str, Pose]
+    T_table_board: dict[str, Pose]
+    cameras: dict[str, CameraModel]
+    rms_before_px: dict[str, float]
+    rms_after_px: dict[str, float]
+    n_outliers: dict[str, int]
+
+
+def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec: BoardSpec, *,
+                  T_table_sensor: dict[str, Pose], T_table_board: dict[str, Pose],
+                  refine_intrinsics: set[str] | frozenset[str] = frozenset(), anchor: str = ANCHOR_VIEW,
+                  table_points_mm: dict[str, np.ndarray] | None = None, loss: str = "soft_l1",
+                  f_scale_px: float = 2.0, max_nfev: int = 200) -> BundleResult:
+    """Refine every pose (and the named sensors' lenses) against every detected corner.
+
+    ``table_points_mm`` are depth points (sensor frame, mm) of the table top seen by a depth
+    unit: they must lie on z = 0 of the table frame. A board's tilt is poorly measured from far
+    away, so the table plane from thousands of depth points fixes the table frame's tilt and
+    height far better than the anchor board alone; the anchor still fixes x, y and yaw.
+    """
+    sensors = sorted(T_table_sensor)
+    vids = sorted(v for v in T_table_board if v != anchor)
+    s_idx = {s: i for i, s in enumerate(sensors)}
+    v_idx = {v: i for i, v in enumerate(vids)}
+    intr_list = [s for s in sensors if s in refine_intrinsics]
+    i_idx = {s: i for i, s in enumerate(intr_list)}
+    use = [v for v in views if v.sensor_id in s_idx and (v.view_id in v_idx or v.view_id == anchor)]
+    obj = corner_points_mm(spec)
+    X = np.concatenate([obj[v.ids] for v in use])
+    uv = np.concatenate([v.corners_px for v in use])
+    ps = np.concatenate([np.full(v.n, s_idx[v.sensor_id]) for v in use])
+    pv = np.concatenate([np.full(v.n, v_idx.get(v.view_id, -1)) for v in use])  # -1: the anchor
+    nS, nV, nI = len(sensors), len(vids), len(intr_list)
+    fixed_intr = np.array([[c.fx, c.fy, c.cx, c.cy, *(list(c.dist) + [0.0] * 5)[:5]]
+                           for c in (cameras[s] for s in sensors)])
+    pi = np.array([i_idx.get(s, -1) for s in sensors])[ps]
+    anchor_pose = T_table_board.get(anchor)
+    anchor_R = anchor_pose.R if anchor_pose is not None else np.eye(3)
+    anchor_t = anchor_pose.t if anchor_pose is not None else np.zeros(3)
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return (x[:6 * nS].reshape(nS, 6), x[6 * nS:6 * (nS + nV)].reshape(nV, 6),
+                x[6 * (nS + nV):].reshape(nI, N_INTR))
+
+    def project(x: np.ndarray) -> np.ndarray:
+        sp, vp, ip = unpack(x)
+        Rv = rodrigues_batch(vp[:, :3]) if nV else np.zeros((0, 3, 3))
+        Rv_all = np.concatenate([Rv, anchor_R[None]])  # index -1 is the anchor
+        tv_all = np.concatenate([vp[:, 3:], anchor_t[None]])
+        Xt = np.einsum("nij,nj->ni", Rv_all[pv], X) + tv_all[pv]
+        Rs = rodrigues_batch(sp[:, :3])
+        Xc = np.einsum("nij,nj->ni", Rs[ps], Xt) + sp[ps, 3:]
+        z = np.where(np.abs(Xc[:, 2]) < 1e-6, 1e-6, Xc[:, 2])
+        xn, yn = Xc[:, 0] / z, Xc[:, 1] / z
+        intr = fixed_intr[ps].copy()
+        has = pi >= 0
+        if nI:
+            intr[has, :8] = ip[pi[has]]
+        fx, fy, cx, cy, k1, k2, p1, p2, k3 = intr.T
+        r2 = xn * xn + yn * yn
+        rad = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 ** 3
+        xd = xn * rad + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+        yd = yn * rad + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+        return np.stack([fx * xd + cx, fy * yd + cy], axis=1)
+
+    tp = {s: np.asarray(p, dtype=np.float64).reshape(-1, 3) for s, p in (table_points_mm or {}).items() if s in s_idx}
+    P = np.concatenate(list(tp.values())) if tp else np.zeros((0, 3))
+    pp = np.concatenate([np.full(len(p), s_idx[s]) for s, p in tp.items()]) if tp else np.zeros(0, dtype=int)
+    sigma_mm = 1.0
+
+    def plane_dist(x: np.ndarray) -> np.ndarray:
+        sp = x[:6 * nS].reshape(nS, 6)
+        Rs = rodrigues_batch(sp[:, :3])
+        # z of R^T (p - t), the point's height in the table frame
+        return np.einsum("ni,ni->n", Rs[pp][:, :, 2], P - sp[pp, 3:])
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        r = (project(x) - uv).ravel()
+        return np.concatenate([r, plane_dist(x) / sigma_mm]) if P.shape[0] else r
+
+    x0 = np.concatenate([
+        np.concatenate([np.r_[T_table_sensor[s].inverse().rvec(), T_table_sensor[s].inverse().t] for s in sensors]),
+        np.concatenate([np.r_[T_table_board[v].rvec(), T_table_board[v].t] for v in vids]) if nV else np.zeros(0),
+        fixed_intr[[s_idx[s] for s in intr_list], :8].ravel() if nI else np.zeros(0),
+    ])
+    if P.shape[0]:
+        # Depth noise from the data (MAD about each unit's own best plane, independent of the pose),
+        # so depth and pixel residuals weigh by their noise.
+        mads = []
+        for p in tp.values():
+            c = np.median(p, axis=0)
+            normal = np.linalg.svd(p - c, full_matrices=False)[2][2]
+            mads.append(1.4826 * np.median(np.abs((p - c) @ normal)))
+        sigma_mm = max(float(np.max(mads)), 0.5)
+    n_par = x0.size
+    n_res = 2 * X.shape[0] + P.shape[0]
+    pattern = lil_matrix((n_res, n_par), dtype=np.int8)
+    for k in range(6):
+        pattern[2 * X.shape[0] + np.arange(P.shape[0]), 6 * pp + k] = 1
+    rows = np.arange(X.shape[0])
+    for r2 in (2 * rows, 2 * rows + 1):
+        for k in range(6):
+            pattern[r2, 6 * ps + k] = 1
+        mv = pv >= 0
+        for k in range(6):
+            pattern[r2[mv], 6 * nS + 6 * pv[mv] + k] = 1
+        mi = pi >= 0
+        for k in range(N_INTR):
+            pattern[r2[mi], 6 * (nS + nV) + N_INTR * pi[mi] + k] = 1
+    n_px = 2 * X.shape[0]
+    r0 = residuals(x0)[:n_px].reshape(-1, 2)
+    sol = least_squares(residuals, x0, jac_sparsity=pattern, loss=loss, f_scale=f_scale_px, method="trf",
+                        x_scale="jac", max_nfev=max_nfev)
+    r1 = sol.fun[:n_px].reshape(-1, 2)
+    if P.shape[0]:
+        logger.info("table plane: %d depth points, sigma %.1f mm, residual median %.2f mm", P.shape[0], sigma_mm,
+                    float(np.median(np.abs(sol.fun[n_px:]))) * sigma_mm)
+    sp, vp, ip = unpack(sol.x)
+    out_sensor = {s: Pose.from_rvec(sp[i, :3], sp[i, 3:]).inverse() for s, i in s_idx.items()}
+    out_board = {v: Pose.from_rvec(vp[i, :3], vp[i, 3:]) for v, i in v_idx.items()}
+    if anchor_pose is not None:
+        out_board[anchor] = anchor_pose
+    cams = dict(cameras)
+    for s, i in i_idx.items():
+        c = cameras[s]
+        fx, fy, cx, cy, k1, k2, p1, p2 = ip[i]
+        cams[s] = CameraModel(c.width, c.height, float(fx), float(fy), float(cx), float(cy),
+                              (float(k1), float(k2), float(p1), float(p2), float((list(c.dist) + [0.0] * 5)[4])))
+    e0, e1 = np.linalg.norm(r0, axis=1), np.linalg.norm(r1, axis=1)
+    before = {s: float(np.sqrt(np.mean(e0[ps == i] ** 2))) for s, i in s_idx.items()}
+    after = {s: float(np.sqrt(np.mean(e1[ps == i] ** 2))) for s, i in s_idx.items()}
+    outl = {s: int(np.sum(e1[ps == i] > 3 * f_scale_px)) for s, i in s_idx.items()}
+    logger.info("bundle adjustment: %d corners, %d unknowns, %d evaluations, pixel RMS %.3f -> %.3f",
+                X.shape[0], n_par, sol.nfev, float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r1 ** 2))))
+    return BundleResult(out_sensor, out_board, cams, before, after, outl)

@@ -1,0 +1,135 @@
+"""The capture plan: where the operator puts the board, in words and as nominal poses.
+
+Three kinds of placement: the anchor (flat at the table centre: it defines the table frame),
+more flat placements on the table (overhead depth unit), and the board held at the child's seat
+facing the face cameras at varied tilts; tilting it back (face up) lets the overhead unit see it
+too, which links the two groups. The twin renders exactly these poses; on real hardware the
+wizard shows the description and takes whatever pose the operator achieved.
+
+Targets: the operator holds the board flat against the robot's face (printed side toward the
+child) and at the therapist's seat; any calibrated sensor that sees it places that target in the
+table frame. The robot head's centre is the board centre pushed ``head_depth_mm`` behind it.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from gazetable.calibration.board import BoardSpec
+from gazetable.calibration.bundle import BundleResult
+from gazetable.calibration.detect import BoardView
+from gazetable.calibration.errors import CalibrationError
+from gazetable.calibration.posegraph import ANCHOR_VIEW, T_table_board_anchor, board_pose_pnp
+from gazetable.core.geometry import Pose, rotation_about
+from gazetable.core.rig import Rig, Target
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Placement:
+    """One board placement: its id, what to tell the operator, its nominal ``T_table_board``."""
+
+    view_id: str
+    kind: str  # "anchor", "table", "seat"
+    instruction: str
+    T_table_board: Pose
+
+
+def seat_pose(spec: BoardSpec, *, centre_mm: np.ndarray, tilt_back_deg: float, yaw_deg: float,
+              roll_deg: float = 0.0) -> Pose:
+    """Board held upright at ``centre_mm`` facing +x (the cameras), tilted back / turned / rolled."""
+    # Upright facing +x: board x = table +y (camera right), y = -z (down the page), z = -x.
+    R0 = np.stack([np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, -1.0]), np.array([-1.0, 0.0, 0.0])], axis=1)
+    R = rotation_about(np.array([0.0, 0.0, 1.0]), yaw_deg) @ rotation_about(np.array([0.0, 1.0, 0.0]), -tilt_back_deg) \
+        @ R0 @ rotation_about(np.array([0.0, 0.0, 1.0]), roll_deg)
+    centre_b = np.array([spec.width_mm / 2.0, spec.height_mm / 2.0, 0.0])
+    return Pose(R, np.asarray(centre_mm, dtype=float) - R @ centre_b)
+
+
+def table_pose(spec: BoardSpec, *, centre_mm: np.ndarray, yaw_deg: float, tilt_deg: float = 0.0) -> Pose:
+    """Board lying printed side up at ``centre_mm`` on the table, turned ``yaw_deg``, propped ``tilt_deg``."""
+    A = T_table_board_anchor(spec)
+    R = rotation_about(np.array([0.0, 0.0, 1.0]), yaw_deg) @ rotation_about(np.array([0.0, 1.0, 0.0]), tilt_deg) @ A.R
+    centre_b = np.array([spec.width_mm / 2.0, spec.height_mm / 2.0, 0.0])
+    return Pose(R, np.asarray(centre_mm, dtype=float) - R @ centre_b)
+
+
+def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14, n_table: int = 5,
+                 seed: int = 0) -> list[Placement]:
+    """The default plan: the anchor, ``n_table`` table placements and ``n_seat`` seat placements.
+
+    Seat placements alternate between upright (face cameras) and tilted back 35-55 deg (also seen
+    by the overhead unit); tilts and turns vary so intrinsics are observable.
+    """
+    rng = np.random.default_rng(seed)
+    eye = np.asarray(child_eye_mm, dtype=float)
+    plan = [Placement(ANCHOR_VIEW, "anchor", "lay the board flat at the table centre, printed side up, "
+                      "its first row toward the child", T_table_board_anchor(spec))]
+    for k in range(n_table):
+        c = np.array([rng.uniform(-250, 250), rng.uniform(-200, 200), 0.0])
+        yaw = float(rng.uniform(-40, 40))
+        plan.append(Placement(f"table_{k:02d}", "table",
+                              f"lay the board flat on the table near ({c[0]:.0f}, {c[1]:.0f}) mm, turned {yaw:+.0f} deg",
+                              table_pose(spec, centre_mm=c, yaw_deg=yaw)))
+    for k in range(n_seat):
+        back = float(rng.uniform(35, 55)) if k % 2 else float(rng.uniform(-10, 25))
+        # Turn the board toward each face camera in turn (azimuths -40, 0, +40) so every lens
+        # gets tilted, well-spread views; the jitter keeps views distinct.
+        yaw = (-25.0, 0.0, 25.0)[k % 3] + float(rng.uniform(-12, 12))
+        c = eye + np.array([rng.uniform(150, 260), rng.uniform(-120, 120), rng.uniform(-170, -60)])
+        what = "tilted back (face up) so the overhead unit sees it too" if k % 2 else "facing the cameras"
+        plan.append(Placement(f"seat_{k:02d}", "seat",
+                              f"hold the board at the child's seat, {what}, turned {yaw:+.0f} deg",
+                              seat_pose(spec, centre_mm=c, tilt_back_deg=back, yaw_deg=yaw,
+                                        roll_deg=float(rng.uniform(-15, 15)))))
+    return plan
+
+
+TARGET_VIEWS = {"robot": "robot", "therapist": "therapist"}  # target id -> view id
+TARGET_INSTRUCTIONS = {
+    "robot": "hold the board flat against the robot's face, printed side toward the child",
+    "therapist": "hold the board at the therapist's head height in their seat, facing the table",
+}
+
+
+def board_centre_in_table(views: list[BoardView], bundle: BundleResult, spec: BoardSpec, *,
+                          view_id: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """(centre mm, board normal (into the board), sensors used) averaged over the sensors that see it."""
+    centre_b = np.array([spec.width_mm / 2.0, spec.height_mm / 2.0, 0.0])
+    cs, ns, used = [], [], []
+    for v in views:
+        if v.view_id != view_id or v.sensor_id not in bundle.T_table_sensor:
+            continue
+        T_sb, _ = board_pose_pnp(v, bundle.cameras[v.sensor_id], spec)
+        T_tb = bundle.T_table_sensor[v.sensor_id] @ T_sb
+        cs.append(T_tb.apply(centre_b))
+        ns.append(T_tb.R[:, 2])
+        used.append(v.sensor_id)
+    if not cs:
+        raise CalibrationError(f"no calibrated sensor sees the board in view {view_id!r}",
+                               todo=f"hold the board at the {view_id} where the depth units see it and capture again")
+    n = np.mean(ns, axis=0)
+    return np.mean(cs, axis=0), n / np.linalg.norm(n), used
+
+
+def locate_targets(views: list[BoardView], bundle: BundleResult, spec: BoardSpec, *, rig: Rig,
+                   head_depth_mm: float = 90.0) -> dict[str, Target]:
+    """The rig's targets with positions measured where their views exist; others stay as in ``rig``."""
+    out = dict(rig.targets)
+    have = {v.view_id for v in views}
+    for tid, vid in TARGET_VIEWS.items():
+        if vid not in have:
+            continue
+        centre, normal, used = board_centre_in_table(views, bundle, spec, view_id=vid)
+        # Board z points into the board, i.e. into the robot's face: its centre is behind the board.
+        pos = centre + head_depth_mm * normal if tid == "robot" else centre
+        old = rig.targets.get(tid)
+        kind = old.kind if old else ("robot" if tid == "robot" else "therapist")
+        size = old.size_mm if old else np.array([200.0, 200.0, 250.0])
+        out[tid] = Target(tid, kind, pos, size, old.label if old else tid)
+        logger.info("target %s at (%.0f, %.0f, %.0f) mm from %s", tid, *pos, used)
+    return out

@@ -1,0 +1,182 @@
+"""``gazetable run`` (the service) and ``gazetable demo`` (the twin, or a replay, plus the dashboard)."""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import importlib.util
+import logging
+from pathlib import Path
+from collections.abc import Callable
+from typing import Any, Optional
+
+import typer
+
+from gazetable.cli.compose import WiringError, analysis_stages, make_daemon, replay_config, twin_available
+from gazetable.core.rig import Rig, RigError
+from gazetable.service.config import Config, ConfigError, load_config
+from gazetable.service.daemon import Daemon
+from gazetable.service.stage import Stage
+from gazetable.service.store import Store, StoreError, open_store
+
+logger = logging.getLogger(__name__)
+
+WEB_MODULE = "gazetable.cli.web_cmd"
+
+
+def _setup_logging(level: str) -> None:
+    from gazetable.cli.main import setup_logging  # late: main imports this module while registering
+
+    setup_logging(level)
+
+
+class WebHandle:
+    """The running web side: its URL and how to stop it."""
+
+    def __init__(self, url: str, stop: Callable[[], None]) -> None:
+        self.url = url
+        self.stop = stop
+
+
+def _web_module() -> Any:
+    """``gazetable.cli.web_cmd`` when the web part is installed (else ``None``)."""
+    if importlib.util.find_spec(WEB_MODULE) is None:
+        return None
+    web = importlib.import_module(WEB_MODULE)
+    return web if hasattr(web, "start_web") else None
+
+
+def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, list[Stage]]:
+    """The dashboard (viser on loopback) and its pipeline sink, or ``(None, [])`` without the web part."""
+    web = _web_module()
+    if web is None or not hasattr(web, "make_dashboard"):
+        return None, []
+    from gazetable.web.dashboard.live import DashboardStage
+
+    dashboard = web.make_dashboard(config, store, rig)
+    return dashboard, [DashboardStage(dashboard)]
+
+
+def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None) -> WebHandle | None:
+    """The web hook: FastAPI (and the proxied dashboard) via ``gazetable.cli.web_cmd.start_web``.
+
+    Without a dashboard the API's live state comes from :meth:`Daemon.status`. Returns ``None``
+    (and serves nothing) when the web part is not installed.
+    """
+    web = _web_module()
+    if web is None:
+        return None
+    url, stop = web.start_web(config, store, dashboard if dashboard is not None else daemon.status, daemon.rig)
+    return WebHandle(url, stop)
+
+
+def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | None], inbox: Any = None) -> Any:
+    """The table's Zenoh session (explicit endpoints, no multicast).
+
+    Cues and markers that arrive go to the store (in the running session) and, when ``inbox``
+    is given, to the episode stage (joint attention, trial structure).
+    """
+    from gazetable.service.bus import BusConfig, TableBus
+
+    z = config.zenoh
+    bus_cfg = BusConfig(table_id=config.table_id, mode=z.mode, listen=tuple(z.listen), connect=tuple(z.connect),
+                        multicast_scouting=z.multicast_scouting)
+
+    def keep(add: Callable[[int, Any], bool], put: Callable[[Any], None] | None) -> Callable[[Any], None]:
+        def on(msg: Any) -> None:
+            if put is not None:
+                put(msg)
+            sid = session_id()
+            if sid is not None:
+                add(sid, msg)
+        return on
+    return TableBus(bus_cfg, on_cue=keep(store.add_cue, inbox.put_cue if inbox is not None else None),
+                    on_marker=keep(store.add_marker, inbox.put_marker if inbox is not None else None)).open()
+
+
+def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,
+          with_bus: bool = False, with_analysis: bool = True) -> int:
+    """Build the daemon from ``config`` (with the bus and web sides) and run it until a signal or ``duration_s``.
+
+    Resources are opened in dependency order (store, bus, dashboard, daemon, web) and released
+    in reverse; a failure while building is one line naming what failed, exit code 2.
+    """
+    with contextlib.ExitStack() as stack:
+        try:
+            rig = config.load_rig()
+            store = open_store(config.data_dir)
+            stack.callback(store.close)
+            sinks: list[Stage] = []
+            before: list[Stage] = []
+            inbox = None
+            if with_analysis:
+                from gazetable.service.attention import EventInbox
+
+                inbox = EventInbox()
+                before = analysis_stages(config, rig=rig, store=store, inbox=inbox)
+            holder: dict[str, Daemon] = {}
+            if with_bus:
+                from gazetable.service.bus import BusStage
+
+                bus = open_bus(config, store=store, inbox=inbox,
+                               session_id=lambda: holder["d"].session_id if "d" in holder else None)
+                stack.callback(bus.close)
+                sinks.append(BusStage(bus))
+            dashboard = None
+            web_stops_dashboard = False
+            if with_web:
+                dashboard, dash_sinks = dashboard_sinks(config, store=store, rig=rig)
+                # Until the web handle owns it (its stop() also stops the dashboard), stop it here.
+                stack.callback(lambda: None if web_stops_dashboard or dashboard is None else dashboard.stop())
+                sinks += dash_sinks
+            daemon = make_daemon(config, store=store, before=before, sinks=sinks, close_store=False)
+            holder["d"] = daemon
+            if with_web:
+                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard)
+                if handle is not None:
+                    web_stops_dashboard = True
+                    stack.callback(handle.stop)
+        except (StoreError, RigError, WiringError, ValueError, OSError, RuntimeError) as exc:
+            typer.echo(f"gazetable: {exc}", err=True)
+            return 2
+        except Exception as exc:  # noqa: BLE001 - e.g. zenoh cannot listen: one line, not a traceback
+            typer.echo(f"gazetable: cannot start: {type(exc).__name__}: {exc}", err=True)
+            return 2
+        return daemon.run(duration_s=duration_s)
+
+
+def _load(config_file: Optional[Path]) -> Config:
+    try:
+        return load_config(config_file)
+    except ConfigError as exc:
+        typer.echo(f"gazetable: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("run")
+    def run(config_file: Optional[Path] = typer.Option(None, "--config", "-c", help="Config TOML (default: twin)."),
+            seconds: Optional[float] = typer.Option(None, "--seconds", help="Stop after this long (default: run until SIGTERM)."),
+            no_analysis: bool = typer.Option(False, "--no-analysis", help="Capture and store only (no perception/attention)."),
+            log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING or ERROR.")) -> None:
+        """Run the service: devices, capture, synchronizer, stages, store (and the web server)."""
+        _setup_logging(log_level)
+        raise typer.Exit(serve(_load(config_file), duration_s=seconds, with_web=True, with_bus=True,
+                              with_analysis=not no_analysis))
+
+    @app.command("demo")
+    def demo(replay: Optional[Path] = typer.Option(None, "--replay", help="Replay this session folder instead of the twin."),
+             config_file: Optional[Path] = typer.Option(None, "--config", "-c", help="Config TOML (data dir, web, zenoh)."),
+             seconds: Optional[float] = typer.Option(None, "--seconds", help="Stop after this long."),
+             no_analysis: bool = typer.Option(False, "--no-analysis", help="Capture and store only."),
+             log_level: str = typer.Option("INFO", "--log-level")) -> None:
+        """Run on the synthetic twin table (or a replayed session) with the dashboard."""
+        _setup_logging(log_level)
+        cfg = _load(config_file)
+        if replay is not None:
+            cfg = replay_config(cfg, replay, loop=True)
+        elif not twin_available():
+            typer.echo("gazetable demo: the twin device is not installed in this build; "
+                       "run `gazetable demo --replay SESSION_DIR` with a recorded session", err=True)
+            raise typer.Exit(2)
+        raise typer.Exit(serve(cfg, duration_s=seconds, with_web=True, with_bus=True, with_analysis=not no_analysis))

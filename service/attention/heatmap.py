@@ -1,0 +1,95 @@
+"""The projected attention heatmap of seed 000 (Section 2.1, Algorithm 1's last steps).
+
+Weighted map points are projected into any camera of the rig (z-buffered so a far point never
+paints over a near one), turned into a continuous map by dilation and Gaussian blur, and
+multiplied with bottom-up saliency of that camera's image (OpenCV's spectral-residual static
+saliency from opencv-contrib).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from gazetable.core.camera import CameraModel
+from gazetable.core.geometry import Pose
+
+logger = logging.getLogger(__name__)
+
+
+def project_weights(points_mm: np.ndarray, weights: np.ndarray, camera: CameraModel, T_table_cam: Pose, *,
+                    zbuffer_tol_mm: float = 30.0) -> np.ndarray:
+    """Sparse float32 image (H, W): each pixel the max weight of the nearest surface projecting there."""
+    img = np.zeros((camera.height, camera.width), dtype=np.float32)
+    pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    w = np.asarray(weights, dtype=np.float32).reshape(-1)
+    if pts.shape[0] == 0:
+        return img
+    p_cam = T_table_cam.inverse().apply(pts)
+    uv, front = camera.project(p_cam)
+    u = np.round(uv[:, 0]).astype(np.int64)
+    v = np.round(uv[:, 1]).astype(np.int64)
+    ok = front & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height) & np.isfinite(w)
+    u, v, z, w = u[ok], v[ok], p_cam[ok, 2], w[ok]
+    flat = v * camera.width + u
+    zb = np.full(camera.width * camera.height, np.inf)
+    np.minimum.at(zb, flat, z)
+    near = z <= zb[flat] + zbuffer_tol_mm  # weights of points behind the visible surface are dropped
+    np.maximum.at(img.reshape(-1), flat[near], w[near])
+    return img
+
+
+def densify(sparse: np.ndarray, *, dilate_px: int = 5, blur_sigma_px: float = 6.0) -> np.ndarray:
+    """Seed 000: dilation then filtering turns projected points into a continuous map in [0, 1]."""
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1, 2 * dilate_px + 1))
+    m = cv2.dilate(sparse.astype(np.float32), k)
+    m = cv2.GaussianBlur(m, (0, 0), blur_sigma_px)
+    top = float(m.max())
+    return m / top if top > 0 else m
+
+
+def saliency_map(image_bgr: np.ndarray) -> np.ndarray:
+    """Bottom-up saliency in [0, 1] (H, W) float32; uniform if the image is unusable."""
+    if image_bgr is None or image_bgr.ndim != 3 or image_bgr.size == 0:
+        return np.ones(image_bgr.shape[:2] if image_bgr is not None and image_bgr.ndim >= 2 else (1, 1), np.float32)
+    sal = cv2.saliency.StaticSaliencySpectralResidual_create()
+    ok, m = sal.computeSaliency(image_bgr)
+    if not ok:
+        logger.warning("saliency failed on a %s image; using uniform saliency", image_bgr.shape)
+        return np.ones(image_bgr.shape[:2], np.float32)
+    m = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 3.0)
+    top = float(m.max())
+    return m / top if top > 0 else np.ones_like(m)
+
+
+def attention_heatmap(points_mm: np.ndarray, weights: np.ndarray, camera: CameraModel, T_table_cam: Pose, *,
+                      image_bgr: np.ndarray | None = None, dilate_px: int = 5, blur_sigma_px: float = 6.0,
+                      saliency_floor: float = 0.3) -> np.ndarray:
+    """The full heatmap for one camera: projected, densified, times saliency when an image is given.
+
+    ``saliency_floor`` keeps a low-saliency but looked-at region from vanishing (saliency modulates).
+    """
+    dense = densify(project_weights(points_mm, weights, camera, T_table_cam), dilate_px=dilate_px,
+                    blur_sigma_px=blur_sigma_px)
+    if image_bgr is None:
+        return dense
+    sal = saliency_map(image_bgr)
+    if sal.shape != dense.shape:
+        sal = cv2.resize(sal, (dense.shape[1], dense.shape[0]))
+    out = dense * (saliency_floor + (1 - saliency_floor) * sal)
+    top = float(out.max())
+    return out / top if top > 0 else out
+
+
+def mean_in_boxes(sal: np.ndarray, boxes_px: np.ndarray) -> np.ndarray:
+    """Mean of a map inside integer boxes (N, 4: u0, v0, u1, v1) via an integral image (vectorised)."""
+    ii = cv2.integral(sal.astype(np.float64))
+    b = np.asarray(boxes_px, dtype=np.int64).reshape(-1, 4)
+    h, w = sal.shape
+    u0, v0 = np.clip(b[:, 0], 0, w), np.clip(b[:, 1], 0, h)
+    u1, v1 = np.clip(b[:, 2], 0, w), np.clip(b[:, 3], 0, h)
+    area = np.maximum((u1 - u0) * (v1 - v0), 0)
+    s = ii[v1, u1] - ii[v0, u1] - ii[v1, u0] + ii[v0, u0]
+    return np.where(area > 0, s / np.maximum(area, 1), 0.0)

@@ -1,0 +1,212 @@
+"""The attention stages of the daemon (service/stage.py protocol).
+
+Order: ObjectsStage (table + objects from depth unit 2) -> MapStage (both depth units into the
+voxel map) -> AttentionStage (posterior over targets from ctx.gaze) -> EpisodeStage (episodes,
+joint attention, prior learning). Bad input never raises out of a stage: the attention stage
+answers "elsewhere" with low confidence and says why in ``ctx.extras["attention_reason"]``.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Mapping
+
+import numpy as np
+
+from gazetable.core.rig import Rig, SensorSpec
+from gazetable.core.types import ELSEWHERE, AttentionEstimate, FrameSet, TableObject, vec3
+from gazetable.service.attention.episodes import EpisodeTracker
+from gazetable.service.attention.events import EventInbox
+from gazetable.service.attention.heatmap import mean_in_boxes, saliency_map
+from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, posterior
+from gazetable.service.attention.prior import PriorBook, features
+from gazetable.service.attention.table import TablePlane, segment_objects, table_points
+from gazetable.service.attention.tracker import ObjectTracker
+from gazetable.service.attention.visibility import attended_points
+from gazetable.service.attention.voxelmap import VoxelMap
+from gazetable.service.stage import FrameContext
+
+logger = logging.getLogger(__name__)
+
+
+def static_targets(rig: Rig, t_ns: int) -> list[TableObject]:
+    """The rig's robot head, therapist and named areas as TableObjects."""
+    out = []
+    for t in rig.targets.values():
+        ext = np.asarray(t.size_mm, dtype=float)
+        out.append(TableObject(t.target_id, t.label or t.target_id, vec3(t.position_mm), vec3(ext), (0.0, 0.0),
+                               float(np.linalg.norm(ext)), t_ns, t.kind if t.kind != "object" else "area"))
+    return out
+
+
+def _depth_sensor(rig: Rig, role: str, sensor_id: str | None) -> SensorSpec | None:
+    if sensor_id is not None:
+        return rig.sensor(sensor_id)
+    found = rig.by_role(role)  # type: ignore[arg-type]
+    return found[0] if found else None
+
+
+class ObjectsStage:
+    """Table plane, height map and tracked objects from the table depth unit's frames."""
+
+    name = "objects"
+
+    def __init__(self, *, sensor_id: str | None = None, stride: int = 2, tracker: ObjectTracker | None = None) -> None:
+        self.sensor_id = sensor_id
+        self.stride = stride
+        self.tracker = tracker or ObjectTracker()
+        self.plane: TablePlane | None = None
+
+    def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        spec = _depth_sensor(ctx.rig, "table_depth", self.sensor_id)
+        if self.plane is None:
+            self.plane = TablePlane(prior=ctx.rig.table_plane)
+        objs = self.tracker.objects(frameset.t_ref_ns)
+        frame = frameset.frames.get(spec.sensor_id) if spec is not None else None
+        if frame is not None and frame.depth_mm is not None and frame.depth_mm.ndim == 2:
+            pts, rc = table_points(frame.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride)
+            img = frame.image
+            if img is not None and img.shape[:2] == frame.depth_mm.shape:
+                cols = img[rc[:, 0], rc[:, 1]].astype(np.float64)
+            else:
+                cols = np.full((pts.shape[0], 3), 128.0)
+            self.plane.update(pts)
+            blobs = segment_objects(pts, cols, self.plane, table_size_mm=ctx.rig.table_size_mm)
+            objs = self.tracker.update(blobs, frameset.t_ref_ns)
+        ctx.objects = objs + static_targets(ctx.rig, frameset.t_ref_ns)
+
+    def close(self) -> None:
+        pass
+
+
+class MapStage:
+    """Both depth units into the voxel map (erase-before-insert), the child's volume kept out."""
+
+    name = "map"
+
+    def __init__(self, *, voxel_mm: float = 6.0, stride: int = 4, head_radius_mm: float = 160.0) -> None:
+        self.map = VoxelMap(voxel_mm=voxel_mm)
+        self.stride = stride
+        self.head_radius_mm = head_radius_mm
+
+    def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        head = np.asarray(ctx.gaze.origin_mm if ctx.gaze is not None else ctx.rig.child_eye_mm, dtype=float)
+        if not np.all(np.isfinite(head)):
+            head = np.asarray(ctx.rig.child_eye_mm, dtype=float)
+        for spec in ctx.rig.sensors.values():
+            if not spec.has_depth:
+                continue
+            f = frameset.frames.get(spec.sensor_id)
+            if f is None or f.depth_mm is None:
+                continue
+            self.map.update(f.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride,
+                            exclude_centre_mm=head, exclude_radius_mm=self.head_radius_mm)
+        ctx.extras["map_points_mm"] = self.map.points()
+
+    def close(self) -> None:
+        pass
+
+
+class AttentionStage:
+    """Posterior over targets (seed 001 Eq. 3) from ctx.gaze, ctx.objects, saliency and the prior."""
+
+    name = "attention"
+
+    def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
+                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 5.0,
+                 map_voxel_mm: float = 6.0) -> None:
+        self.priors = priors or PriorBook()
+        self.model = model
+        self.saliency_sensor = saliency_sensor
+        self.epsilon_deg, self.theta_deg = epsilon_deg, theta_deg
+        self.map_voxel_mm = map_voxel_mm  # occluders must be 2 voxels nearer (see visibility.gap_mm)
+        self.errors = 0
+
+    def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject]) -> np.ndarray:
+        spec = _depth_sensor(rig, "table_depth", self.saliency_sensor)
+        f = frameset.frames.get(spec.sensor_id) if spec is not None else None
+        if f is None or f.image is None or f.image.ndim != 3:
+            return np.ones(len(objs))
+        sal = saliency_map(f.image)
+        cam = spec.camera.scaled(f.image.shape[1], f.image.shape[0])
+        c = np.array([o.centroid_mm for o in objs])
+        p_cam = spec.T_table_sensor.inverse().apply(c)
+        uv, front = cam.project(p_cam)
+        half = np.array([0.5 * max(o.extent_mm[:2]) for o in objs]) * cam.fx / np.maximum(p_cam[:, 2], 1.0)
+        boxes = np.c_[uv - half[:, None], uv + half[:, None]]
+        s = mean_in_boxes(sal, boxes)
+        s[~front | (s <= 0)] = float(sal.mean())  # out of the top view (robot, therapist): neutral
+        return s
+
+    def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        t_ns = frameset.t_ref_ns
+        try:
+            objs = list(ctx.objects) or static_targets(ctx.rig, t_ns)
+            ctx.objects = objs
+            if not objs:
+                raise ValueError("no targets")
+            prior_p = np.ones(len(objs))
+            movable = [i for i, o in enumerate(objs) if o.kind == "object"]
+            if movable:
+                feats = np.array([features(objs[i].mean_uv, objs[i].size_mm) for i in movable])
+                p = self.priors.get(ctx.child_code).probabilities(feats)
+                prior_p[movable] = p * len(movable)  # static targets keep a neutral prior of 1
+            ts = TargetSet(tuple(o.object_id for o in objs), np.array([o.centroid_mm for o in objs]),
+                           np.array([0.5 * max(o.extent_mm) for o in objs]),
+                           self._saliency(frameset, ctx.rig, objs), prior_p)
+            est = posterior(ctx.gaze, ts, model=self.model)
+            ctx.extras["attention_reason"] = "ok" if est.map_target != ELSEWHERE else "elsewhere"
+            pts = ctx.extras.get("map_points_mm")
+            if isinstance(pts, np.ndarray) and pts.size and ctx.gaze is not None and est.map_target != ELSEWHERE:
+                sh, _ = self.model.sigma_deg(ctx.gaze.head_yaw_deg)
+                ctx.extras["map_weights"] = attended_points(
+                    pts, np.asarray(ctx.gaze.origin_mm), np.asarray(ctx.gaze.direction),
+                    epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
+                    gap_mm=2.0 * self.map_voxel_mm)
+        except Exception as exc:  # noqa: BLE001 - the issue: bad input gives "elsewhere", never an exception
+            self.errors += 1
+            if self.errors == 1 or self.errors % 100 == 0:
+                logger.warning("attention: elsewhere after %s error(s), last: %r", self.errors, exc)
+            ctx.extras["attention_reason"] = str(exc)
+            g = ctx.gaze
+            est = AttentionEstimate(t_ns, {ELSEWHERE: 1.0}, ELSEWHERE, 1.0, g.sensor_id if g else "", 0.0)
+        ctx.attention = est
+
+    def close(self) -> None:
+        pass
+
+
+class EpisodeStage:
+    """Episodes from ctx.attention; cues/markers from an EventInbox; confirmed fixations teach the prior."""
+
+    name = "episodes"
+
+    def __init__(self, *, inbox: EventInbox | None = None, priors: PriorBook | None = None,
+                 tracker: EpisodeTracker | None = None) -> None:
+        self.inbox = inbox or EventInbox()
+        self.priors = priors or PriorBook()
+        self.tracker = tracker or EpisodeTracker()
+        self.tracker.confirm = self._confirm
+        self._objects: Mapping[str, TableObject] = {}
+        self._child: str | None = None
+        self.confirmed: list[str] = []
+
+    def _confirm(self, target_id: str) -> None:
+        obj = self._objects.get(target_id)
+        self.confirmed.append(target_id)
+        if obj is not None and obj.kind == "object":
+            self.priors.learn(self._child, obj.mean_uv, obj.size_mm)
+
+    def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        self._objects = {o.object_id: o for o in ctx.objects}
+        self._child = ctx.child_code
+        cues, markers = self.inbox.drain()
+        for c in cues:
+            self.tracker.on_cue(c)
+        for m in markers:
+            self.tracker.on_marker(m)
+        valid = ctx.attention is not None and ctx.attention.gaze_confidence > 0
+        ctx.episodes = self.tracker.update(ctx.attention, frameset.t_ref_ns, self._objects, valid=valid)
+
+    def close(self) -> None:
+        pass

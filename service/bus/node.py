@@ -1,0 +1,218 @@
+"""The daemon's one Zenoh session: publishers, liveliness, queryables and input subscribers.
+
+Publishers are declared once when the bus opens (health ones once per sensor, on first use),
+so a frame costs one JSON encode and one ``put``. Our own subscribers take only remote
+samples, so a marker we publish (from the event box) does not come back to us as input.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import zenoh
+
+from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, SensorHealth,
+                                  TableObject)
+from gazetable.service.bus.config import BusConfig, TableKeys, zenoh_config
+from gazetable.service.bus.inputs import InputDecoder
+from gazetable.service.bus.payloads import objects_payload, session_payload, state_payload
+
+logger = logging.getLogger(__name__)
+
+_JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def _dumps(data: Mapping[str, Any]) -> bytes:
+    return json.dumps(data, separators=(",", ":"), allow_nan=False).encode("utf-8")
+
+
+class BusClosedError(RuntimeError):
+    """Publishing on a bus that is not open."""
+
+
+class TableBus:
+    """One table on Zenoh. Use as a context manager or call :meth:`open` / :meth:`close`.
+
+    ``on_cue`` / ``on_marker`` receive decoded inputs (e.g. ``EventInbox.put_cue``); they run
+    on Zenoh's thread and must not block.
+    """
+
+    def __init__(self, config: BusConfig, *, on_cue: Callable[[Cue], object] | None = None,
+                 on_marker: Callable[[Marker], object] | None = None) -> None:
+        self.config = config
+        self.keys = TableKeys(config.table_id)
+        self._cue_in = InputDecoder("cue", Cue, on_cue or (lambda _m: None))
+        self._marker_in = InputDecoder("marker", Marker, on_marker or (lambda _m: None))
+        self._session: zenoh.Session | None = None
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._decls: list[Any] = []
+        self._lock = threading.Lock()
+        self._published: dict[str, int] = {}
+        self._state: dict[str, Any] = {"objects": [], "tracking_sensor": None,
+                                       "selection_reason": "", "health": {},
+                                       "attention": None, "t_ns": 0}
+        self._sess_info: dict[str, Any] = {"session_id": None, "child_code": None,
+                                           "started_ns": None, "running": False, "frames": 0}
+
+    # -- lifecycle -------------------------------------------------------------------------
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise BusClosedError(f"bus of table {self.config.table_id!r} is not open")
+        return self._session
+
+    def open(self) -> "TableBus":
+        """Open the session and declare everything; raises ``zenoh.ZError`` if it cannot listen."""
+        if self._session is not None:
+            return self
+        s = zenoh.open(zenoh_config(self.config))
+        self._session = s
+        k = self.keys
+        fast = dict(encoding=_JSON, express=True,
+                    congestion_control=zenoh.CongestionControl.DROP)
+        # Episodes, objects and markers are rare and matter: block rather than drop.
+        sure = dict(encoding=_JSON, congestion_control=zenoh.CongestionControl.BLOCK,
+                    reliability=zenoh.Reliability.RELIABLE)
+        self._pubs = {
+            "gaze": s.declare_publisher(k.gaze, **fast),
+            "attention": s.declare_publisher(k.attention, **fast),
+            "episodes": s.declare_publisher(k.episodes, **sure),
+            "objects": s.declare_publisher(k.objects, **sure),
+            "marker": s.declare_publisher(k.marker, **sure),
+        }
+        remote = zenoh.Locality.REMOTE
+        self._decls = [
+            s.liveliness().declare_token(k.alive),
+            s.declare_queryable(k.state, self._answer_state),
+            s.declare_queryable(k.session, self._answer_session),
+            s.declare_subscriber(k.cue, lambda smp: self._cue_in.feed(smp.payload.to_bytes()),
+                                 allowed_origin=remote),
+            s.declare_subscriber(k.marker,
+                                 lambda smp: self._marker_in.feed(smp.payload.to_bytes()),
+                                 allowed_origin=remote),
+        ]
+        logger.info("bus open: table %s, mode %s, listen %s, connect %s", self.config.table_id,
+                    self.config.mode, list(self.config.listen), list(self.config.connect))
+        return self
+
+    def close(self) -> None:
+        """Undeclare everything (the liveliness token goes away) and close the session."""
+        s, self._session = self._session, None
+        if s is None:
+            return
+        for d in [*self._decls, *self._pubs.values()]:
+            try:
+                d.undeclare()
+            except Exception as exc:  # closing must finish even if one entity is gone
+                logger.debug("undeclare failed: %s", exc)
+        self._decls, self._pubs = [], {}
+        s.close()
+        logger.info("bus closed: table %s", self.config.table_id)
+
+    def __enter__(self) -> "TableBus":
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- publishing -----------------------------------------------------------------------
+    def _put(self, name: str, data: Mapping[str, Any]) -> None:
+        pub = self._pubs.get(name)
+        if pub is None:
+            if self._session is None:
+                raise BusClosedError(f"bus of table {self.config.table_id!r} is not open")
+            pub = self._session.declare_publisher(
+                self.keys.health(name.split("/", 1)[1]), encoding=_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK)
+            self._pubs[name] = pub
+        pub.put(_dumps(data))
+        self._published[name] = self._published.get(name, 0) + 1
+
+    def publish_gaze(self, ray: GazeRay) -> None:
+        self._put("gaze", ray.to_dict())
+
+    def publish_attention(self, est: AttentionEstimate) -> None:
+        self._put("attention", est.to_dict())
+
+    def publish_episode(self, episode: Episode) -> None:
+        self._put("episodes", episode.to_dict())
+
+    def publish_health(self, health: SensorHealth) -> None:
+        self._put(f"health/{health.sensor_id}", health.to_dict())
+
+    def publish_objects(self, objects: Sequence[TableObject], *, t_ns: int) -> None:
+        self._put("objects", objects_payload(objects, t_ns=t_ns))
+
+    def publish_marker(self, marker: Marker) -> None:
+        """Tell other clients about a marker made here (event box, API)."""
+        self._put("marker", marker.to_dict())
+
+    # -- state for the queryables ---------------------------------------------------------
+    def update_state(self, *, t_ns: int, objects: Sequence[TableObject] | None = None,
+                     tracking_sensor: str | None = None, selection_reason: str = "",
+                     health: Mapping[str, SensorHealth] | None = None,
+                     attention: AttentionEstimate | None = None) -> None:
+        """Replace the snapshot the ``state`` queryable answers with (None keeps a part)."""
+        with self._lock:
+            st = self._state
+            st["t_ns"] = int(t_ns)
+            st["tracking_sensor"] = tracking_sensor
+            st["selection_reason"] = selection_reason
+            if objects is not None:
+                st["objects"] = list(objects)
+            if health is not None:
+                st["health"] = dict(health)
+            if attention is not None:
+                st["attention"] = attention
+            if self._sess_info["running"]:
+                self._sess_info["frames"] += 1
+
+    def set_session(self, *, session_id: int | None, child_code: str | None,
+                    running: bool, started_ns: int | None = None) -> None:
+        """What the ``session`` queryable reports; the frame counter restarts with a session."""
+        with self._lock:
+            new = session_id != self._sess_info["session_id"]
+            self._sess_info.update(session_id=session_id, child_code=child_code, running=running)
+            if new:
+                self._sess_info["frames"] = 0
+                self._sess_info["started_ns"] = (started_ns if started_ns is not None
+                                                 else time.monotonic_ns())
+
+    def _session_dict(self) -> dict[str, Any]:
+        return session_payload(table_id=self.config.table_id, **self._sess_info)
+
+    def state_snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            st = dict(self._state)
+            sess = self._session_dict()
+        return state_payload(table_id=self.config.table_id, session=sess, **st)
+
+    def _answer_state(self, query: zenoh.Query) -> None:
+        query.reply(self.keys.state, _dumps(self.state_snapshot()), encoding=_JSON)
+
+    def _answer_session(self, query: zenoh.Query) -> None:
+        with self._lock:
+            data = self._session_dict()
+        query.reply(self.keys.session, _dumps(data), encoding=_JSON)
+
+    def wait_for_subscribers(self, name: str = "attention", *, timeout_s: float = 5.0) -> bool:
+        """True once some subscriber matches publisher ``name`` (subscriptions take a moment
+        to propagate; benches and tests wait for it before counting)."""
+        pub = self._pubs.get(name)
+        if pub is None:
+            raise KeyError(f"no publisher {name!r}; have {sorted(self._pubs)}")
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if pub.matching_status.matching:
+                return True
+            time.sleep(0.01)
+        return False
+
+    def stats(self) -> dict[str, Any]:
+        """Published counts per key and input counts (``ok``, fault kinds, ``malformed``)."""
+        return {"published": dict(self._published), "cue": self._cue_in.stats(),
+                "marker": self._marker_in.stats()}

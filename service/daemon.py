@@ -1,0 +1,229 @@
+"""The daemon: capture threads -> synchronizer -> ordered stages -> store, started and stopped in order.
+
+The composition root (``gazetable.cli``) builds the devices, the stages and the store and hands
+them over; the daemon owns their life. Start order: session in the store, stage loop, capture
+threads (producers last so nothing piles up before the consumer runs). Stop order is the
+reverse: capture threads, stage loop, stages, session end, store; every thread is joined
+within ``stop_timeout_s`` (2 s). SIGTERM/SIGINT request that stop; so do a full or read-only
+disk (the session is then marked ``interrupted`` with the store's message) and the end of every
+device (a replay without looping).
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable, Sequence
+from types import FrameType
+from typing import Any, Literal
+
+from gazetable.core.rig import Rig, rig_to_dict
+from gazetable.core.types import SensorHealth
+from gazetable.drivers.base import Device
+from gazetable.drivers.capture import CaptureThread
+from gazetable.service.config import Config
+from gazetable.service.pipeline import Pipeline
+from gazetable.service.sdnotify import Notifier
+from gazetable.service.stage import FrameContext, Stage
+from gazetable.service.store import Store
+from gazetable.service.synchronizer import Synchronizer
+
+logger = logging.getLogger(__name__)
+
+_HEALTH_PERIOD_S = 0.5
+
+
+class Daemon:
+    """Runs one table's frame loop.
+
+    Args:
+        config: the validated service config (table id, session options).
+        devices: opened by their capture threads; stopped and closed on stop.
+        stages: in pipeline order (a :class:`~gazetable.service.pipeline.StoreStage` among them
+            to persist results).
+        store: the store (a session is started in it), or ``None`` to store nothing.
+        rig: the rig (default: the one the config names).
+        sensor_ids: the sensors each FrameSet covers (default: the config's streams, else the rig's).
+        period_ns: FrameSet period (default: from the fastest configured stream, else 30 Hz).
+        notifier: systemd notify (READY once running, WATCHDOG from the frame loop).
+        on_frameset: called after the stages with each context (benchmarks, tests, dashboard).
+        close_store: close the store on stop (False when the web layer keeps reading it).
+    """
+
+    def __init__(self, config: Config, *, devices: Sequence[Device], stages: Sequence[Stage], store: Store | None,
+                 rig: Rig | None = None, sensor_ids: Sequence[str] | None = None, period_ns: int | None = None,
+                 stall_s: float = 1.0, stop_timeout_s: float = 2.0, notifier: Notifier | None = None,
+                 on_frameset: Callable[[FrameContext], None] | None = None, close_store: bool = True) -> None:
+        if not devices:
+            raise ValueError("the daemon needs at least one device")
+        self.config = config
+        self.devices = list(devices)
+        self.store = store
+        self.rig = rig if rig is not None else config.load_rig()
+        ids = list(sensor_ids or config.sensor_ids() or self.rig.sensors)
+        self.rig.require(ids)
+        fps = max((s.fps for d in config.devices for s in d.streams), default=30.0)
+        self.synchronizer = Synchronizer(ids, period_ns=int(period_ns or 1e9 / fps))
+        self.pipeline = Pipeline(stages, rig=self.rig)
+        self.stall_s = stall_s
+        self.stop_timeout_s = stop_timeout_s
+        self.notifier = notifier or Notifier()
+        self.on_frameset = on_frameset
+        self.close_store = close_store
+        self.session_id: int | None = None
+        self.framesets = 0
+        self.complete_framesets = 0
+        self.stop_reason = ""
+        self._stop_state: Literal["finished", "interrupted"] = "finished"
+        self._stop_requested = threading.Event()
+        self._loop_stop = threading.Event()
+        self._captures: list[CaptureThread] = []
+        self._loop: threading.Thread | None = None
+        self._health: dict[str, SensorHealth] = {}
+        self._health_at = 0.0
+        self._started = False
+        self._stopped = False
+        self._stop_lock = threading.Lock()
+        if store is not None:
+            store.add_fatal_callback(self._store_failed)
+
+    # -- start / stop --------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the session, the stage loop and the capture threads (in that order)."""
+        if self._started:
+            raise RuntimeError("daemon already started")
+        self._started = True
+        if self.store is not None:
+            self.session_id = self.store.start_session(
+                table_id=self.config.table_id, child_code=self.config.session.child_code,
+                config=self.config.model_dump(mode="json"), rig=rig_to_dict(self.rig))
+        self._loop = threading.Thread(target=self._run_loop, name="stage-loop", daemon=True)
+        self._loop.start()
+        for dev in self.devices:
+            self._captures.append(CaptureThread(dev, self.synchronizer.push, stall_s=self.stall_s))
+        logger.info("daemon running: table %s, %d device(s), sensors %s, stages %s, session %s",
+                    self.config.table_id, len(self.devices), self.synchronizer.sensor_ids,
+                    [s.name for s in self.pipeline.stages], self.session_id)
+        self.notifier.ready(f"table {self.config.table_id}: running")
+
+    def request_stop(self, reason: str, *, state: Literal["finished", "interrupted"] = "finished") -> None:
+        """Ask for a stop (from any thread or a signal handler); :meth:`wait` then returns."""
+        if not self._stop_requested.is_set():
+            self.stop_reason, self._stop_state = reason, state
+            logger.info("stop requested: %s", reason)
+        self._stop_requested.set()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Block until a stop is requested; True if it was."""
+        return self._stop_requested.wait(timeout_s)
+
+    def stop(self) -> None:
+        """Stop everything in reverse start order; every thread joined within ``stop_timeout_s``."""
+        with self._stop_lock:
+            if self._stopped:
+                return
+            self._stopped = True
+        self._stop_requested.set()
+        self.notifier.stopping()
+        deadline = time.monotonic() + self.stop_timeout_s
+        for cap in reversed(self._captures):
+            cap.stop(timeout_s=max(0.05, deadline - time.monotonic()))
+        self._loop_stop.set()
+        if self._loop is not None:
+            self._loop.join(max(0.05, deadline - time.monotonic()))
+        self.pipeline.close()
+        alive = [t.name for t in self.threads() if t.is_alive()]
+        if alive:
+            logger.error("threads still running after %.1f s: %s", self.stop_timeout_s, alive)
+        if self.store is not None:
+            if self.session_id is not None:
+                try:
+                    self.store.end_session(self.session_id, state=self._stop_state, reason=self.stop_reason)
+                except Exception:  # noqa: BLE001 - the disk may be gone; the next start marks it
+                    logger.exception("could not mark session %s ended", self.session_id)
+            if self.close_store:
+                self.store.close()
+        self.notifier.close()
+        logger.info("daemon stopped (%s): %d framesets, %d complete", self.stop_reason or "stop",
+                    self.framesets, self.complete_framesets)
+
+    def run(self, *, duration_s: float | None = None) -> int:
+        """Start, serve until SIGTERM/SIGINT (or ``duration_s``), stop. Returns an exit code."""
+        old: dict[int, Any] = {}
+        main = threading.current_thread() is threading.main_thread()
+        if main:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                old[sig] = signal.signal(sig, self._on_signal)
+        try:
+            self.start()
+            if not self.wait(duration_s):
+                self.request_stop(f"ran for {duration_s} s")
+        finally:
+            self.stop()
+            for sig, handler in old.items():
+                signal.signal(sig, handler)
+        return 1 if self._stop_state == "interrupted" else 0
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.request_stop(f"signal {signal.Signals(signum).name}")
+
+    def _store_failed(self, message: str) -> None:
+        self.request_stop(message, state="interrupted")
+
+    # -- frame loop ----------------------------------------------------------------------------
+    def _run_loop(self) -> None:
+        try:
+            self._loop_body()
+        except Exception as exc:  # noqa: BLE001 - stages are isolated; this is the loop itself failing
+            logger.exception("frame loop failed")
+            self.request_stop(f"frame loop failed: {type(exc).__name__}: {exc}", state="interrupted")
+
+    def _loop_body(self) -> None:
+        child = self.config.session.child_code
+        while not self._loop_stop.is_set():
+            fs = self.synchronizer.next(timeout_s=0.1)
+            self.notifier.watchdog()
+            if fs is None or not fs.frames:
+                # Ticks keep coming at the nominal rate with every sensor missing once the
+                # sources are done; a finished replay ends the session rather than idling.
+                if self._captures and all(c.ended for c in self._captures):
+                    self.request_stop("every device reached its end")
+                    break
+                if fs is None:
+                    continue
+            ctx = self.pipeline.run(fs, session_id=self.session_id, child_code=child, health=self.health())
+            self.framesets += 1
+            self.complete_framesets += not fs.missing
+            if self.on_frameset is not None:
+                try:
+                    self.on_frameset(ctx)
+                except Exception:  # noqa: BLE001 - an observer must not stop the loop
+                    logger.exception("on_frameset callback failed")
+
+    # -- state ---------------------------------------------------------------------------------
+    def health(self) -> dict[str, SensorHealth]:
+        """Every sensor's health, refreshed at most every 0.5 s (capture threads compute it)."""
+        now = time.monotonic()
+        if now - self._health_at >= _HEALTH_PERIOD_S:
+            merged: dict[str, SensorHealth] = {}
+            for cap in self._captures:
+                merged.update(cap.health())
+            self._health, self._health_at = merged, now
+        return dict(self._health)
+
+    def threads(self) -> list[Any]:
+        """The daemon's threads (capture threads and the stage loop), for join checks."""
+        out: list[Any] = list(self._captures)
+        if self._loop is not None:
+            out.append(self._loop)
+        return out
+
+    def status(self) -> dict[str, Any]:
+        """A snapshot for the state queryable, the dashboard and benchmarks."""
+        return {"table_id": self.config.table_id, "session_id": self.session_id, "framesets": self.framesets,
+                "complete_framesets": self.complete_framesets, "sync": self.synchronizer.stats(),
+                "stages": self.pipeline.stage_stats(), "health": {k: v.to_dict() for k, v in self.health().items()},
+                "store": None if self.store is None else self.store.writer_stats(),
+                "stopping": self._stop_requested.is_set(), "stop_reason": self.stop_reason}

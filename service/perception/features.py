@@ -1,0 +1,120 @@
+"""Per-eye Eq. (2) features and head-frame geometry of one face observation.
+
+Shared by the gaze stage and by whoever collects calibration samples (the wizard, the
+benchmarks): the same features go into the fit and into the run-time model.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from gazetable.calibration.gaze_model import EyeSide, GazeSample, angles_from_head_direction, eye_features
+from gazetable.core.camera import CameraModel
+from gazetable.core.geometry import Pose
+from gazetable.core.types import FaceObservation
+
+logger = logging.getLogger(__name__)
+
+SIDES: tuple[EyeSide, EyeSide] = ("left", "right")
+
+
+@dataclass(frozen=True, slots=True)
+class EyeFeature:
+    """Eq. (2) inputs of one eye and how much to trust them (0..1)."""
+
+    eye: EyeSide
+    h: float
+    v: float
+    width_px: float
+    confidence: float
+
+
+PUPIL_PLANE_MM = 4.0  # the iris plane lies ~4 mm in front of the canthi (head-frame x)
+
+
+def frontalise(obs: FaceObservation, camera: CameraModel, pts_px: np.ndarray, *, plane_x_mm: float) -> np.ndarray:
+    """Pixels (N, 2) back-projected onto the head-frame plane x = ``plane_x_mm``: head (N, 3) mm.
+
+    This undoes the view: the same eye rotation gives the same point whichever camera sees it,
+    so Eq. (2)'s D_cp, L and alpha measured here do not grow with the head's yaw to the camera.
+    """
+    R = np.asarray(obs.head_R_cam, dtype=np.float64)
+    t = np.asarray(obs.head_t_cam_mm, dtype=np.float64)
+    rays = camera.pixel_rays(np.asarray(pts_px, dtype=np.float64).reshape(-1, 2)) @ R  # into the head frame
+    o = -R.T @ t  # the camera centre in the head frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (plane_x_mm - o[0]) / rays[:, 0]
+    return o + s[:, None] * rays
+
+
+def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_width_px: float = 24.0,
+                     closed_below: float = 0.2, camera: CameraModel | None = None) -> list[EyeFeature]:
+    """The usable eyes of ``obs``: pupil from ``eye_centres`` (Eq. 1 / mix) or ``iris`` landmarks.
+
+    With ``camera`` the corners and pupil are first frontalised into the head frame (see
+    :func:`frontalise`); without it Eq. (2) runs on the image pixels as in the paper.
+    Confidence grows with openness and apparent eye width (a foreshortened far eye counts less);
+    eyes that are missing, closed or not finite are left out.
+    """
+    if obs.eye_corners_px is None:
+        return []
+    pupils = obs.eye_centres_px if use == "eye_centres" and obs.eye_centres_px is not None else obs.iris_centres_px
+    if pupils is None:
+        return []
+    out = []
+    for e, side in enumerate(SIDES):
+        if f"{side} eye missing" in obs.notes:
+            continue
+        openness = float(obs.eye_openness[e])
+        if openness < closed_below:
+            continue
+        p = pupils[e]
+        if not np.all(np.isfinite(p)) and obs.iris_centres_px is not None:
+            p = obs.iris_centres_px[e]  # Eq. (1) found nothing: the landmark is still a pupil
+        corners = obs.eye_corners_px[e]
+        width = float(np.linalg.norm(corners[1] - corners[0]))
+        if camera is not None:
+            c3 = frontalise(obs, camera, corners, plane_x_mm=0.0)
+            p3 = frontalise(obs, camera, p[None], plane_x_mm=PUPIL_PLANE_MM)[0]
+            # Eq. (2) in the face plane seen from the front: (y, z) of the head frame, with the
+            # image-like axes (x right = the child's left as a camera in front sees it, y down).
+            to2d = lambda q: np.array([q[..., 1], -q[..., 2]]).T  # noqa: E731
+            h, v, _ = eye_features(to2d(c3[0]), to2d(c3[1]), to2d(p3), eye=side)
+        else:
+            h, v, _ = eye_features(corners[0], corners[1], p, eye=side)
+        if not (np.isfinite(h) and np.isfinite(v)) or width < 4.0:
+            continue
+        conf = float(np.clip(openness / 0.6, 0.0, 1.0) * np.clip(width / full_width_px, 0.0, 1.0))
+        out.append(EyeFeature(side, float(h), float(v), float(width), conf))
+    return out
+
+
+def head_pose_table(obs: FaceObservation, T_table_cam: Pose) -> Pose:
+    """``T_table_head``: the head frame (x forward, y left, z up, origin mid-eye) in the table."""
+    return T_table_cam @ Pose(np.asarray(obs.head_R_cam, dtype=np.float64),
+                              np.asarray(obs.head_t_cam_mm, dtype=np.float64))
+
+
+def target_angles_head_deg(obs: FaceObservation, T_table_cam: Pose, origin_table_mm: np.ndarray,
+                           target_table_mm: np.ndarray) -> tuple[float, float]:
+    """(theta, delta) of the direction origin -> target in the observed head frame, degrees."""
+    R = head_pose_table(obs, T_table_cam).R
+    d = np.asarray(target_table_mm, dtype=np.float64) - np.asarray(origin_table_mm, dtype=np.float64)
+    th, de = angles_from_head_direction(R.T @ d)
+    return float(th), float(de)
+
+
+def calibration_samples(obs: FaceObservation, T_table_cam: Pose, origin_table_mm: np.ndarray,
+                        target_table_mm: np.ndarray, *, use: str = "eye_centres",
+                        camera: CameraModel | None = None) -> list[GazeSample]:
+    """Gaze-model samples (one per usable eye) for a frame where the child looks at a known target.
+
+    Pass the same ``camera`` the gaze stage uses (it frontalises with the rig's intrinsics) so the
+    fitted parameters match the features at run time.
+    """
+    th, de = target_angles_head_deg(obs, T_table_cam, origin_table_mm, target_table_mm)
+    return [GazeSample(f.h, f.v, th, de, f.eye, weight=max(f.confidence, 1e-3))
+            for f in eye_feature_list(obs, use=use, camera=camera)]

@@ -1,0 +1,121 @@
+"""Seed 002 Section II-D: detection / tracking camera selection with hysteresis.
+
+Detection stage: the face stage runs on every face camera and the best view wins. Tracking
+stage: only the chosen camera runs, until its face is lost or turns past that camera's limit
+(then the other cameras run in the same FrameSet, so no frame is lost to the switch), or a
+periodic check finds another camera clearly better (by ``switch_margin_deg``, so no flapping).
+
+Views are scored in degrees of "badness": the head's frontalness to the camera plus penalties
+for a missing eye, a small face and low landmark quality; lower is better.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Literal, Mapping
+
+from gazetable.core.types import FaceObservation, FrameSet
+from gazetable.service.stage import FrameContext
+
+logger = logging.getLogger(__name__)
+
+Phase = Literal["detection", "tracking"]
+
+
+def view_cost_deg(obs: FaceObservation, *, min_eye_px: float = 12.0) -> float:
+    """How bad a view is, in degree-equivalents (lower is better)."""
+    cost = float(obs.frontalness_deg)
+    eyes_ok = obs.eye_corners_px is not None and "left eye missing" not in obs.notes \
+        and "right eye missing" not in obs.notes
+    if not eyes_ok:
+        cost += 30.0
+    if "face too small" in obs.notes:
+        cost += 40.0
+    cost += 20.0 * (1.0 - max(0.0, min(1.0, obs.quality)))
+    return cost
+
+
+@dataclass(slots=True)
+class CameraSelector:
+    """Which face cameras to run this FrameSet, and which one's face the gaze uses."""
+
+    sensor_ids: tuple[str, ...]
+    check_period: int = 10
+    switch_margin_deg: float = 5.0
+    frontal_limit_deg: Mapping[str, float] = field(default_factory=dict)
+    default_limit_deg: float = 25.0
+    phase: Phase = "detection"
+    chosen: str | None = None
+    _since_check: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.sensor_ids:
+            raise ValueError("camera selector: no face cameras configured")
+        unknown = set(self.frontal_limit_deg) - set(self.sensor_ids)
+        if unknown:
+            raise ValueError(f"camera selector: frontal_limit_deg names unknown sensors {sorted(unknown)}")
+
+    def limit_deg(self, sensor_id: str) -> float:
+        return float(self.frontal_limit_deg.get(sensor_id, self.default_limit_deg))
+
+    def cameras_to_run(self, available: tuple[str, ...] | list[str]) -> list[str]:
+        """The cameras the face stage should run first this FrameSet."""
+        avail = [s for s in self.sensor_ids if s in available]
+        if self.phase == "tracking" and self.chosen in avail and self._since_check < self.check_period - 1:
+            return [self.chosen]  # type: ignore[list-item]
+        return avail
+
+    def needs_others(self, faces: Mapping[str, FaceObservation]) -> bool:
+        """After the tracking camera ran: is its view lost or past its limit?"""
+        if self.phase != "tracking" or self.chosen is None:
+            return False
+        obs = faces.get(self.chosen)
+        return obs is None or obs.frontalness_deg > self.limit_deg(self.chosen)
+
+    def update(self, faces: Mapping[str, FaceObservation], *, ran: tuple[str, ...] | list[str] = ()
+               ) -> tuple[str | None, str]:
+        """Choose the camera for this FrameSet from the faces found (``ran``: cameras that ran)."""
+        ran_all = len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
+        self._since_check = 0 if ran_all else self._since_check + 1
+        costs = {sid: view_cost_deg(obs) for sid, obs in faces.items()}
+        if not costs:
+            prev, self.phase, self.chosen = self.chosen, "detection", None
+            return None, "no face in any camera" + (f" (lost on {prev})" if prev else "")
+        best = min(costs, key=costs.__getitem__)
+        cur = self.chosen
+        if self.phase == "detection" or cur is None:
+            self.phase, self.chosen = "tracking", best
+            return best, f"detection: best view on {best} (frontal {faces[best].frontalness_deg:.0f} deg)"
+        if cur not in costs:
+            self.chosen = best
+            return best, f"lost face on {cur}; switched to {best}"
+        if faces[cur].frontalness_deg > self.limit_deg(cur) and costs[best] < costs[cur]:
+            self.chosen = best
+            return best, (f"head pose past {cur}'s limit ({faces[cur].frontalness_deg:.0f} > "
+                          f"{self.limit_deg(cur):.0f} deg); switched to {best}")
+        if best != cur and costs[best] + self.switch_margin_deg < costs[cur]:
+            self.chosen = best
+            return best, f"periodic check: {best} clearly better than {cur}"
+        return cur, f"tracking on {cur}"
+
+    def reset(self) -> None:
+        self.phase, self.chosen, self._since_check = "detection", None, 0
+
+
+class SelectorStage:
+    """Pipeline stage: fills ``ctx.selected_sensor`` and ``ctx.selection_reason``."""
+
+    name = "selector"
+
+    def __init__(self, selector: CameraSelector) -> None:
+        self.selector = selector
+
+    def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        sensor, reason = self.selector.update(ctx.faces, ran=ctx.extras.get("face_cameras_run", ()))
+        ctx.selected_sensor = sensor
+        ctx.selection_reason = reason
+        ctx.extras["selector_phase"] = self.selector.phase
+
+    def close(self) -> None:
+        pass

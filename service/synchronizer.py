@@ -1,0 +1,245 @@
+"""Builds :class:`FrameSet`s from per-sensor frames around a reference time.
+
+Reference times tick at ``period_ns``; each tick snaps onto the reference sensor's frame when
+one lies within the tolerance (so the ticks follow that sensor's clock instead of drifting
+against it) and carries on at the nominal period when that sensor is missing. For every tick
+each sensor contributes its frame nearest to the reference time if it is within
+``tolerance_ns`` (default half a period), else it is listed as missing.
+
+A tick is decided as soon as every sensor is settled (a frame at or after it, or one so close
+before it that the sensor's next frame would be farther), or once the newest frame of any
+sensor is past ``t_ref + tolerance + grace`` (the data clock: a host running uniformly late
+still gets complete sets), or, when nothing arrives at all, once the host clock is
+``host_slack`` past that. Ticks that can no longer
+be served (every buffered frame is past them: a consumer that fell behind or a total outage)
+are skipped and counted as dropped. ``push`` only appends under a short lock: it never blocks
+a capture thread.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+
+from gazetable.core.types import Frame, FrameSet
+from gazetable.drivers.base import StreamInfo
+from gazetable.drivers.capture import frame_problem
+
+logger = logging.getLogger(__name__)
+
+_SKEW_HISTORY = 2048
+
+
+@dataclass(slots=True)
+class _Sensor:
+    info: StreamInfo | None
+    buf: collections.deque
+    last_t_ns: int | None = None
+    overflow: int = 0
+    bad: int = 0
+    used: int = 0
+    missing: int = 0
+    period_ns: float = 0.0  # the sensor's own frame interval (EMA), for "no closer frame can come"
+    skew_ns: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_SKEW_HISTORY))
+
+
+class Synchronizer:
+    """Per-sensor frames in, FrameSets out.
+
+    Args:
+        sensor_ids: the sensors every FrameSet covers.
+        period_ns: nominal FrameSet period (e.g. ``1e9 / 30``).
+        tolerance_ns: largest |frame time - reference time| accepted (default ``period_ns // 2``).
+        grace_ns: how far past ``t_ref + tolerance`` other sensors' frames must be before a late
+            sensor is declared missing (default two periods).
+        host_slack_ns: when no frames arrive at all, the host clock decides this much after that
+            deadline (default max(250 ms, four periods)).
+        reference_sensor: the sensor the ticks snap onto (default the first of ``sensor_ids``).
+        streams: expected stream shapes (else learnt from each sensor's first good frame).
+        buffer_len: frames kept per sensor (oldest dropped and counted when full).
+    """
+
+    def __init__(self, sensor_ids: list[str], *, period_ns: int, tolerance_ns: int | None = None,
+                 grace_ns: int | None = None, host_slack_ns: int | None = None, reference_sensor: str | None = None,
+                 streams: Mapping[str, StreamInfo] | None = None, buffer_len: int = 8) -> None:
+        if not sensor_ids:
+            raise ValueError("Synchronizer needs at least one sensor id")
+        if period_ns <= 0:
+            raise ValueError(f"period_ns must be > 0, got {period_ns}")
+        self.sensor_ids = list(sensor_ids)
+        self.period_ns = int(period_ns)
+        self.tolerance_ns = int(period_ns // 2 if tolerance_ns is None else tolerance_ns)
+        self.grace_ns = int(2 * period_ns if grace_ns is None else grace_ns)
+        self.host_slack_ns = int(max(250_000_000, 4 * period_ns) if host_slack_ns is None else host_slack_ns)
+        self.reference_sensor = reference_sensor or self.sensor_ids[0]
+        if self.reference_sensor not in self.sensor_ids:
+            raise ValueError(f"reference sensor {self.reference_sensor!r} not in {self.sensor_ids}")
+        streams = dict(streams or {})
+        self._s = {sid: _Sensor(streams.get(sid), collections.deque(maxlen=buffer_len)) for sid in self.sensor_ids}
+        for sid, st in self._s.items():
+            st.period_ns = 1e9 / st.info.fps if st.info is not None and st.info.fps > 0 else float(self.period_ns)
+        self._cv = threading.Condition()
+        self._t_ref: int | None = None
+        self._snapped = False
+        self._newest_ns = 0
+        self._seq = 0
+        self._emitted = 0
+        self._complete = 0
+        self._skipped = 0
+        self._unknown = 0
+
+    # -- producer side -------------------------------------------------------------------
+    def push(self, frame: Frame) -> int:
+        """Add a frame (never blocks). Returns the number of old frames dropped to make room."""
+        s = self._s.get(frame.sensor_id)
+        with self._cv:
+            if s is None:
+                self._unknown += 1
+                return 0
+            problem = frame_problem(frame, s.info, s.last_t_ns)
+            if problem is not None:
+                s.bad += 1
+                if s.bad == 1 or s.bad % 100 == 0:
+                    logger.warning("sensor %s: ignoring bad frame (%s); %d so far", frame.sensor_id, problem, s.bad)
+                return 0
+            if s.info is None:  # learn the stream's shape from its first good frame
+                h, w = frame.image.shape[:2]
+                s.info = StreamInfo(frame.sensor_id, "face_cam", w, h, 1e9 / self.period_ns,
+                                    frame.depth_mm is not None)
+            if s.last_t_ns is not None:
+                dt = frame.t_ns - s.last_t_ns
+                if dt < 4 * s.period_ns:  # ignore gaps (outages) in the rate estimate
+                    s.period_ns += 0.05 * (dt - s.period_ns)
+            dropped = int(len(s.buf) == s.buf.maxlen)
+            s.overflow += dropped
+            s.buf.append(frame)
+            s.last_t_ns = frame.t_ns
+            self._newest_ns = max(self._newest_ns, frame.t_ns)
+            self._cv.notify_all()
+        return dropped
+
+    # -- consumer side -------------------------------------------------------------------
+    def _first_tick(self) -> int | None:
+        ref = self._s[self.reference_sensor].buf
+        if ref:
+            return ref[0].t_ns
+        firsts = [s.buf[0].t_ns for s in self._s.values() if s.buf]
+        # without the reference sensor, start from the others once it has had a period to show up
+        if firsts and max(time.monotonic_ns(), self._newest_ns) - min(firsts) > self.period_ns:
+            return min(firsts)
+        return None
+
+    def _skip_stale(self) -> None:
+        """Jump past due ticks that no buffered frame can serve, counting them as dropped.
+
+        A tick is stale when its deadline has passed and every buffered frame lies beyond its
+        window: emitting it would only produce an empty FrameSet.
+        """
+        assert self._t_ref is not None
+        oldest = [s.buf[0].t_ns for s in self._s.values() if s.buf]
+        if not oldest:
+            return
+        lead = min(oldest) - self.tolerance_ns - self._t_ref
+        deadline = self._t_ref + self.tolerance_ns + self.grace_ns
+        if lead > 0 and (self._newest_ns >= deadline or time.monotonic_ns() >= deadline + self.host_slack_ns):
+            n = -(-lead // self.period_ns)
+            self._skipped += n
+            self._t_ref = self._snap(self._t_ref + n * self.period_ns)
+
+    def _decision(self) -> tuple[bool, int]:
+        """(decide now?, ns until the deadline) for the current tick."""
+        assert self._t_ref is not None
+        # a sensor is settled when its newest frame is at/after t_ref, or so close before it that
+        # its next frame (about one own period later) would be farther away
+        t = self._t_ref
+        ready = all(s.buf and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
+                    for s in self._s.values())
+        # the data clock (newest frame seen) decides first, so a host that runs uniformly late
+        # still gets complete sets; the host clock only breaks a total stall, after host_slack
+        deadline = self._t_ref + self.tolerance_ns + self.grace_ns
+        now = time.monotonic_ns()
+        decide = ready or self._newest_ns >= deadline or now >= deadline + self.host_slack_ns
+        return decide, deadline + self.host_slack_ns - now
+
+    def _emit(self) -> FrameSet:
+        assert self._t_ref is not None
+        t_ref = self._t_ref
+        frames: dict[str, Frame] = {}
+        missing = []
+        for sid, s in self._s.items():
+            best = None
+            if s.buf:
+                ts = np.fromiter((f.t_ns for f in s.buf), np.int64, len(s.buf))
+                i = int(np.argmin(np.abs(ts - t_ref)))
+                if abs(int(ts[i]) - t_ref) <= self.tolerance_ns:
+                    best = i
+            if best is None:
+                missing.append(sid)
+                s.missing += 1
+                while s.buf and s.buf[0].t_ns < t_ref - self.tolerance_ns:
+                    s.buf.popleft()
+                continue
+            f = s.buf[best]
+            for _ in range(best + 1):  # a frame serves one FrameSet; older ones are stale
+                s.buf.popleft()
+            frames[sid] = f
+            s.used += 1
+            s.skew_ns.append(f.t_ns - t_ref)
+        fs = FrameSet(self._seq, t_ref, frames, tuple(missing))
+        self._seq += 1
+        self._emitted += 1
+        self._complete += not missing
+        self._t_ref = self._snap(t_ref + self.period_ns)
+        return fs
+
+    def _snap(self, t: int) -> int:
+        """``t`` moved onto the reference sensor's frame within tolerance, when there is one."""
+        best = None
+        for f in self._s[self.reference_sensor].buf:
+            d = abs(f.t_ns - t)
+            if d <= self.tolerance_ns and (best is None or d < abs(best - t)):
+                best = f.t_ns
+        self._snapped = best is not None
+        return t if best is None else best
+
+    def next(self, timeout_s: float = 1.0) -> FrameSet | None:
+        """The next FrameSet, or ``None`` when none could be decided within ``timeout_s``."""
+        end = time.monotonic() + timeout_s
+        with self._cv:
+            while True:
+                if self._t_ref is None:
+                    self._t_ref = self._first_tick()
+                if self._t_ref is not None:
+                    if not self._snapped:
+                        self._t_ref = self._snap(self._t_ref)
+                    self._skip_stale()
+                    decide, wait_ns = self._decision()
+                    if decide:
+                        return self._emit()
+                else:
+                    wait_ns = self.period_ns
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self._cv.wait(min(left, max(wait_ns, 1_000_000) / 1e9))
+
+    # -- statistics ----------------------------------------------------------------------
+    def stats(self) -> dict[str, Any]:
+        """Counts and per-sensor skew percentiles (ms, of |frame time - reference time|)."""
+        with self._cv:
+            per = {}
+            for sid, s in self._s.items():
+                sk = np.abs(np.fromiter(s.skew_ns, np.int64, len(s.skew_ns))) / 1e6
+                per[sid] = {"used": s.used, "missing": s.missing, "bad_frames": s.bad, "overflow_drops": s.overflow,
+                            "skew_p50_ms": float(np.percentile(sk, 50)) if len(sk) else None,
+                            "skew_p95_ms": float(np.percentile(sk, 95)) if len(sk) else None}
+            return {"framesets": self._emitted, "complete": self._complete,
+                    "incomplete": self._emitted - self._complete, "dropped_framesets": self._skipped,
+                    "bad_frames": sum(s.bad for s in self._s.values()), "unknown_sensor_frames": self._unknown,
+                    "sensors": per}

@@ -1,0 +1,48 @@
+"""Shared helpers for the bus integration tests: free ports, a listener subprocess."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+VENV_BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def start_listener(keyexpr: str, endpoint: str, *, count: int, timeout_s: float = 20.0,
+                   liveliness: bool = False, mode: str = "peer") -> subprocess.Popen[str]:
+    """`gazetable listen --json` in a separate process; returns once it has subscribed."""
+    cmd = [sys.executable, "-m", "gazetable", "listen", keyexpr, "--connect", endpoint,
+           "--json", "--count", str(count), "--timeout-s", str(timeout_s), "--mode", mode]
+    if liveliness:
+        cmd.append("--liveliness")
+    env = dict(os.environ, DEPTHAI_PROTOCOL="usb", DEPTHAI_TELEMETRY="0")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
+    assert proc.stderr is not None
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if line.startswith("listening on"):
+            return proc
+        if not line and proc.poll() is not None:
+            break
+    proc.kill()
+    raise RuntimeError(f"listener did not start: {proc.stderr.read()}")
+
+
+def read_lines(proc: subprocess.Popen[str], *, timeout_s: float = 30.0) -> list[dict[str, Any]]:
+    out, err = proc.communicate(timeout=timeout_s)
+    assert proc.returncode == 0, err
+    return [json.loads(line) for line in out.splitlines() if line.strip()]

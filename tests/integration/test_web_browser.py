@@ -1,0 +1,176 @@
+"""Headless Chromium logs in, loads the proxied dashboard, and the screenshot shows the scene.
+
+The check is geometric: an object of the scene (the current gaze target, drawn in the target
+green) is projected through the browser's own camera (which viser reports back to the server)
+and the screenshot must be that green at the projected pixel, and not green far from it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import re
+import shutil
+import subprocess
+import time
+import types
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+import viser.transforms as vtf
+import websockets
+
+from gazetable.cli.web_cmd import start_web
+from gazetable.core.rig import default_rig
+from gazetable.core.types import AttentionEstimate, FrameSet, GazeRay, SensorHealth, TableObject
+from gazetable.service.stage import FrameContext
+from gazetable.service.store import open_store
+from gazetable.web.dashboard import Dashboard, DashboardStage
+from gazetable.web.dashboard.scene import TARGET_RGB
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+W, H = 800, 600
+FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
+         "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1",
+         "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+         f"--window-size={W},{H}", "--remote-debugging-port=0"]
+
+
+def _twin_object() -> tuple[TableObject, tuple[tuple[float, float, float], tuple[float, float, float]], np.ndarray]:
+    """The demo scenario's blue ball as the pipeline would report it, a camera looking past it
+    (so it projects off-centre), and a point low on its face toward the camera (below its label)."""
+    from gazetable.drivers.twin.scenario import load_scenario
+
+    spec = next(o for o in load_scenario("demo", rig=default_rig()).objects if o.object_id == "blue_ball")
+    size = np.asarray(spec.size_mm, float)
+    centre = np.asarray(spec.position_mm, float) + np.array([0.0, 0.0, size[2] / 2])
+    obj = TableObject(spec.object_id, "blue ball", tuple(centre), tuple(size), (0.0, 0.0), float(size.max()), 0)
+    eye = centre + np.array([450.0, -600.0, 450.0])
+    look = centre + np.array([-120.0, 90.0, -centre[2]])
+    toward = (eye - centre)[:2] / np.linalg.norm((eye - centre)[:2])
+    point = centre + np.array([*(toward * size[0] / 2 * 0.9), -size[2] * 0.3])
+    return obj, (tuple(eye), tuple(look)), point
+
+
+OBJECT, CAMERA_MM, CHECK_POINT_MM = _twin_object()
+
+pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (apt-get install chromium)")
+
+
+class CDP:
+    """A minimal Chrome DevTools Protocol client over one page's WebSocket."""
+
+    def __init__(self, ws: websockets.ClientConnection) -> None:
+        self.ws, self.n = ws, 0
+
+    async def __call__(self, method: str, **params: object) -> dict:
+        self.n += 1
+        await self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
+        while True:
+            msg = json.loads(await asyncio.wait_for(self.ws.recv(), 30.0))
+            if msg.get("id") == self.n:
+                if "error" in msg:
+                    raise RuntimeError(f"CDP {method}: {msg['error']}")
+                return msg["result"]
+
+    async def eval(self, expr: str) -> object:
+        return (await self(method="Runtime.evaluate", expression=expr, returnByValue=True))["result"].get("value")
+
+
+def _launch(user_dir: str) -> tuple[subprocess.Popen, str]:
+    proc = subprocess.Popen([CHROMIUM, *FLAGS, f"--user-data-dir={user_dir}", "about:blank"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline:
+        line = proc.stderr.readline()
+        if not line and proc.poll() is not None:
+            break
+        m = re.search(r"DevTools listening on ws://127\.0\.0\.1:(\d+)/", line)
+        if m:
+            tabs = json.load(urllib.request.urlopen(f"http://127.0.0.1:{m.group(1)}/json", timeout=10))
+            return proc, next(t["webSocketDebuggerUrl"] for t in tabs if t["type"] == "page")
+    proc.kill()
+    proc.wait()
+    pytest.skip("chromium did not start a DevTools endpoint (cannot run headless here)")
+
+
+def _project(cam, point_mm: np.ndarray) -> tuple[int, int]:
+    """Pixel of a table point through the browser's camera (viser reports OpenCV-convention poses)."""
+    R = vtf.SO3(np.asarray(cam.wxyz)).as_matrix()
+    p = R.T @ (point_mm / 1000.0 - np.asarray(cam.position))
+    f = (cam.image_height / 2.0) / np.tan(cam.fov / 2.0)
+    return int(round(cam.image_width / 2.0 + f * p[0] / p[2])), int(round(cam.image_height / 2.0 + f * p[1] / p[2]))
+
+
+def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
+    rig = default_rig()
+    store = open_store(tmp_path / "data")
+    cfg = types.SimpleNamespace(data_dir=tmp_path / "data", web=types.SimpleNamespace(host="127.0.0.1", port=0))
+    dash = Dashboard(rig, port=18890, initial_camera_mm=CAMERA_MM)
+    lines: list[str] = []
+    url, stop = start_web(cfg, store, dash, rig, announce=lines.append)
+    password = re.search(r"one-time password (\S+)", lines[0]).group(1)
+    t = time.monotonic_ns()
+    ctx = FrameContext(FrameSet(1, t, {}), rig, objects=[OBJECT],
+                       attention=AttentionEstimate(t, {OBJECT.object_id: 0.95, "elsewhere": 0.05}, OBJECT.object_id, 0.95),
+                       gaze=GazeRay(t, (-650.0, 0.0, 300.0), (0.83, 0.11, -0.22), 0.9, "face_centre"),
+                       health={"face_centre": SensorHealth("face_centre", "ok", 30.0, 0, 0, 0.01)})
+    DashboardStage(dash).process(ctx.frameset, ctx)
+    proc, page_ws = _launch(str(tmp_path / "chromium-profile"))
+
+    async def drive() -> tuple[np.ndarray, str, object]:
+        async with websockets.connect(page_ws, max_size=None) as ws:
+            cdp = CDP(ws)
+            await cdp("Page.enable")
+            await cdp("Emulation.setDeviceMetricsOverride", width=W, height=H, deviceScaleFactor=1, mobile=False)
+            await cdp("Page.navigate", url=url + "dashboard/")  # -> redirected to the login page
+            for _ in range(100):
+                if await cdp.eval("!!document.getElementById('password')"):
+                    break
+                await asyncio.sleep(0.1)
+            await cdp.eval(f"document.getElementById('username').value='therapist';"
+                           f"document.getElementById('password').value={json.dumps(password)};"
+                           f"document.getElementById('login').click();1")
+            for _ in range(300):  # wait for viser's client to connect and report its camera
+                clients = dash.server.get_clients()
+                if clients and next(iter(clients.values())).camera.image_width > 0:
+                    break
+                await asyncio.sleep(0.1)
+            href = str(await cdp.eval("location.href"))
+            # Software WebGL on a busy machine is slow and viser fades the scene in: shoot until
+            # two screenshots a second apart agree.
+            img, prev = None, None
+            for _ in range(40):
+                await asyncio.sleep(1.0)
+                shot = await cdp("Page.captureScreenshot", format="png")
+                img = cv2.imdecode(np.frombuffer(base64.b64decode(shot["data"]), np.uint8), cv2.IMREAD_COLOR)
+                if prev is not None and float(np.mean(np.abs(img.astype(int) - prev))) < 0.5:
+                    break
+                prev = img.astype(int)
+            clients = dash.server.get_clients()
+            cam = next(iter(clients.values())).camera if clients else None
+            return img, href, cam
+
+    try:
+        img, href, cam = asyncio.run(drive())
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+        stop()
+        store.close()
+    cv2.imwrite(str(tmp_path / "dashboard.png"), img)
+    assert href.startswith(url + "dashboard/"), f"not on the dashboard after login: {href}"
+    assert cam is not None, "the viser client never connected through the proxy"
+    assert (cam.image_width, cam.image_height) == (W, H)
+    u, v = _project(cam, CHECK_POINT_MM)
+    assert 0 <= u < W and 0 <= v < H, f"object projects outside the view at {(u, v)}"
+    patch = img[v - 3:v + 4, u - 3:u + 4].reshape(-1, 3).astype(int)  # BGR
+    b, g, r = np.median(patch, axis=0)
+    # Lit, so not exactly TARGET_RGB, but clearly green: green dominates both other channels.
+    assert g > r + 50 and g > b + 40, (f"pixel {(u, v)} is BGR {(b, g, r)}, not the target green {TARGET_RGB} "
+                                       f"(camera at {cam.position}, fov {cam.fov:.3f})")
+    far = img[v + 150 if v < H - 160 else v - 150, u - 250 if u > 260 else u + 250].astype(int)
+    assert not (far[1] > far[2] + 50 and far[1] > far[0] + 40), "green far from the object: the check proves nothing"

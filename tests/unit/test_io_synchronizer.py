@@ -1,0 +1,132 @@
+"""Synchronizer: matching, tolerance, missing sensors, skew, bad frames, skipping (service/synchronizer.py)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+
+from gazetable.core.types import Frame
+from gazetable.service.synchronizer import Synchronizer
+
+P = 33_333_333
+IMG = np.zeros((8, 10, 3), np.uint8)
+
+
+def _f(sid: str, seq: int, t_ns: int, img: np.ndarray = IMG) -> Frame:
+    return Frame(sid, seq, t_ns, img)
+
+
+def _feed(sync: Synchronizer, n: int, offsets_ns: dict[str, int], *, t0: int = 10**12) -> None:
+    for k in range(n):
+        for sid, off in offsets_ns.items():
+            sync.push(_f(sid, k, t0 + k * P + off))
+
+
+def test_complete_framesets_with_skew_stats():
+    sync = Synchronizer(["a", "b", "c"], period_ns=P, buffer_len=32)
+    _feed(sync, 20, {"a": 0, "b": 3_000_000, "c": -5_000_000})
+    sets = [sync.next(0.1) for _ in range(19)]
+    assert all(fs is not None and not fs.missing and set(fs.frames) == {"a", "b", "c"} for fs in sets)
+    assert [fs.seq for fs in sets] == list(range(19))
+    assert np.all(np.diff([fs.t_ref_ns for fs in sets]) == P)
+    assert [fs.frames["b"].seq for fs in sets] == list(range(19))
+    st = sync.stats()
+    assert st["sensors"]["b"]["skew_p95_ms"] == 3.0 and st["sensors"]["c"]["skew_p50_ms"] == 5.0
+    assert st["sensors"]["a"]["skew_p95_ms"] == 0.0 and st["complete"] == 19 and st["dropped_framesets"] == 0
+
+
+def test_out_of_tolerance_sensor_is_missing_and_deadline_decides():
+    sync = Synchronizer(["a", "b"], period_ns=P, tolerance_ns=5_000_000, buffer_len=16)
+    _feed(sync, 10, {"a": 0, "b": 12_000_000})  # b always 12 ms late: outside 5 ms
+    fs = sync.next(0.1)
+    assert fs is not None and fs.missing == ("b",) and set(fs.frames) == {"a"}
+    assert sync.stats()["sensors"]["b"]["missing"] == 1
+
+
+def test_dead_sensor_listed_missing_without_blocking_long():
+    sync = Synchronizer(["a", "dead"], period_ns=P)
+    t0 = time.monotonic_ns()
+    for k in range(3):
+        sync.push(_f("a", k, t0 + k * P))
+    start = time.monotonic()
+    fs = sync.next(1.0)
+    waited = time.monotonic() - start
+    assert fs is not None and fs.missing == ("dead",)
+    assert waited < 0.5  # the deadline (t_ref + tolerance + one period), not the timeout
+
+
+def test_bad_frames_ignored_and_counted_per_sensor():
+    sync = Synchronizer(["a", "b"], period_ns=P)
+    t0 = 10**12
+    sync.push(_f("a", 0, t0))
+    sync.push(_f("b", 0, t0))
+    assert sync.push(_f("a", 1, t0 - P)) == 0  # backwards
+    sync.push(_f("b", 1, t0 + P, IMG.astype(np.float32)))  # wrong dtype
+    sync.push(_f("b", 2, t0 + P, IMG[:4]))  # wrong shape (learnt from first frame)
+    sync.push(_f("zzz", 0, t0))  # unknown sensor
+    sync.push(_f("a", 1, t0 + P))
+    sync.push(_f("b", 1, t0 + P + 1000))
+    st = sync.stats()
+    assert st["sensors"]["a"]["bad_frames"] == 1 and st["sensors"]["b"]["bad_frames"] == 2
+    assert st["bad_frames"] == 3 and st["unknown_sensor_frames"] == 1
+    sets = [sync.next(0.1), sync.next(0.1)]
+    assert all(not fs.missing for fs in sets)
+    assert sets[1].frames["b"].image.dtype == np.uint8
+
+
+def test_ticks_follow_reference_clock_drift():
+    sync = Synchronizer(["a", "b"], period_ns=P)
+    drift = 1.001  # reference runs 0.1 % slow: un-snapped ticks would walk off it
+    for k in range(400):
+        t = 10**12 + int(k * P * drift)
+        sync.push(_f("a", k, t))
+        sync.push(_f("b", k, t + 2_000_000))
+        if k >= 1:
+            fs = sync.next(0.1)
+            assert fs is not None and not fs.missing, k
+    assert sync.stats()["sensors"]["a"]["skew_p95_ms"] == 0.0
+
+
+def test_stale_ticks_skipped_and_counted_after_outage():
+    sync = Synchronizer(["a"], period_ns=P, buffer_len=4)
+    t0 = 10**12
+    sync.push(_f("a", 0, t0))
+    assert sync.next(0.1).t_ref_ns == t0
+    for k in range(10, 20):  # ten periods of nothing, then a burst overflowing the buffer
+        sync.push(_f("a", k, t0 + k * P))
+    fs = sync.next(0.1)
+    st = sync.stats()
+    assert fs.frames["a"].seq == 16 and st["sensors"]["a"]["overflow_drops"] == 6
+    assert st["dropped_framesets"] == 15
+
+
+def test_push_never_blocks_while_consumer_waits():
+    sync = Synchronizer(["a", "b"], period_ns=P)
+    got = []
+    consumer = threading.Thread(target=lambda: got.append(sync.next(2.0)))
+    consumer.start()
+    time.sleep(0.05)
+    t = time.monotonic_ns()
+    start = time.perf_counter()
+    for k in range(200):
+        sync.push(_f("a", k, t + k * P))
+    assert time.perf_counter() - start < 0.5
+    consumer.join(3)
+    assert got and got[0] is not None
+
+
+def test_decides_without_waiting_for_next_frame_when_no_closer_one_can_come():
+    sync = Synchronizer(["a", "b"], period_ns=P)
+    t = time.monotonic_ns() + 10**10  # far before any deadline: only "settled" can decide
+    sync.push(_f("a", 0, t))
+    sync.push(_f("b", 0, t - 2_000_000))  # 2 ms early: b's next frame (~33 ms later) is farther
+    fs = sync.next(0.05)
+    assert fs is not None and not fs.missing and fs.frames["b"].seq == 0
+    sync.push(_f("a", 1, t + P))
+    sync.push(_f("b", 1, t + P - 20_000_000))  # 20 ms early: outside tolerance, its next may be closer
+    assert sync.next(0.05) is None
+    sync.push(_f("b", 2, t + P + 1_000_000))
+    fs = sync.next(0.05)
+    assert fs is not None and fs.frames["b"].seq == 2

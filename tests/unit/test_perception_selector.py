@@ -1,0 +1,92 @@
+"""Detection / tracking camera selection (seed 002 Section II-D)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gazetable.core.rig import default_rig
+from gazetable.core.types import FaceObservation, FrameSet
+from gazetable.service.perception.selector import CameraSelector, SelectorStage, view_cost_deg
+from gazetable.service.stage import FrameContext
+
+CAMS = ("face_right", "face_centre", "face_left")
+
+
+def obs(sid: str, frontal: float, *, notes: tuple[str, ...] = (), quality: float = 1.0) -> FaceObservation:
+    return FaceObservation(sensor_id=sid, t_ns=0, bbox_px=(0, 0, 100, 100), landmarks_px=np.zeros((478, 2)),
+                           head_R_cam=np.eye(3), head_t_cam_mm=np.array([0, 0, 600.0]), quality=quality,
+                           eye_corners_px=np.zeros((2, 2, 2)), frontalness_deg=frontal, notes=notes)
+
+
+def step(sel: CameraSelector, views: dict[str, float]) -> tuple[list[str], str | None, str]:
+    """One FrameSet the way the face stage drives the selector: first run, fallback, update."""
+    ran = sel.cameras_to_run(list(CAMS))
+    faces = {s: obs(s, views[s]) for s in ran if s in views}
+    if sel.needs_others(faces):
+        extra = [s for s in CAMS if s not in ran]
+        ran += extra
+        faces.update({s: obs(s, views[s]) for s in extra if s in views})
+    chosen, reason = sel.update(faces, ran=ran)
+    return ran, chosen, reason
+
+
+def test_detection_picks_the_most_frontal_view_then_tracks_one_camera():
+    sel = CameraSelector(CAMS, check_period=5)
+    ran, chosen, reason = step(sel, {"face_right": 40, "face_centre": 3, "face_left": 38})
+    assert ran == list(CAMS) and chosen == "face_centre" and reason.startswith("detection")
+    ran, chosen, reason = step(sel, {"face_right": 40, "face_centre": 4, "face_left": 38})
+    assert ran == ["face_centre"] and chosen == "face_centre" and reason == "tracking on face_centre"
+
+
+def test_periodic_check_runs_all_every_period_and_switches_only_when_clearly_better():
+    sel = CameraSelector(CAMS, check_period=4, switch_margin_deg=5.0)
+    step(sel, {"face_right": 30, "face_centre": 10, "face_left": 50})
+    runs = [len(step(sel, {"face_right": 12, "face_centre": 14, "face_left": 50})[0]) for _ in range(8)]
+    assert runs.count(3) == 2 and runs.count(1) == 6  # one full check every 4 FrameSets
+    assert sel.chosen == "face_centre"  # 12 vs 14 deg: within the margin, no flapping
+    for _ in range(4):
+        _, chosen, reason = step(sel, {"face_right": 2, "face_centre": 14, "face_left": 50})
+    assert chosen == "face_right" and "clearly better" in reason
+
+
+def test_lost_face_or_pose_past_limit_runs_the_others_in_the_same_frameset():
+    sel = CameraSelector(CAMS, frontal_limit_deg={"face_centre": 20.0})
+    step(sel, {"face_right": 40, "face_centre": 3, "face_left": 38})
+    ran, chosen, reason = step(sel, {"face_right": 15, "face_left": 60})  # centre lost the face
+    assert ran == ["face_centre", "face_right", "face_left"] and chosen == "face_right"
+    assert "lost face on face_centre" in reason
+    ran, chosen, _ = step(sel, {"face_right": 24, "face_centre": 30, "face_left": 50})
+    assert chosen == "face_right"  # 24 < default limit 25: stays tracking on one camera
+    assert ran == ["face_right"]
+    ran, chosen, reason = step(sel, {"face_right": 35, "face_centre": 6, "face_left": 50})
+    assert len(ran) == 3 and chosen == "face_centre" and "limit" in reason
+
+
+def test_no_face_anywhere_returns_to_detection_and_says_so():
+    sel = CameraSelector(CAMS)
+    step(sel, {"face_centre": 3})
+    ran, chosen, reason = step(sel, {})
+    assert chosen is None and "no face in any camera" in reason and "face_centre" in reason
+    assert sel.phase == "detection"
+    assert step(sel, {})[0] == list(CAMS)
+
+
+def test_costs_penalise_missing_eye_small_face_and_bad_config():
+    assert view_cost_deg(obs("a", 10, notes=("left eye missing",))) > view_cost_deg(obs("a", 30))
+    assert view_cost_deg(obs("a", 5, notes=("face too small",))) > view_cost_deg(obs("a", 30))
+    with pytest.raises(ValueError, match="unknown sensors"):
+        CameraSelector(CAMS, frontal_limit_deg={"face_top": 10.0})
+    with pytest.raises(ValueError, match="no face cameras"):
+        CameraSelector(())
+
+
+def test_selector_stage_fills_the_context():
+    rig = default_rig()
+    sel = CameraSelector(CAMS)
+    ctx = FrameContext(FrameSet(0, 0, {}), rig)
+    ctx.faces = {"face_left": obs("face_left", 8.0)}
+    ctx.extras["face_cameras_run"] = CAMS
+    SelectorStage(sel).process(ctx.frameset, ctx)
+    assert ctx.selected_sensor == "face_left" and "detection" in ctx.selection_reason
+    assert ctx.extras["selector_phase"] == "tracking"

@@ -1,0 +1,180 @@
+"""The FastAPI app factory: login, health, live state, and the routers for the rest.
+
+``create_app`` is all the composition root calls; the app never starts a daemon or a device.
+Live state comes from ``state_provider()`` (a dict like :class:`StateOut`), stored data from
+the ``Store`` through :class:`~gazetable.web.storeview.StoreView`, and changes that the running
+pipeline must see (session start/stop, markers, labels) go out through :class:`Controls`.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+from typing import Any, Callable
+from urllib.parse import parse_qs, quote, urlsplit
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
+from starlette.concurrency import run_in_threadpool
+
+from gazetable.core.rig import Rig
+from gazetable.web.auth import CSRF_COOKIE, SESSION_COOKIE, AuthGate, SessionManager
+from gazetable.web.models import Controls, HealthResponse, LoginRequest, LoginResponse, PasswordChange, StateOut
+from gazetable.web.storeview import StoreView
+from gazetable.web.users import UserDB, UserError
+
+logger = logging.getLogger(__name__)
+
+StateProvider = Callable[[], dict[str, Any]]
+
+
+_LOGIN_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>gazetable login</title>
+<style>body{{font-family:sans-serif;max-width:22em;margin:4em auto}}input{{width:100%;margin:.3em 0;padding:.4em}}
+.err{{color:#b00}}</style></head><body><h1>gazetable</h1><p class="err">{error}</p>
+<form method="post" action="/login"><input type="hidden" name="next" value="{next}">
+<label>User<input id="username" name="username" autocomplete="username" required></label>
+<label>Password<input id="password" name="password" type="password" autocomplete="current-password" required></label>
+<button id="login" type="submit">Log in</button></form></body></html>"""
+
+
+def _safe_next(target: str) -> str:
+    """Only same-site relative paths: no open redirect through ``next``."""
+    parts = urlsplit(target)
+    # Browsers read "/\\host" like "//host": refuse backslashes as well as other origins.
+    if parts.scheme or parts.netloc or not target.startswith("/") or target.startswith("//") or "\\" in target:
+        return "/dashboard/"
+    return target
+
+
+def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | None, users: UserDB,
+               rig: Rig, controls: Controls | None = None, sessions: SessionManager | None = None,
+               cookie_secure: bool = False, recordings_dir: str | None = None,
+               title: str = "gazetable") -> FastAPI:
+    """Build the API.
+
+    Args:
+        store: the service's ``Store`` (service/store); wrapped in a StoreView.
+        state_provider: returns the live state dict (see StateOut); called per request.
+        viser_port: the dashboard's viser port on 127.0.0.1 (``server.get_port()``), or None.
+        users: therapist accounts.
+        rig: the rig in use (calibration status, report geometry).
+        controls: hooks into the running pipeline.
+        sessions: login sessions (a fresh manager by default).
+        cookie_secure: set the Secure flag (behind an HTTPS terminator).
+        recordings_dir: where session recordings live (erasure removes a child's folders there).
+
+    Returns:
+        The app; its login gate (pure ASGI middleware) covers HTTP and WebSocket routes alike.
+    """
+    from gazetable.web import proxy, routes  # late: they import models from here
+
+    sessions = sessions or SessionManager()
+    app = FastAPI(title=title, version="1", description="gazetable REST API. Log in with POST /login; send "
+                  "the returned csrf_token as X-CSRF-Token on every change.")
+    app.state.view = StoreView(store, recordings_dir=recordings_dir)
+    app.state.state_provider = state_provider
+    app.state.controls = controls or Controls()
+    app.state.users = users
+    app.state.rig = rig
+    app.state.sessions = sessions
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # Only where and what: never echo the input back (it may be a password).
+        errors = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
+                  for e in exc.errors()]
+        msgs = ["%s: %s" % (".".join(p for p in e["loc"] if p != "body") or "body", e["msg"]) for e in errors]
+        return JSONResponse(status_code=422, content={"detail": "; ".join(msgs), "errors": errors})
+
+    @app.get("/health", response_model=HealthResponse, tags=["system"])
+    def health() -> HealthResponse:
+        """Liveness probe (no login): overall status and each sensor's state."""
+        try:
+            state = state_provider()
+        except Exception:  # the probe must answer even when the pipeline is broken
+            logger.exception("state provider failed")
+            return HealthResponse(status="degraded")
+        sensors = {k: str(v.get("state", "unknown")) for k, v in (state.get("health") or {}).items()}
+        ok = all(s == "ok" for s in sensors.values())
+        return HealthResponse(status="ok" if ok else "degraded", sensors=sensors)
+
+    @app.get("/login", response_class=HTMLResponse, include_in_schema=False)
+    def login_page(next: str = "/dashboard/", error: str = "") -> HTMLResponse:
+        return HTMLResponse(_LOGIN_PAGE.format(error=html.escape(error), next=html.escape(_safe_next(next))))
+
+    @app.post("/login", response_model=LoginResponse, tags=["auth"],
+              responses={401: {"description": "wrong user or password"}})
+    async def login(request: Request) -> Response:
+        """Log in with JSON ``{"username", "password"}`` (API) or the HTML form (browser)."""
+        is_form = request.headers.get("content-type", "").startswith("application/x-www-form-urlencoded")
+        if is_form:
+            # A plain urlencoded form: parsed here, so python-multipart is not needed.
+            form = {k: v[0] for k, v in parse_qs((await request.body()).decode("utf-8", "replace")).items()}
+            try:
+                creds = LoginRequest(username=form.get("username", ""), password=form.get("password", ""))
+            except ValueError:
+                return RedirectResponse("/login?error=enter+user+and+password", status_code=303)
+            target = _safe_next(form.get("next", "/dashboard/"))
+        else:
+            try:
+                creds = LoginRequest.model_validate_json(await request.body())
+            except ValueError as exc:
+                raise RequestValidationError(getattr(exc, "errors", lambda: [{"loc": ("body",), "msg": str(exc)}])())
+            target = ""
+        # argon2 takes ~0.1 s of CPU on purpose: off the event loop, so the dashboard keeps streaming.
+        if sessions.locked_out(creds.username) or not await run_in_threadpool(users.verify, creds.username,
+                                                                              creds.password):
+            sessions.record_failure(creds.username)
+            logger.info("failed login for %r", creds.username)
+            if is_form:
+                return RedirectResponse(f"/login?error=wrong+user+or+password&next={quote(target)}", status_code=303)
+            raise HTTPException(status_code=401, detail="wrong user or password")
+        token, csrf = sessions.create(creds.username)
+        resp: Response = (RedirectResponse(target, status_code=303) if is_form
+                          else JSONResponse(LoginResponse(user=creds.username, csrf_token=csrf,
+                                                          must_change_password=users.is_one_time(creds.username))
+                                            .model_dump()))
+        resp.set_cookie(SESSION_COOKIE, token, httponly=True, samesite="strict", secure=cookie_secure, path="/")
+        resp.set_cookie(CSRF_COOKIE, csrf, httponly=False, samesite="strict", secure=cookie_secure, path="/")
+        return resp
+
+    @app.post("/logout", tags=["auth"])
+    def logout(request: Request) -> Response:
+        sessions.drop(request.cookies.get(SESSION_COOKIE))
+        resp = JSONResponse({"detail": "logged out"})
+        resp.delete_cookie(SESSION_COOKIE, path="/")
+        resp.delete_cookie(CSRF_COOKIE, path="/")
+        return resp
+
+    @app.get("/me", tags=["auth"])
+    def me(request: Request) -> dict[str, str]:
+        return {"user": request.scope["state"]["user"]}
+
+    @app.post("/me/password", tags=["auth"])
+    def change_password(request: Request, body: PasswordChange) -> dict[str, str]:
+        """Replace the password (the first-run one-time password especially)."""
+        user = request.scope["state"]["user"]
+        if not users.verify(user, body.current):
+            raise HTTPException(status_code=403, detail="current: wrong password")
+        try:
+            users.set_password(user, body.new)
+        except UserError as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from None
+        return {"detail": "password changed"}
+
+    @app.get("/state", response_model=StateOut, tags=["live"])
+    def state() -> StateOut:
+        """The live state: session, tracking camera and why, MAP target, health, objects."""
+        state = state_provider()  # the daemon's status carries more than the API shows
+        return StateOut.model_validate({k: v for k, v in state.items() if k in StateOut.model_fields})
+
+    @app.get("/", include_in_schema=False)
+    def root() -> RedirectResponse:
+        return RedirectResponse("/dashboard/", status_code=303)
+
+    app.include_router(routes.router)
+    if viser_port is not None:
+        proxy.mount_dashboard(app, viser_port=viser_port)
+    app.add_middleware(AuthGate, sessions=sessions)
+    return app

@@ -1,0 +1,180 @@
+"""Login sessions and CSRF: one ASGI gate in front of every route, the dashboard proxy included.
+
+A login sets two cookies: ``gt_session`` (HttpOnly, SameSite=Strict, the random session token)
+and ``gt_csrf`` (readable by the page). The server keeps the CSRF token with the session
+(synchronizer token): every state-changing request must send it back in ``X-CSRF-Token``.
+WebSockets must carry the session cookie and an Origin of this host (no cross-site hijacking).
+The gate is pure ASGI so HTTP and WebSocket paths share one check: no unauthenticated door.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from http.cookies import SimpleCookie
+from typing import Any, Awaitable, Callable
+from urllib.parse import quote, urlsplit
+
+logger = logging.getLogger(__name__)
+
+SESSION_COOKIE = "gt_session"
+CSRF_COOKIE = "gt_csrf"
+CSRF_HEADER = b"x-csrf-token"
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+PUBLIC_PATHS = frozenset({"/login", "/health"})
+MAX_TRACKED_NAMES = 10_000
+
+Scope = dict[str, Any]
+ASGIApp = Callable[[Scope, Callable[..., Awaitable[Any]], Callable[..., Awaitable[Any]]], Awaitable[None]]
+
+
+@dataclass(slots=True)
+class LoginSession:
+    user: str
+    csrf: str
+    expires_s: float
+
+
+class SessionManager:
+    """Server-side login sessions with an idle timeout, plus a simple per-user lockout."""
+
+    def __init__(self, *, idle_timeout_s: float = 8 * 3600.0, max_failures: int = 5,
+                 lockout_s: float = 60.0) -> None:
+        self.idle_timeout_s = idle_timeout_s
+        self.max_failures = max_failures
+        self.lockout_s = lockout_s
+        self._sessions: dict[str, LoginSession] = {}
+        self._failures: dict[str, list[float]] = {}
+        self._lock = threading.Lock()
+
+    def create(self, user: str) -> tuple[str, str]:
+        token, csrf = secrets.token_urlsafe(32), secrets.token_urlsafe(32)
+        now = time.monotonic()
+        with self._lock:
+            for old in [k for k, s in self._sessions.items() if s.expires_s < now]:
+                del self._sessions[old]
+            self._sessions[token] = LoginSession(user, csrf, time.monotonic() + self.idle_timeout_s)
+            self._failures.pop(user, None)
+        return token, csrf
+
+    def get(self, token: str | None) -> LoginSession | None:
+        if not token:
+            return None
+        now = time.monotonic()
+        with self._lock:
+            s = self._sessions.get(token)
+            if s is None:
+                return None
+            if s.expires_s < now:
+                del self._sessions[token]
+                return None
+            s.expires_s = now + self.idle_timeout_s
+            return s
+
+    def drop(self, token: str | None) -> None:
+        with self._lock:
+            self._sessions.pop(token or "", None)
+
+    def locked_out(self, user: str) -> bool:
+        now = time.monotonic()
+        with self._lock:
+            recent = [t for t in self._failures.get(user, []) if now - t < self.lockout_s]
+            self._failures[user] = recent
+            return len(recent) >= self.max_failures
+
+    def record_failure(self, user: str) -> None:
+        with self._lock:
+            if len(self._failures) > MAX_TRACKED_NAMES:  # random names must not grow memory without bound
+                now = time.monotonic()
+                self._failures = {k: v for k, v in self._failures.items() if v and now - v[-1] < self.lockout_s}
+            self._failures.setdefault(user, []).append(time.monotonic())
+
+
+def _cookies(scope: Scope) -> dict[str, str]:
+    jar: dict[str, str] = {}
+    for k, v in scope.get("headers", []):
+        if k == b"cookie":
+            c: SimpleCookie = SimpleCookie()
+            try:
+                c.load(v.decode("latin-1"))
+            except Exception:  # a malformed cookie header is just no cookie
+                continue
+            jar.update({name: m.value for name, m in c.items()})
+    return jar
+
+
+def _header(scope: Scope, name: bytes) -> str | None:
+    for k, v in scope.get("headers", []):
+        if k == name:
+            return v.decode("latin-1")
+    return None
+
+
+def _same_origin(scope: Scope) -> bool:
+    origin = _header(scope, b"origin")
+    if origin is None:  # non-browser clients send no Origin; the cookie is still required
+        return True
+    host = _header(scope, b"host") or ""
+    return urlsplit(origin).netloc == host
+
+
+class AuthGate:
+    """ASGI middleware: public paths pass; everything else needs a session (and CSRF if unsafe)."""
+
+    def __init__(self, app: ASGIApp, *, sessions: SessionManager,
+                 public_paths: frozenset[str] = PUBLIC_PATHS) -> None:
+        self.app = app
+        self.sessions = sessions
+        self.public_paths = public_paths
+
+    async def __call__(self, scope: Scope, receive: Callable[..., Awaitable[Any]],
+                       send: Callable[..., Awaitable[Any]]) -> None:
+        kind = scope.get("type")
+        if kind not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        path = scope.get("path", "")
+        if path in self.public_paths:
+            await self.app(scope, receive, send)
+            return
+        session = self.sessions.get(_cookies(scope).get(SESSION_COOKIE))
+        if kind == "websocket":
+            if session is None or not _same_origin(scope):
+                logger.info("refused WebSocket to %s (%s)", path,
+                            "no login" if session is None else "cross-origin")
+                await send({"type": "websocket.close", "code": 4401})
+                return
+        else:
+            if session is None:
+                await self._deny_http(scope, send, 401, "login required: POST /login first")
+                return
+            if scope.get("method", "GET") not in SAFE_METHODS:
+                sent = _header(scope, CSRF_HEADER) or ""
+                if not hmac.compare_digest(sent.encode(), session.csrf.encode()):
+                    await self._deny_http(scope, send, 403,
+                                          "CSRF token missing or wrong: send the gt_csrf cookie's value "
+                                          "in the X-CSRF-Token header")
+                    return
+        scope.setdefault("state", {})["user"] = session.user
+        await self.app(scope, receive, send)
+
+    @staticmethod
+    async def _deny_http(scope: Scope, send: Callable[..., Awaitable[Any]], status: int, detail: str) -> None:
+        accept = _header(scope, b"accept") or ""
+        if status == 401 and scope.get("method") == "GET" and "text/html" in accept:
+            # A browser gets the login page, then comes back here.
+            target = scope.get("path", "/")
+            await send({"type": "http.response.start", "status": 303,
+                        "headers": [(b"location", f"/login?next={quote(target)}".encode())]})
+            await send({"type": "http.response.body", "body": b""})
+            return
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})

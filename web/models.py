@@ -1,0 +1,138 @@
+"""Pydantic request and response models of the REST API (``extra="forbid"``: typos are 422s)."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any, Callable, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from gazetable.core.types import Marker
+
+logger = logging.getLogger(__name__)
+
+CHILD_CODE_PATTERN = r"^[A-Za-z0-9_-]{2,32}$"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class LoginRequest(_Strict):
+    username: str = Field(min_length=1, max_length=64, description="Therapist account name.")
+    password: str = Field(min_length=1, max_length=1024, description="The account's password.")
+
+
+class LoginResponse(_Strict):
+    user: str
+    csrf_token: str = Field(description="Send this in the X-CSRF-Token header of every POST/PUT/PATCH/DELETE.")
+    must_change_password: bool = Field(default=False, description="The account still has its one-time password.")
+
+
+class PasswordChange(_Strict):
+    current: str = Field(min_length=1, max_length=1024)
+    new: str = Field(min_length=10, max_length=1024, description="At least 10 characters.")
+
+
+class HealthResponse(_Strict):
+    status: Literal["ok", "degraded"]
+    sensors: dict[str, str] = Field(default_factory=dict, description="Sensor id -> state.")
+
+
+class ChildCreate(_Strict):
+    code: str = Field(pattern=CHILD_CODE_PATTERN,
+                      description="Pseudonymous code (2-32 letters, digits, '_' or '-'); never a name.")
+    note: str = Field(default="", max_length=500, description="Free text; no identifying data.")
+
+
+class ChildOut(_Strict):
+    code: str
+    created: str | None = None
+    sessions: int = 0
+
+
+class EraseRequest(_Strict):
+    confirm: str = Field(description="Must repeat the child's code: erasure removes every row and file.")
+
+
+class EraseResponse(_Strict):
+    code: str
+    erased: dict[str, int] = Field(description="Rows (or files) removed, by table.")
+
+
+class SessionStart(_Strict):
+    child_code: str = Field(pattern=CHILD_CODE_PATTERN, description="The child this session is about.")
+    allow_video: bool = Field(default=False, description="Whether the dashboard may show a camera thumbnail.")
+    note: str = Field(default="", max_length=500)
+
+
+class SessionOut(_Strict):
+    session_id: int
+    child_code: str | None = None
+    state: str = ""
+    started: str | None = None
+    ended: str | None = None
+    allow_video: bool = False
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+
+class SessionDetail(SessionOut):
+    counts: dict[str, int] = Field(default_factory=dict, description="Rows stored per kind.")
+    episodes: list[dict[str, Any]] = Field(default_factory=list)
+    markers: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class MarkerIn(_Strict):
+    kind: Literal["trial_start", "prompt", "reward", "trial_end", "sync_flash"]
+    note: str = Field(default="", max_length=500)
+    target_id: str | None = Field(default=None, max_length=64)
+    t_ns: int | None = Field(default=None, ge=0, description="Host-monotonic time; now when omitted.")
+
+
+class MarkerOut(_Strict):
+    session_id: int
+    marker: dict[str, Any]
+
+
+class ObjectLabel(_Strict):
+    label: str = Field(min_length=1, max_length=64, pattern=r"^[^\x00-\x1f<>]+$",
+                       description="What the therapist calls this object (e.g. 'red car').")
+
+
+class ObjectOut(_Strict):
+    object_id: str
+    label: str
+    centroid_mm: tuple[float, float, float] | None = None
+    extent_mm: tuple[float, float, float] | None = None
+    kind: str = "object"
+
+
+class CalibrationStatus(_Strict):
+    rig_name: str
+    rig_date: str
+    sensors: dict[str, dict[str, Any]] = Field(description="Per sensor: role, resolution, rms_px, date.")
+    latest: dict[str, Any] | None = Field(default=None, description="The last stored calibration, if any.")
+
+
+class StateOut(_Strict):
+    session_id: int | None = None
+    child_code: str | None = None
+    tracking_sensor: str | None = None
+    tracking_reason: str = ""
+    map_target: str | None = None
+    health: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    objects: list[dict[str, Any]] = Field(default_factory=list)
+
+
+@dataclass(slots=True)
+class Controls:
+    """Hooks into the running pipeline, shared by the API and the dashboard's panels.
+
+    Each is optional: without it the change is still stored, the pipeline just is not told.
+    """
+
+    on_session_start: Callable[[int, str, bool], None] | None = None
+    on_session_stop: Callable[[int], None] | None = None
+    on_marker: Callable[[Marker], None] | None = None
+    on_object_label: Callable[[str, str], None] | None = None
