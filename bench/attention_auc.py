@@ -8,6 +8,8 @@ camera (colour for saliency, id buffer for scoring). The full renderer's TwinDev
 buffer stands in for them. Gaze rays: the observation twin at seed 002's noise, toward the
 attended object. The project's own gaze stage is not run here (needs rendered faces).
 
+Only map points above the table plane carry attention (the table top is background, as in the
+attention stage); with the table kept, full ROC/PR were 0.954/0.342 on --quick.
 Variants as in seed 000: Gaze (cone + Gaussian weights), Gaze+occlusion, Gaze+occlusion+saliency.
 Score: pixels of the attended object in the table camera's id buffer are positives, all other
 pixels negatives; ROC-AUC by ranks and PR-AUC as average precision, averaged over rays.
@@ -34,6 +36,8 @@ from gazetable.service.attention.posterior import GazeErrorModel  # noqa: E402
 from gazetable.service.attention.visibility import attended_points  # noqa: E402
 from gazetable.service.attention.voxelmap import VoxelMap  # noqa: E402
 
+THETA_DEG = 2.0  # occluder cone half-angle; 5 deg shadowed whole object sides (ROC 0.939 full run)
+TABLE_TOP_MARGIN_MM = 8.0  # map points this close to the table plane carry no attention (as the stage)
 PAPER = {"roc": (0.889, 0.917, 0.920), "pr": (0.230, 0.395, 0.408)}
 COLOURS = [(30, 30, 220), (220, 60, 30), (40, 200, 40), (30, 200, 230), (200, 40, 200), (230, 230, 40)]
 
@@ -109,12 +113,13 @@ def main() -> None:
             vm.update(depth_child, child.camera, child.T_table_sensor, stride=1, exclude_centre_mm=twin.eye_mm)
             vm.update(depth_top, top.camera, top.T_table_sensor, stride=1, exclude_centre_mm=twin.eye_mm)
             pts = vm.points()
+            pts = pts[pts[:, 2] > TABLE_TOP_MARGIN_MM]  # the table top is background, not a target
             box = scene.boxes[attended - 1]
             positive = ids == attended
             for _ in range(a.rays):
                 ray = twin.gaze_at(np.array(box.centre_mm), 0)
                 sh, _ = model.sigma_deg(ray.head_yaw_deg)
-                kw = dict(epsilon_deg=20.0, theta_deg=5.0, sigma_deg=float(sh), gap_mm=2 * vm.voxel_mm)
+                kw = dict(epsilon_deg=20.0, theta_deg=THETA_DEG, sigma_deg=float(sh), gap_mm=2 * vm.voxel_mm)
                 o, d = np.array(ray.origin_mm), np.array(ray.direction)
                 w_g = attended_points(pts, o, d, occlusion=False, **kw)
                 w_o = attended_points(pts, o, d, occlusion=True, **kw)

@@ -103,7 +103,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--scenario", default="seed001_trials", help="only seed001_trials exists")
     ap.add_argument("--rig", default=None)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=None, help="one seed; default seeds 0-4 share the sequences")
     ap.add_argument("--own-noise", default=None, help="measured gaze error JSON for the '_own' level")
     a = ap.parse_args()
     if a.scenario != "seed001_trials":
@@ -120,9 +120,12 @@ def main() -> None:
     ratios = []
     for suffix, noise in (("seed002", seed002), ("own", own)):
         t0 = time.perf_counter()
-        att = run_level(noise, rig_path=a.rig, sequences=seqs, trials=a.trials, seed=a.seed)
+        seeds = [a.seed] if a.seed is not None else [0, 1, 2, 3, 4]
+        parts = [run_level(noise, rig_path=a.rig, sequences=seqs // len(seeds), trials=a.trials, seed=sd)
+                 for sd in seeds]
+        att = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
         dt = time.perf_counter() - t0
-        print(f"== noise {noise.name}: {seqs} sequences x {a.trials} trials in {dt:.1f} s")
+        print(f"== noise {noise.name}: {len(att['gaze'])} sequences x {a.trials} trials (seeds {seeds}) in {dt:.1f} s")
         for k in ("random", "gaze", "prior", "ceiling"):
             m1, h1 = ci95(att[k][:, 0].astype(float))
             m20, h20 = ci95(att[k][:, -1].astype(float))

@@ -6,8 +6,8 @@ grid in the head (+-15 deg horizontally, +-12 vertically). Per yaw: detection ra
 error of the landmarker's facial transformation vs the truth, iris-landmark error vs the
 rendered pupil centre (px and share of inter-ocular distance), and, over yaw <= 15, the iris
 response to horizontal and vertical gaze (gain in eye widths per degree and correlation).
-The landmarker sees the central square of the frame (its short-range detector misses faces
-~20 px wide in a letterboxed 1280x720 frame; see drivers/twin/realism.py).
+The landmarker sees the whole 1280x720 frame; detection on the frame's central square (a face
+tracker's region of interest) is printed as well.
 Baseline (same process): a flat photo card (the same head with no relief) at yaw 30/45.
 Goals: >= 95 % detection at 45 deg, head-yaw error <= 3 deg at 30, vertical correlation >= 0.8.
 Last line: JSON with keys detect_rate_yaw30, detect_rate_yaw45, head_yaw_err_deg_yaw30,
@@ -59,6 +59,7 @@ def run(world: TwinWorld, probe: FaceProbe, n: int, rig) -> list[dict]:
         gy, gp = (float(np.mean([yaw_pitch_deg(eye_dir[e])[i] for e in eye_dir])) for i in (0, 1))
         row = {"yaw": yaw_t, "gaze_yaw": gy, "gaze_pitch": gp, "detected": False}
         res = probe.detect(r.image)
+        row["detected_crop"] = res is not None or probe.detect(r.image, centre_crop=True) is not None
         if res is not None:
             pup = {e: np.array(tr["camera"]["pupil_px"][e]) for e in ("left", "right")}
             iod = float(np.linalg.norm(pup["left"] - pup["right"]))
@@ -111,7 +112,7 @@ def main() -> None:
             bw.close()
     out: dict[str, float] = {}
     print(f"scenario {sc.name}, seeds {seeds}, {len(rows)} renders of face_centre")
-    print(" yaw  detect  yaw_err_deg  iris_err_px  iris_err_iod")
+    print(" yaw  detect  crop_detect  yaw_err_deg  iris_err_px  iris_err_iod")
     for y in YAWS:
         g = [r for r in rows if abs(r["yaw"] - y) < 7.5]
         det = [r for r in g if r["detected"]]
@@ -119,7 +120,8 @@ def main() -> None:
         yerr = float(np.median([abs(r["yaw_est"] - r["yaw"]) for r in det])) if det else float("nan")
         ierr = float(np.median([r["iris_err_px"] for r in det])) if det else float("nan")
         iiod = float(np.median([r["iris_err_iod"] for r in det])) if det else float("nan")
-        print(f"{y:4d}  {rate:6.1%}  {yerr:11.2f}  {ierr:11.2f}  {iiod:12.3f}  (n={len(g)})")
+        crop = sum(r["detected_crop"] for r in g) / max(len(g), 1)
+        print(f"{y:4d}  {rate:6.1%}  {crop:11.1%}  {yerr:11.2f}  {ierr:11.2f}  {iiod:12.3f}  (n={len(g)})")
         out[f"rate{y}"], out[f"yerr{y}"], out[f"ierr{y}"] = rate, yerr, ierr
     front = [r for r in rows if r["detected"] and abs(r["yaw"]) < 22.5]
     hz = [r for r in front if abs(r["gaze_pitch"] - np.median([q["gaze_pitch"] for q in front])) < 3]

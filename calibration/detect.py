@@ -71,6 +71,8 @@ class BoardDetector:
         if ids is None or len(ids) < self.min_corners:
             return None
         ids = ids.reshape(-1).astype(np.int64)
+        if self._board.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
+            return None  # corners on one line give no pose: not a usable view
         pts = corners.reshape(-1, 1, 2).astype(np.float32)
         win = _subpix_window(ids, pts.reshape(-1, 2), self.spec.squares_x - 1)
         pts = cv2.cornerSubPix(grey, pts, (win, win), (-1, -1),

@@ -30,13 +30,15 @@ logger = logging.getLogger(__name__)
 
 EyeSide = Literal["left", "right"]  # the child's own left / right eye
 
-# Uncalibrated defaults from anatomy: pupil plane ~10.5 mm from the eyeball centre and a
-# corner-to-corner width ~28 mm give tan(theta) ~ (28 / 10.5) * h; kappa (~5 deg nasal visual
-# axis) shifts the resting pupil temporally by ~0.9 mm ~ 0.03 L.
-DEFAULT_A0 = 2.7
-DEFAULT_A1 = 0.03
-DEFAULT_B0 = 2.7
-DEFAULT_B1 = 0.0
+# Uncalibrated defaults. Gains from anatomy: the pupil ~10 mm from the eyeball centre and a
+# corner-to-corner width ~26-28 mm give tan(theta) ~ 2.7 h. Offsets: kappa (~5 deg nasal visual
+# axis) shifts the resting pupil temporally by ~0.05 L, and the pupil sits ~3 mm above the line
+# through the canthi (the lateral canthus is the higher), ~0.12 L. The values were checked
+# against the 9-point fit on twin seed 0 (a0 2.8, a1 0.07, b0 3.2, b1 0.13).
+DEFAULT_A0 = 2.8
+DEFAULT_A1 = 0.05
+DEFAULT_B0 = 3.0
+DEFAULT_B1 = 0.12
 
 
 class GazeModelError(ValueError):

@@ -62,7 +62,7 @@ def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14,
                  seed: int = 0) -> list[Placement]:
     """The default plan: the anchor, ``n_table`` table placements and ``n_seat`` seat placements.
 
-    Seat placements alternate between upright (face cameras) and tilted back 35-55 deg (also seen
+    Seat placements alternate between upright (face cameras) and tilted back 28-42 deg (also seen
     by the overhead unit); tilts and turns vary so intrinsics are observable.
     """
     rng = np.random.default_rng(seed)
@@ -76,10 +76,10 @@ def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14,
                               f"lay the board flat on the table near ({c[0]:.0f}, {c[1]:.0f}) mm, turned {yaw:+.0f} deg",
                               table_pose(spec, centre_mm=c, yaw_deg=yaw)))
     for k in range(n_seat):
-        back = float(rng.uniform(35, 55)) if k % 2 else float(rng.uniform(-10, 25))
+        back = float(rng.uniform(28, 42)) if k % 2 else float(rng.uniform(-10, 20))
         # Turn the board toward each face camera in turn (azimuths -40, 0, +40) so every lens
         # gets tilted, well-spread views; the jitter keeps views distinct.
-        yaw = (-25.0, 0.0, 25.0)[k % 3] + float(rng.uniform(-12, 12))
+        yaw = (-32.0, 0.0, 32.0)[k % 3] + float(rng.uniform(-10, 10))
         c = eye + np.array([rng.uniform(150, 260), rng.uniform(-120, 120), rng.uniform(-170, -60)])
         what = "tilted back (face up) so the overhead unit sees it too" if k % 2 else "facing the cameras"
         plan.append(Placement(f"seat_{k:02d}", "seat",

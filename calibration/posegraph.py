@@ -113,7 +113,11 @@ def initial_poses(views: list[BoardView], cameras: dict[str, CameraModel], spec:
     edges: dict[tuple[str, str], tuple[Pose, int]] = {}
     for v in views:
         if v.sensor_id in cameras:
-            T_sb, _ = board_pose_pnp(v, cameras[v.sensor_id], spec)
+            try:
+                T_sb, _ = board_pose_pnp(v, cameras[v.sensor_id], spec)
+            except CalibrationError as exc:  # one bad view must not stop the solve; the walk skips it
+                logger.warning("%s", exc)
+                continue
             edges[(v.sensor_id, v.view_id)] = (T_sb, v.n)
     sensor_pose: dict[str, Pose] = {}
     view_pose: dict[str, Pose] = {anchor: T_table_board_anchor(spec)}
@@ -138,5 +142,10 @@ def initial_poses(views: list[BoardView], cameras: dict[str, CameraModel], spec:
             T_sb, _ = edges[(via, node)]
             view_pose[node] = sensor_pose[via] @ T_sb
             push_from("view", node)
+    lost = [s for s in sensors if s not in sensor_pose]
+    if lost:
+        raise CalibrationError(f"sensor(s) {lost}: no usable board pose links them to the table frame",
+                               sensor=",".join(lost), todo="capture more views where they and a linked sensor see "
+                                                           "most of the board")
     logger.info("pose graph: %d sensors, %d placements chained from %r", len(sensor_pose), len(view_pose), anchor)
     return sensor_pose, view_pose

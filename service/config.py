@@ -113,6 +113,13 @@ class SessionOptions(_Model):
                                    description="Pseudonymous child code of the session (no names).")
 
 
+class EventBoxConfig(_Model):
+    """The serial event box on the table (buttons/pedal for trial markers, LED for sync flashes)."""
+
+    url: str = Field(description="Serial port or pyserial URL, e.g. /dev/gazetable/eventbox or loop://.")
+    baudrate: int = Field(default=115200, ge=1200, le=4_000_000, description="Serial speed in baud.")
+
+
 class Config(_Model):
     """The whole service configuration."""
 
@@ -126,6 +133,7 @@ class Config(_Model):
     zenoh: ZenohConfig = Field(default_factory=ZenohConfig, description="Zenoh session settings.")
     web: WebConfig = Field(default_factory=WebConfig, description="Web server settings.")
     session: SessionOptions = Field(default_factory=SessionOptions, description="Session options.")
+    eventbox: EventBoxConfig | None = Field(default=None, description="The serial event box (None: not fitted).")
 
     @model_validator(mode="after")
     def _unique(self) -> "Config":

@@ -73,6 +73,7 @@ class Daemon:
         self.on_frameset = on_frameset
         self.close_store = close_store
         self.session_id: int | None = None
+        self.child_code: str | None = config.session.child_code
         self.framesets = 0
         self.complete_framesets = 0
         self.stop_reason = ""
@@ -180,8 +181,24 @@ class Daemon:
             logger.exception("frame loop failed")
             self.request_stop(f"frame loop failed: {type(exc).__name__}: {exc}", state="interrupted")
 
+    def attach_session(self, session_id: int, child_code: str | None) -> None:
+        """Store from now on into ``session_id`` (started elsewhere, e.g. by the therapist's API).
+
+        The session the daemon was storing into is finished first, so rows never go to two.
+        """
+        old = self.session_id
+        if old is not None and old != session_id and self.store is not None:
+            self.store.end_session(old, state="finished", reason=f"replaced by session {session_id}")
+        self.session_id, self.child_code = session_id, child_code
+        logger.info("storing into session %s (child %s)", session_id, child_code or "-")
+
+    def detach_session(self, session_id: int) -> None:
+        """Stop storing into ``session_id`` (it was ended elsewhere); the pipeline keeps running."""
+        if self.session_id == session_id:
+            self.session_id = None
+            logger.info("session %s stopped; measuring without storing until a new session starts", session_id)
+
     def _loop_body(self) -> None:
-        child = self.config.session.child_code
         while not self._loop_stop.is_set():
             fs = self.synchronizer.next(timeout_s=0.1)
             self.notifier.watchdog()
@@ -193,7 +210,7 @@ class Daemon:
                     break
                 if fs is None:
                     continue
-            ctx = self.pipeline.run(fs, session_id=self.session_id, child_code=child, health=self.health())
+            ctx = self.pipeline.run(fs, session_id=self.session_id, child_code=self.child_code, health=self.health())
             self.framesets += 1
             self.complete_framesets += not fs.missing
             if self.on_frameset is not None:

@@ -91,6 +91,8 @@ class TwinDevice(Device):
             cues, self._pending_cues = self._pending_cues, []
         for cue in cues:
             t_cue = self.scene_time_s(cue.t_ns) if self.realtime else self._seq / self.fps
+            if self.loop:  # the timeline is evaluated within one lap of the scenario
+                t_cue %= self.scenario.duration_s
             self._world.timeline.add_cue(t_cue, who=cue.who, target=cue.target_id, cue_id=cue.cue_id)
         period_ns = int(1e9 / self.fps)
         if self.realtime:

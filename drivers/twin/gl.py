@@ -71,7 +71,7 @@ void main() {
     vec3 view = normalize(u_cam_pos - v_world);
     if (dot(n, view) < 0.0) n = -n;
     vec3 albedo = u_colour;
-    float shininess = 16.0; float spec_k = 0.05;
+    float shininess = 16.0; float spec_k = 0.05; float catchlight = 0.0;
 #if MODE == 1
     vec3 photo = texture(u_tex, v_uv).rgb;
     albedo = mix(u_colour2, photo, clamp(v_aux, 0.0, 1.0)) * u_tint;
@@ -87,7 +87,10 @@ void main() {
         albedo = u_colour2 * fib * mix(0.55, 1.1, smoothstep(0.0, 0.35, r)) * mix(1.0, 0.45, smoothstep(0.8, 1.0, r));
         id = u_id + 1u;
     } else { albedo = vec3(0.93, 0.90, 0.86) * mix(1.0, 0.8, smoothstep(1.0, 1.8, a)); }
-    shininess = 300.0; spec_k = 0.9;  // wet cornea: sharp catchlight
+    shininess = 300.0; spec_k = 0.9;  // wet cornea: sharp highlight of the key light
+    // The room's light near the camera, a little above it, mirrored in the cornea.
+    vec3 room_light = normalize(view + vec3(0.0, 0.0, 0.35));
+    catchlight = pow(max(dot(n, normalize(view + room_light)), 0.0), 2500.0) * 0.85;
 #elif MODE == 3
     float g = 0.5 + 0.5 * sin(v_uv.x * 180.0 + 3.0 * sin(v_uv.y * 23.0));
     float c = mod(floor(v_uv.x * 12.0) + floor(v_uv.y * 8.0), 2.0);
@@ -106,7 +109,7 @@ void main() {
     float d2 = max(dot(n, normalize(u_light2_dir)), 0.0);
     vec3 h = normalize(normalize(u_light_dir) + view);
     float s = pow(max(dot(n, h), 0.0), shininess) * spec_k;
-    vec3 col = albedo * (u_ambient + u_light_rgb * (0.75 * d1 + 0.3 * d2)) + vec3(s);
+    vec3 col = albedo * (u_ambient + u_light_rgb * (0.75 * d1 + 0.3 * d2)) + vec3(s + catchlight);
 #endif
     f_colour = vec4(clamp(col.bgr, 0.0, 1.0), 1.0);  // BGR for OpenCV
     f_id = id;
@@ -117,15 +120,16 @@ MODES = (0, 1, 2, 3, 4, 5, 6, 7)
 
 
 def projection_from_K(K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """OpenGL clip matrix for an OpenCV camera (pixel centres at integers, image row 0 on top
-    after the read-back flip)."""
+    """OpenGL clip matrix for an OpenCV camera (pixel centres at integers). Image row 0 is drawn
+    at GL's bottom row, which ``glReadPixels`` returns first: the read-back needs no flip (and no
+    copy). No face culling is used, so the mirrored winding does not matter."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     n, f = NEAR_MM, FAR_MM
     P = np.zeros((4, 4))
     P[0, 0] = 2 * fx / width
     P[0, 2] = 2 * (cx + 0.5) / width - 1
-    P[1, 1] = -2 * fy / height
-    P[1, 2] = 1 - 2 * (cy + 0.5) / height
+    P[1, 1] = 2 * fy / height
+    P[1, 2] = 2 * (cy + 0.5) / height - 1
     P[2, 2] = (f + n) / (f - n)
     P[2, 3] = -2 * f * n / (f - n)
     P[3, 2] = 1.0
@@ -238,21 +242,21 @@ class CameraTarget:
     def read(self, *, with_ids: bool = True, with_z: bool = True) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """BGR uint8 image, uint16 ids and float32 camera z (mm, 0 = nothing) at sensor size."""
         W, H = self.size
-        # The shader writes BGR order, so the read-back is the OpenCV image (flipped rows).
-        bgr = np.frombuffer(self.fbo.read(components=3, attachment=0, alignment=1), np.uint8).reshape(H, W, 3)[::-1]
+        # The shader writes BGR order and rows top-down, so the read-back is the OpenCV image.
+        bgr = np.frombuffer(self.fbo.read(components=3, attachment=0, alignment=1), np.uint8).reshape(H, W, 3)
         ids = z = None
         if with_ids:
-            ids = np.frombuffer(self.fbo.read(components=1, attachment=1, dtype="u2"), np.uint16).reshape(H, W)[::-1]
+            ids = np.frombuffer(self.fbo.read(components=1, attachment=1, dtype="u2"), np.uint16).reshape(H, W)
         if with_z and self.has_z:
-            z = np.frombuffer(self.fbo.read(components=1, attachment=2, dtype="f4"), np.float32).reshape(H, W)[::-1]
+            z = np.frombuffer(self.fbo.read(components=1, attachment=2, dtype="f4"), np.float32).reshape(H, W)
         if self.distorted:
-            bgr = cv2.remap(np.ascontiguousarray(bgr), *self.map_lin, cv2.INTER_LINEAR)
+            bgr = cv2.remap(bgr, *self.map_lin, cv2.INTER_LINEAR)
             if ids is not None:
-                ids = cv2.remap(np.ascontiguousarray(ids), self.map_near[0], None, cv2.INTER_NEAREST)
+                ids = cv2.remap(ids, self.map_near[0], None, cv2.INTER_NEAREST)
             if z is not None:
-                z = cv2.remap(np.ascontiguousarray(z), self.map_near[0], None, cv2.INTER_NEAREST)
-        else:
-            bgr = np.ascontiguousarray(bgr)
-            ids = None if ids is None else np.ascontiguousarray(ids)
-            z = None if z is None else np.ascontiguousarray(z)
+                z = cv2.remap(z, self.map_near[0], None, cv2.INTER_NEAREST)
+        else:  # frombuffer views are read-only; frames are handed on, so give writable copies
+            bgr = bgr.copy()
+            ids = None if ids is None else ids.copy()
+            z = None if z is None else z.copy()
         return bgr, ids, z

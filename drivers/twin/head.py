@@ -15,12 +15,16 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
-from gazetable.drivers.twin.build_assets import LANDMARKS_ASSET
 
 logger = logging.getLogger(__name__)
+
+# Built once, offline, by build_landmarks_asset (MediaPipe on the photo); 7 kB.
+ASSET_DIR = Path(__file__).parent / "assets"
+LANDMARKS_ASSET = ASSET_DIR / "astronaut_landmarks.npz"
 
 # MediaPipe landmark indices (the person's right eye is on the photo's left).
 IRIS_RIGHT, IRIS_LEFT = 468, 473
@@ -60,7 +64,7 @@ class HeadModel:
 @lru_cache(maxsize=1)
 def _photo_landmarks() -> tuple[np.ndarray, np.ndarray, int]:
     if not LANDMARKS_ASSET.is_file():
-        raise HeadAssetError(f"{LANDMARKS_ASSET} missing; run `python -m gazetable.drivers.twin.build_assets`")
+        raise HeadAssetError(f"{LANDMARKS_ASSET} missing; run `python -m gazetable.drivers.twin.head`")
     d = np.load(LANDMARKS_ASSET)
     lms, T, size = d["landmarks"], d["transform"], d["image_size"]
     if lms.shape != (478, 3) or T.shape != (4, 4):
@@ -202,3 +206,34 @@ def deform_lids(head: HeadModel, *, upper_mm: dict[str, float], closure: dict[st
         x_min = ec[0] + np.sqrt(np.clip(r * r - d2, 0.0, None))
         v[:, 0] = np.where(moved & (d2 < r * r), np.maximum(v[:, 0], x_min), v[:, 0])
     return v
+
+
+def build_landmarks_asset(*, out_path: Path = LANDMARKS_ASSET) -> Path:
+    """Detect the astronaut's face landmarks and save them with the photo's head rotation."""
+    import mediapipe as mp
+    import skimage.data
+    from mediapipe.tasks.python import BaseOptions, vision
+
+    from gazetable.core.models import require_model
+
+    img = np.ascontiguousarray(skimage.data.astronaut())
+    opts = vision.FaceLandmarkerOptions(base_options=BaseOptions(model_asset_path=str(require_model())),
+                                        output_facial_transformation_matrixes=True, num_faces=1)
+    landmarker = vision.FaceLandmarker.create_from_options(opts)
+    try:
+        res = landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=img))
+    finally:
+        landmarker.close()  # its __del__ fails at interpreter exit
+    if not res.face_landmarks:
+        raise RuntimeError("face landmarker found no face in skimage.data.astronaut()")
+    lms = np.array([[p.x, p.y, p.z] for p in res.face_landmarks[0]], dtype=np.float64)
+    T = np.asarray(res.facial_transformation_matrixes[0], dtype=np.float64)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(out_path, landmarks=lms, transform=T, image_size=np.array(img.shape[:2]))
+    logger.info("wrote %s (%d landmarks)", out_path, len(lms))
+    return out_path
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    print(build_landmarks_asset())

@@ -38,13 +38,13 @@ class FaceProbe:
                                             output_facial_transformation_matrixes=True, num_faces=1)
         self._lm = vision.FaceLandmarker.create_from_options(opts)
 
-    def detect(self, bgr: np.ndarray, *, centre_crop: bool = True) -> ProbeResult | None:
+    def detect(self, bgr: np.ndarray, *, centre_crop: bool = False) -> ProbeResult | None:
         """Landmarks in full-image pixels, or ``None`` when no face is found.
 
-        ``centre_crop`` runs the landmarker on the central square of the image (the face cameras
-        aim at the head), as a face tracker's region of interest would: MediaPipe's short-range
-        detector letterboxes the whole frame to 128 px, where a face 600 mm from a 70 deg webcam
-        is only ~20 px wide and often missed, on real photos as on renders.
+        The whole frame by default. ``centre_crop`` runs the landmarker on the central square (the
+        face cameras aim at the head), as a face tracker's region of interest would: MediaPipe's
+        short-range detector letterboxes the frame to 128 px, where a face 600 mm from a 70 deg
+        webcam is only ~20 px wide, so dim, small faces are found more reliably in the crop.
         """
         import mediapipe as mp
         h, w = bgr.shape[:2]

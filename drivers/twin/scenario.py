@@ -168,6 +168,9 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
     if not 45.0 <= ipd <= 75.0:
         raise ctx.fail("child", None, "ipd_mm", f"{ipd} outside 45..75 mm")
     eye = _get(ctx, child, "position_mm", float, table="child", default=None, n=3) if "position_mm" in child else None
+    if eye is not None and (eye[2] < 100.0 or np.all(np.abs(eye[:2]) < np.asarray(rig.table_size_mm) / 2.0)):
+        raise ctx.fail("child", None, "position_mm", f"{eye.tolist()}: the eyes must be beside the table, "
+                       "at least 100 mm above its top")
     half = np.asarray(rig.table_size_mm) / 2.0
     objects: list[ObjectSpec] = []
     for i, o in enumerate(doc.get("objects", [])):
@@ -189,8 +192,10 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
     ids = {o.object_id for o in objects}
     occluders = []
     for i, o in enumerate(doc.get("occluders", [])):
-        occluders.append((_get(ctx, o, "centre_mm", float, table="occluders", index=i, n=3),
-                          _get(ctx, o, "size_mm", float, table="occluders", index=i, n=3)))
+        size = _get(ctx, o, "size_mm", float, table="occluders", index=i, n=3)
+        if np.any(size <= 0):
+            raise ctx.fail("occluders", i, "size_mm", f"{size.tolist()} must be > 0")
+        occluders.append((_get(ctx, o, "centre_mm", float, table="occluders", index=i, n=3), size))
     script: list[Fixation] = []
     for i, f in enumerate(doc.get("script", [])):
         look = _get(ctx, f, "look_at", str, table="script", index=i)
@@ -215,6 +220,8 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
     events: list[Event] = []
     for i, e in enumerate(doc.get("events", [])):
         t = _get(ctx, e, "t_s", float, table="events", index=i)
+        if not 0.0 <= t <= duration:
+            raise ctx.fail("events", i, "t_s", f"{t} outside the scenario's 0..{duration} s")
         kind = _get(ctx, e, "kind", str, table="events", index=i)
         if kind not in EVENT_KINDS:
             raise ctx.fail("events", i, "kind", f"{kind!r} is not one of {EVENT_KINDS}")

@@ -9,20 +9,24 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import Sequence
 
+import moderngl
 import numpy as np
 
 from gazetable.core.geometry import Pose
 from gazetable.core.rig import Rig
 from gazetable.drivers.twin import ids
 from gazetable.drivers.twin.eyes import EyeLooks
-from gazetable.drivers.twin.gl import CameraTarget, GlContext, gl_matrix
-from gazetable.drivers.twin.head import EYEBALL_RADIUS_MM, HeadModel, build_head, photo_rgb
+from gazetable.drivers.twin.gl import CameraTarget, GlContext, GpuMesh, gl_matrix
+from gazetable.drivers.twin.head import EYEBALL_RADIUS_MM, HeadModel, build_head, deform_lids, photo_rgb
 from gazetable.drivers.twin.meshes import Mesh, box, cylinder, ellipsoid, sphere, triangle_normals
 
 logger = logging.getLogger(__name__)
 
 SHAPES = ("box", "cylinder", "sphere")
+ROOM_CENTRE_MM = np.array([0.0, 0.0, 700.0])
+ROOM_SIZE_MM = np.array([5000.0, 4400.0, 3000.0])
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,7 +78,10 @@ class SceneState:
     objects: list[SceneObject] = field(default_factory=list)
     occluders: list[tuple[np.ndarray, np.ndarray]] = field(default_factory=list)  # (centre, size)
     led_on: dict[str, bool] = field(default_factory=dict)  # per sensor (latency applied)
-    board: tuple[Pose, np.ndarray, tuple[float, float]] | None = None  # (T_table_board, rgb, size_mm)
+    # A planar textured board (e.g. ChArUco): (T_table_board, RGB uint8 image, (width, height) mm);
+    # the board frame has its origin at the image's first pixel corner, x along image columns,
+    # y along rows, z out of the printed face.
+    board: tuple[Pose, np.ndarray, tuple[float, float]] | None = None
 
 
 def _scale_pose(pose: Pose, scale: np.ndarray) -> np.ndarray:
@@ -102,9 +109,12 @@ class SceneRenderer:
         self.head: HeadModel = (build_head(float(ipd_mm)) if depth_gain is None
                                 else build_head(float(ipd_mm), depth_gain=float(depth_gain)))
         self.gl = GlContext()
+        sids = sensor_ids or list(rig.sensors)
+        self._inside_room = {sid: bool(np.all(np.abs(rig.sensor(sid).T_table_sensor.t - ROOM_CENTRE_MM)
+                                              < ROOM_SIZE_MM / 2 - 50)) for sid in sids}
         self.targets = {sid: CameraTarget(self.gl, rig.sensor(sid).camera, rig.sensor(sid).T_table_sensor,
                                           with_z=rig.sensor(sid).has_depth)
-                        for sid in (sensor_ids or list(rig.sensors))}
+                        for sid in sids}
         up = self.gl.upload
         h = self.head
         self._face_mesh = Mesh(h.face_vertices_mm, triangle_normals(h.face_vertices_mm, h.face_triangles),
@@ -120,14 +130,15 @@ class SceneRenderer:
         self.cranium = up(ellipsoid(h.cranium_axes_mm, rows=24, cols=32))
         self.eyeball = up(sphere(EYEBALL_RADIUS_MM, rows=20, cols=28))
         self._last_lids: tuple | None = None
-        self._board_tex: tuple[int, object] | None = None
+        self._board_tex: tuple[int, moderngl.Texture] | None = None
 
     def close(self) -> None:
         self.gl.release()
 
     # -- drawing helpers -------------------------------------------------------------------
-    def _draw(self, mesh, model: np.ndarray, *, mode: int = 0, oid: int = 0, colour=(0.5, 0.5, 0.5),
-              colour2=(0.0, 0.0, 0.0), tint=(1.0, 1.0, 1.0)) -> None:
+    def _draw(self, mesh: GpuMesh, model: np.ndarray, *, mode: int = 0, oid: int = 0,
+              colour: Sequence[float] = (0.5, 0.5, 0.5), colour2: Sequence[float] = (0.0, 0.0, 0.0),
+              tint: Sequence[float] = (1.0, 1.0, 1.0)) -> None:
         p = self.gl.progs[mode]
         p["u_model"].write(gl_matrix(model))
         p["u_id"].value = oid
@@ -137,7 +148,6 @@ class SceneRenderer:
         self.gl.vao(mesh, mode).render()
 
     def _update_face(self, state: SceneState) -> None:
-        from gazetable.drivers.twin.head import deform_lids
         key = (tuple(sorted(state.lid_upper_mm.items())), tuple(sorted(state.lid_closure.items())))
         if key == self._last_lids:
             return
@@ -187,7 +197,7 @@ class SceneRenderer:
             self._draw(self.unit_box, _translate([leg[0] * (L / 2 - 40), leg[1] * (W / 2 - 40), -380.0], [40, 40, 700]),
                        oid=ids.TABLE, colour=(0.4, 0.3, 0.2))
         # Room: floor and four walls (a big box seen from inside).
-        self._draw(self.unit_box, _translate([0.0, 0.0, 700.0], [5000.0, 4400.0, 3000.0]), mode=7, oid=ids.ROOM,
+        self._draw(self.unit_box, _translate(ROOM_CENTRE_MM, ROOM_SIZE_MM), mode=7, oid=ids.ROOM,
                    colour=self.room_rgb)
         for tid, tgt in rig.targets.items():
             if tgt.kind == "robot":
@@ -248,7 +258,14 @@ class SceneRenderer:
         except KeyError:
             raise KeyError(f"twin renderer: no sensor {sensor_id!r} (has {sorted(self.targets)})") from None
         tgt.fbo.use()
-        tgt.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        if self._inside_room[sensor_id]:
+            # The room box covers every pixel, so only depth needs clearing (saves ~1 ms a frame).
+            on = tgt.fbo.color_mask
+            tgt.fbo.color_mask = tuple((False,) * 4 for _ in on)
+            tgt.fbo.clear(depth=1.0)
+            tgt.fbo.color_mask = on
+        else:
+            tgt.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         g = self.gl
         g.set_all("u_view", gl_matrix(tgt.view))
         g.set_all("u_proj", gl_matrix(tgt.proj))

@@ -83,3 +83,41 @@ def load_id_buffer(session_dir: str | Path, truth: dict) -> np.ndarray:
     if img is None:
         raise OSError(f"{p}: missing or unreadable id buffer PNG")
     return img
+
+
+def cached_session(scenario: str | Path, *, rig: Rig, seed: int = 0, seconds: float | None = None,
+                   fps: float | None = None, with_ids: bool = False, cache_dir: Path | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> Path:
+    """A pre-rendered session of ``scenario``, rendered once and reused (``make demo``, daemon tests).
+
+    The key covers the scenario text, the rig, the seed, fps, length and the twin's sources, so
+    any change renders afresh; a half-written render is never reused (rendered beside, renamed).
+    """
+    import hashlib
+    import json
+    import shutil
+
+    from gazetable.core.models import default_data_dir
+    from gazetable.core.rig import rig_to_dict
+
+    sc = load_scenario(scenario, rig=rig)
+    src = Path(__file__).parent
+    h = hashlib.sha256()
+    h.update(Path(sc.source).read_bytes() if Path(sc.source).is_file() else
+             (src / sc.source).read_bytes() if (src / sc.source).is_file() else sc.name.encode())
+    h.update(json.dumps(rig_to_dict(rig), sort_keys=True, default=str).encode())
+    h.update(f"{seed}|{fps}|{seconds}|{with_ids}".encode())
+    for f in sorted(src.glob("*.py")):
+        h.update(f.read_bytes())
+    root = Path(cache_dir) if cache_dir else default_data_dir() / "twin_cache"
+    out = root / f"{sc.name}_s{seed}_{h.hexdigest()[:12]}"
+    if (out / "manifest.json").is_file() and (out / ".complete").is_file():
+        return out
+    tmp = root / f".{out.name}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    root.mkdir(parents=True, exist_ok=True)
+    render_session(sc, tmp, rig=rig, seed=seed, seconds=seconds, fps=fps, with_ids=with_ids, progress=progress)
+    (tmp / ".complete").write_text("ok\n")
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return out

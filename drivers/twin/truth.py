@@ -18,7 +18,8 @@ Keys (table frame, mm, unit vectors; per-image values in distorted pixels of tha
 - ``objects``: ``{id: {"shape", "centre_mm", "size_mm"}}``; ``led_on``: the event box LED as
   this sensor sees it; ``cue``: the cue being reacted to (``{"t_s", "who", "target", ...}``) or
   ``None``
-- ``camera``: this sensor's view: ``face_visible``, ``face_pixels``, ``pupil_px`` /
+- ``camera``: this sensor's view: ``face_visible`` (the face turns < 75 deg from the camera and
+  an iris shows, or the lids mid-blink), ``facing_deg``, ``face_pixels``, ``pupil_px`` /
   ``eyeball_px`` / ``eye_corners_px`` per eye (``None`` when behind the camera),
   ``pupil_pixels`` per eye (rendered pupil pixels; 0 = hidden), ``id_legend`` {id: name}
 - ``id_buffer``: uint16 (H, W) array of :mod:`.ids` (in memory only; sessions store it as PNG
@@ -82,7 +83,7 @@ def common_truth(m: Moment, *, scenario: str, seed: int, head: HeadModel, looks:
     }
 
 
-def camera_truth(common: dict[str, Any], m: Moment, *, rig: Rig, sensor_id: str, id_buffer: np.ndarray | None,
+def camera_truth(common: dict[str, Any], *, rig: Rig, sensor_id: str, id_buffer: np.ndarray | None,
                  led_on: bool, latency_ns: int) -> dict[str, Any]:
     """``common`` plus this sensor's per-image truth (a new dict; ``common`` is not changed)."""
     spec = rig.sensor(sensor_id)
@@ -97,7 +98,7 @@ def camera_truth(common: dict[str, Any], m: Moment, *, rig: Rig, sensor_id: str,
         face_px = int(counts[list(ids.FACE_IDS)].sum())
     else:
         counts, face_px = None, 0
-    any_eye_px = False
+    eye_px = 0
     for e in common["eyes"]:
         pts = np.array([common["eyes"][e]["pupil_centre_mm"], common["eyes"][e]["eyeball_centre_mm"],
                         *common["eye_corners_mm"][e]])
@@ -105,16 +106,24 @@ def camera_truth(common: dict[str, Any], m: Moment, *, rig: Rig, sensor_id: str,
         named = [None if not v else [round(float(a), 4) for a in p] for p, v in zip(uv, ok)]
         view["pupil_px"][e], view["eyeball_px"][e] = named[0], named[1]
         view["eye_corners_px"][e] = named[2:]
-        n_pupil = int(counts[ids.PUPIL[e]]) if counts is not None else 0
-        view["pupil_pixels"][e] = n_pupil
-        if counts is not None and counts[[ids.SCLERA[e], ids.IRIS[e], ids.PUPIL[e]]].sum() > 0:
-            any_eye_px = True
-    if counts is None and common["eyes"]:
-        uv, ok = cam.project(T_cam_table.apply(np.array([common["eyes"][e]["pupil_centre_mm"] for e in common["eyes"]])))
-        inside = ok & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
-        any_eye_px = bool(np.any(inside))
-    # Visible means the camera sees the face (an eye, open or under a blinking lid, shows).
-    view["face_visible"] = bool(common["present"] and (any_eye_px or (common["blink"] > 0.5 and face_px > 500)))
+        view["pupil_pixels"][e] = int(counts[ids.PUPIL[e]]) if counts is not None else 0
+        if counts is not None:
+            eye_px += int(counts[ids.IRIS[e]] + counts[ids.PUPIL[e]])
+    facing = None
+    visible = False
+    if common["present"] and common["head"] is not None:
+        fwd = np.array(common["head"]["R"])[:, 0]
+        to_cam = spec.T_table_sensor.t - np.array(common["head"]["t_mm"])
+        facing = float(np.degrees(np.arccos(np.clip(fwd @ to_cam / np.linalg.norm(to_cam), -1.0, 1.0))))
+        if counts is not None:
+            # Visible: the face turns toward the camera and an iris shows (or the lids, mid-blink).
+            visible = facing < 75.0 and (eye_px >= 10 or (common["blink"] > 0.5 and face_px > 500))
+        else:
+            uv, ok = cam.project(T_cam_table.apply(np.array([common["eyes"][e]["pupil_centre_mm"] for e in common["eyes"]])))
+            inside = ok & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+            visible = facing < 75.0 and bool(np.any(inside))
+    view["face_visible"] = bool(visible)
+    view["facing_deg"] = None if facing is None else round(facing, 4)
     view["face_pixels"] = face_px
     view["id_legend"] = {str(k): v for k, v in ids.LEGEND.items()} | {
         str(ids.OBJECT_BASE + i): o for i, o in enumerate(common["objects"])}

@@ -1,4 +1,10 @@
-"""One twin table: scenario timeline + renderer + truth, producing every sensor's frame of an instant."""
+"""One twin table: scenario timeline + renderer + truth, producing every sensor's frame of an instant.
+
+Depth for the depth units comes from the renderer's z buffer through :func:`simulate_depth`:
+noise grows with the square of depth as in a stereo pair (sigma_z = z^2 sigma_d / (f b)), pixels at
+depth edges drop out (the matcher fails across occlusion boundaries, with ragged borders), a small
+share of random holes appears; out-of-range depths are 0.
+"""
 
 from __future__ import annotations
 
@@ -6,17 +12,40 @@ import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from gazetable.core.rig import Rig
 from gazetable.core.types import Frame
-from gazetable.drivers.twin.depthsim import simulate_depth
 from gazetable.drivers.twin.scenario import Scenario, load_scenario
 from gazetable.drivers.twin.scene import SceneRenderer
 from gazetable.drivers.twin.timeline import Moment, Timeline
 from gazetable.drivers.twin.truth import camera_truth, common_truth
 
 logger = logging.getLogger(__name__)
+
+
+def simulate_depth(z_mm: np.ndarray, *, fx_px: float, rng: np.random.Generator, baseline_mm: float = 75.0,
+                   disparity_sigma_px: float = 0.08, min_mm: float = 200.0, max_mm: float = 8000.0,
+                   edge_jump_mm: float = 40.0, hole_rate: float = 0.004) -> np.ndarray:
+    """uint16 depth (mm) from float camera z (mm, 0 = nothing rendered)."""
+    z = np.asarray(z_mm, dtype=np.float32)
+    valid = (z >= min_mm) & (z <= max_mm)
+    sigma = (z * z) * (disparity_sigma_px / (fx_px * baseline_mm))
+    noisy = z + rng.standard_normal(z.shape, dtype=np.float32) * sigma
+    # Depth discontinuities: the max-min over a 3x3 window exceeds the jump.
+    zmax = cv2.dilate(z, np.ones((3, 3), np.uint8))
+    zmin = cv2.erode(np.where(valid, z, 1e6).astype(np.float32), np.ones((3, 3), np.uint8))
+    edge = (zmax - zmin) > edge_jump_mm
+    # Ragged borders: widen the edge band by a random 0-2 px.
+    wide = cv2.dilate(edge.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    edge |= wide & (rng.random(z.shape) < 0.5)
+    holes = rng.random(z.shape) < hole_rate
+    keep = valid & ~edge & ~holes
+    out = np.zeros(z.shape, np.uint16)
+    out[keep] = np.clip(np.rint(noisy[keep]), 1, 65535).astype(np.uint16)
+    return out
+
 
 DEFAULT_LATENCY_MS = {"face_right": 45.0, "face_centre": 38.0, "face_left": 52.0, "oak_child": 70.0, "oak_table": 66.0}
 
@@ -66,7 +95,7 @@ class TwinWorld:
             depth = None
             if spec.has_depth and z is not None:
                 depth = simulate_depth(z, fx_px=spec.camera.fx, rng=self._rng)
-            truth = camera_truth(common, m, rig=self.rig, sensor_id=sid, id_buffer=idb,
+            truth = camera_truth(common, rig=self.rig, sensor_id=sid, id_buffer=idb,
                                  led_on=m.state.led_on.get(sid, False), latency_ns=self.latency_ns[sid])
             out.append(SensorRender(sid, img, depth, truth, self.latency_ns[sid]))
         return out

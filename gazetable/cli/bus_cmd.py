@@ -7,7 +7,7 @@ import logging
 import queue
 import sys
 import time
-from typing import Any, Optional
+from typing import Any
 
 import typer
 import zenoh

@@ -91,8 +91,8 @@ def twin_capture(rig: Rig, spec: BoardSpec, dst: Path, *, seed: int, kinds: tupl
     tex = BoardTexture.charuco(squares_x=spec.squares_x, squares_y=spec.squares_y, square_mm=spec.square_mm,
                                marker_mm=spec.marker_mm, dictionary=spec.dictionary)
     plan = [(p.view_id, p.T_table_board) for p in capture_plan(spec, child_eye_mm=rig.child_eye_mm, seed=seed)]
-    if "robot" in kinds and "robot" in rig.targets:  # board against the robot's face, tilted up 40 deg
-        R = seat_pose(spec, centre_mm=np.zeros(3), tilt_back_deg=-40.0, yaw_deg=180.0).R
+    if "robot" in kinds and "robot" in rig.targets:  # board against the robot's face, face tilted up 40 deg
+        R = seat_pose(spec, centre_mm=np.zeros(3), tilt_back_deg=40.0, yaw_deg=180.0).R
         centre = rig.targets["robot"].position_mm - 90.0 * R[:, 2]
         plan.append(("robot", Pose(R, centre - R @ [spec.width_mm / 2, spec.height_mm / 2, 0.0])))
     todo = [(vid, T) for vid, T in plan if any(vid == k or vid.startswith(k + "_") for k in kinds)]

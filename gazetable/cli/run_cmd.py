@@ -57,7 +57,8 @@ def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, lis
     return dashboard, [DashboardStage(dashboard)]
 
 
-def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None) -> WebHandle | None:
+def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None,
+              inbox: Any = None) -> WebHandle | None:
     """The web hook: FastAPI (and the proxied dashboard) via ``gazetable.cli.web_cmd.start_web``.
 
     Without a dashboard the API's live state comes from :meth:`Daemon.status`. Returns ``None``
@@ -66,8 +67,37 @@ def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = 
     web = _web_module()
     if web is None:
         return None
-    url, stop = web.start_web(config, store, dashboard if dashboard is not None else daemon.status, daemon.rig)
+    from gazetable.web.models import Controls
+
+    controls = Controls(on_session_start=lambda sid, code, _video: daemon.attach_session(sid, code),
+                        on_session_stop=daemon.detach_session,
+                        on_marker=inbox.put_marker if inbox is not None else None,
+                        on_object_label=_label_hook(daemon))
+    if dashboard is not None:  # the dashboard's own panels use the same hooks
+        dashboard.controls = _merge_controls(dashboard.controls, controls)
+    url, stop = web.start_web(config, store, dashboard if dashboard is not None else daemon.status, daemon.rig,
+                              controls=controls)
     return WebHandle(url, stop)
+
+
+def _label_hook(daemon: Daemon) -> Callable[[str, str], None] | None:
+    """Therapist labels reach the objects stage (which keeps them across frames)."""
+    stage = next((s for s in daemon.pipeline.stages if hasattr(s, "set_label")), None)
+    return stage.set_label if stage is not None else None
+
+
+def _merge_controls(first: Any, second: Any) -> Any:
+    """Hooks of ``second`` where ``first`` has none, and both where both have one."""
+    import dataclasses
+
+    def both(a: Any, b: Any) -> Any:
+        if a is None or b is None:
+            return a or b
+        return lambda *args: (a(*args), b(*args))
+    if first is None:
+        return second
+    return dataclasses.replace(first, **{f.name: both(getattr(first, f.name), getattr(second, f.name))
+                                         for f in dataclasses.fields(second)})
 
 
 def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | None], inbox: Any = None) -> Any:
@@ -92,6 +122,22 @@ def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | Non
         return on
     return TableBus(bus_cfg, on_cue=keep(store.add_cue, inbox.put_cue if inbox is not None else None),
                     on_marker=keep(store.add_marker, inbox.put_marker if inbox is not None else None)).open()
+
+
+def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = None, bus: Any = None) -> Any:
+    """The serial event box: its markers go to the store (running session), the episode stage and the bus."""
+    from gazetable.drivers.eventbox import EventBox
+
+    assert config.eventbox is not None
+
+    def on_marker(marker: Any) -> None:
+        if daemon.session_id is not None:
+            store.add_marker(daemon.session_id, marker)
+        if inbox is not None:
+            inbox.put_marker(marker)
+        if bus is not None:
+            bus.publish_marker(marker)
+    return EventBox(config.eventbox.url, on_marker=on_marker, baudrate=config.eventbox.baudrate).start()
 
 
 def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,
@@ -131,8 +177,12 @@ def serve(config: Config, *, duration_s: float | None = None, with_web: bool = F
                 sinks += dash_sinks
             daemon = make_daemon(config, store=store, before=before, sinks=sinks, close_store=False)
             holder["d"] = daemon
+            if config.eventbox is not None:
+                box = open_eventbox(config, store=store, daemon=daemon, inbox=inbox,
+                                    bus=bus if with_bus else None)
+                stack.callback(box.stop)
             if with_web:
-                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard)
+                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox)
                 if handle is not None:
                     web_stops_dashboard = True
                     stack.callback(handle.stop)
@@ -166,17 +216,46 @@ def register(app: typer.Typer) -> None:
 
     @app.command("demo")
     def demo(replay: Optional[Path] = typer.Option(None, "--replay", help="Replay this session folder instead of the twin."),
+             live: bool = typer.Option(False, "--live", help="Render the twin live instead of looping a pre-rendered session."),
+             scenario: str = typer.Option("demo", "--scenario", help="Twin scenario to pre-render and loop."),
+             seed: int = typer.Option(0, "--seed", help="Twin seed."),
              config_file: Optional[Path] = typer.Option(None, "--config", "-c", help="Config TOML (data dir, web, zenoh)."),
              seconds: Optional[float] = typer.Option(None, "--seconds", help="Stop after this long."),
              no_analysis: bool = typer.Option(False, "--no-analysis", help="Capture and store only."),
              log_level: str = typer.Option("INFO", "--log-level")) -> None:
-        """Run on the synthetic twin table (or a replayed session) with the dashboard."""
+        """Run on the synthetic twin table with the dashboard.
+
+        By default the twin scenario is pre-rendered once into the data directory (cached) and
+        looped at its recorded 30 fps: two cores cannot render five sensors live beside the pipeline.
+        """
         _setup_logging(log_level)
         cfg = _load(config_file)
+        if replay is None and not live:
+            if not twin_available():
+                typer.echo("gazetable demo: the twin is not installed in this build; "
+                           "run `gazetable demo --replay SESSION_DIR` with a recorded session", err=True)
+                raise typer.Exit(2)
+            replay = _cached_twin(cfg, scenario=scenario, seed=seed)
         if replay is not None:
             cfg = replay_config(cfg, replay, loop=True)
-        elif not twin_available():
-            typer.echo("gazetable demo: the twin device is not installed in this build; "
-                       "run `gazetable demo --replay SESSION_DIR` with a recorded session", err=True)
-            raise typer.Exit(2)
         raise typer.Exit(serve(cfg, duration_s=seconds, with_web=True, with_bus=True, with_analysis=not no_analysis))
+
+
+def _cached_twin(cfg: Config, *, scenario: str, seed: int) -> Path:
+    """The pre-rendered twin session for the demo (rendered on first use, with a progress bar)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from gazetable.drivers.twin.scenario import ScenarioError
+    from gazetable.drivers.twin.session import cached_session
+
+    rig = cfg.load_rig()
+    with Progress(TextColumn(f"pre-rendering twin scenario [bold]{scenario}[/] (once; cached)"), BarColumn(),
+                  MofNCompleteColumn(), TimeRemainingColumn(), transient=True, console=Console(stderr=True)) as bar:
+        task = bar.add_task("render", total=None)
+        try:
+            return cached_session(scenario, rig=rig, seed=seed, cache_dir=cfg.data_dir / "twin_cache",
+                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+        except (ScenarioError, ValueError, OSError) as exc:
+            typer.echo(f"gazetable demo: cannot pre-render the twin: {exc}", err=True)
+            raise typer.Exit(2) from None

@@ -6,11 +6,12 @@ import logging
 from pathlib import Path
 
 import typer
+from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from gazetable.core.rig import RigError, default_rig, load_rig
 from gazetable.drivers.twin.scenario import ScenarioError, load_scenario, scenario_names
-from gazetable.drivers.twin.session import render_session
+from gazetable.drivers.twin.session import cached_session, render_session
 
 logger = logging.getLogger(__name__)
 app = typer.Typer(help="The synthetic table (twin): rendered sensors with exact ground truth.",
@@ -47,7 +48,7 @@ def render_cmd(
         typer.echo(f"error: --codec {codec!r}: expected MJPG or FFV1", err=True)
         raise typer.Exit(2)
     with Progress(TextColumn(f"[bold]{sc.name}[/] seed {seed}"), BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn()) as bar:
+                  TimeRemainingColumn(), console=Console(stderr=True)) as bar:
         task = bar.add_task("render", total=None)
 
         def progress(done: int, total: int) -> None:
@@ -72,3 +73,28 @@ def scenarios_cmd(rig: Path = typer.Option(None, help="Rig file to validate agai
             typer.echo(f"{name:14s} {sc.duration_s:5.0f} s  {sc.description}")
         except ScenarioError as exc:
             typer.echo(f"{name:14s} invalid for this rig: {exc}")
+
+
+@app.command("cache")
+def cache_cmd(
+    scenario: str = typer.Argument("demo", help="Scenario name or .toml file."),
+    seed: int = typer.Option(0, help="Seed."),
+    seconds: float = typer.Option(None, help="Length (default: the scenario's)."),
+    fps: float = typer.Option(None, help="Frames per second (default: the scenario's)."),
+    rig: Path = typer.Option(None, help="Rig file (default: built-in)."),
+) -> None:
+    """Pre-render SCENARIO once into the data directory (reused while nothing changed); print its folder.
+
+    E.g. ``gazetable demo --replay "$(gazetable twin cache demo)"`` loops a pre-rendered demo.
+    """
+    r = _rig(rig)
+    with Progress(TextColumn(f"[bold]{scenario}[/] seed {seed} (cached)"), BarColumn(), MofNCompleteColumn(),
+                  TimeRemainingColumn(), transient=True, console=Console(stderr=True)) as bar:
+        task = bar.add_task("render", total=None)
+        try:
+            path = cached_session(scenario, rig=r, seed=seed, seconds=seconds, fps=fps,
+                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+        except (ScenarioError, ValueError, OSError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(2)
+    typer.echo(str(path))

@@ -8,20 +8,92 @@
 - joint_attention: after a cue naming a target, whether a fixation on it starts within
   ``window_s`` (5 s), with the latency from the cue. A success is a confirmed fixation (the
   prior learns from it); so is a fixation a therapist's ``reward`` marker confirms.
+
+Captions (item 6, seed 000's point): a short sentence per fixation ("the red ball on your
+left") from a template table another language can replace (a JSON object of format strings).
+Side words are from the child's point of view (the table frame's +y is the child's left).
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import string
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Mapping
 
 from gazetable.core.types import ELSEWHERE, AttentionEstimate, Cue, Episode, Marker, TableObject
-from gazetable.service.attention.captions import CaptionTemplates
 
 logger = logging.getLogger(__name__)
 
 EYE_CONTACT_TARGETS = ("robot", "therapist")
+
+ENGLISH: dict[str, str] = {
+    "object": "the {label} {where}",
+    "robot": "the robot",
+    "therapist": "the therapist",
+    "area": "the {label}",
+    "elsewhere": "somewhere else",
+    "left": "on your left",
+    "right": "on your right",
+    "near": "near you",
+    "far": "in front of you",
+    "centre": "in the middle",
+}
+REQUIRED = tuple(ENGLISH)
+
+
+class CaptionTemplates:
+    """Validated templates: every key present, only known placeholders."""
+
+    def __init__(self, table: Mapping[str, str] | None = None, *, source: str = "<templates>") -> None:
+        t = dict(ENGLISH if table is None else table)
+        missing = [k for k in REQUIRED if k not in t]
+        if missing:
+            raise ValueError(f"{source}: caption templates lack {missing}")
+        for k, v in t.items():
+            if not isinstance(v, str):
+                raise ValueError(f"{source}.{k}: expected a string, got {type(v).__name__}")
+            names = {f for _, f, _, _ in string.Formatter().parse(v) if f}
+            if not names <= {"label", "where"}:
+                raise ValueError(f"{source}.{k}: unknown placeholder(s) {sorted(names - {'label', 'where'})}")
+        self.table = t
+
+    @staticmethod
+    def from_json(path: str | Path) -> "CaptionTemplates":
+        p = Path(path)
+        try:
+            data = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{p}: cannot read caption templates: {exc}") from None
+        if not isinstance(data, dict):
+            raise ValueError(f"{p}: expected a JSON object of templates")
+        return CaptionTemplates(data, source=str(p))
+
+    def where(self, obj: TableObject) -> str:
+        x, y, _ = obj.centroid_mm
+        if y > 120.0:
+            return self.table["left"]
+        if y < -120.0:
+            return self.table["right"]
+        if x < -350.0:
+            return self.table["near"]
+        return self.table["far"] if x > 150.0 else self.table["centre"]
+
+    def caption(self, target_id: str, objects: Mapping[str, TableObject]) -> str:
+        """The sentence for a target id (object id, ``robot``, ``therapist``, an area, elsewhere)."""
+        if target_id == ELSEWHERE:
+            return self.table["elsewhere"]
+        obj = objects.get(target_id)
+        if obj is None:
+            return self.table.get(target_id, target_id)
+        if obj.kind in ("robot", "therapist"):
+            return self.table[obj.kind]
+        if obj.kind == "area":
+            return self.table["area"].format(label=obj.label, where="")
+        return self.table["object"].format(label=obj.label, where=self.where(obj)).strip()
+
 
 
 @dataclass(slots=True)
@@ -69,7 +141,7 @@ class EpisodeTracker:
             self._last_fix = (run.target, end_ns)
         return [Episode(kind, run.target, run.start_ns, end_ns, dur / 1e9, mean_p, caption=cap)]
 
-    def _fixation_started(self, target: str, start_ns: int) -> list[Episode]:
+    def _fixation_started(self, target: str, start_ns: int, objects: Mapping[str, TableObject]) -> list[Episode]:
         """Joint attention: the first fixation on a cued target inside the window succeeds."""
         out = []
         for cue in list(self._cues):
@@ -77,7 +149,7 @@ class EpisodeTracker:
                 lat = (start_ns - cue.t_ns) / 1e9
                 out.append(Episode("joint_attention", target, cue.t_ns, start_ns, lat, 1.0,
                                    cue_id=cue.cue_id or None, latency_s=lat, success=True,
-                                   caption=self.templates.caption(target, {})))
+                                   caption=self.templates.caption(target, objects)))
                 self._cues.remove(cue)
                 if self.confirm is not None:
                     self.confirm(target)
@@ -126,7 +198,7 @@ class EpisodeTracker:
         if cur is None:
             self._cur = _Run(cand or ELSEWHERE, t_ns, t_ns, [est.map_probability])
             if self._cur.target != ELSEWHERE:
-                out += self._fixation_started(self._cur.target, t_ns)
+                out += self._fixation_started(self._cur.target, t_ns, objects)
             return out
         if cand is None:  # nobody above enter_p: hold the current target while it stays >= exit_p
             cand = cur.target if est.posterior.get(cur.target, 0.0) >= self.exit_p else ELSEWHERE
@@ -145,7 +217,7 @@ class EpisodeTracker:
             out += self._close(cur, p.start_ns, objects)
             self._cur, self._pending = p, None
             if self._kind(p.target) != "look_away":
-                out += self._fixation_started(p.target, p.start_ns)
+                out += self._fixation_started(p.target, p.start_ns, objects)
         return out
 
     def flush(self, t_ns: int, objects: Mapping[str, TableObject]) -> list[Episode]:

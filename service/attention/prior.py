@@ -18,7 +18,7 @@ logger = logging.getLogger(__name__)
 
 PRIOR_KEY = "object_prior"
 _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-size (~28 %)
-_REG = 1.5  # covariance floor in scaled units (tuned on the trials bench), keeps EM stable on few samples
+_REG = 3.0  # covariance floor in scaled units (tuned on the trials bench), keeps EM stable on few samples
 
 
 class PriorStore(Protocol):
@@ -81,7 +81,7 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: i
 class ObjectPrior:
     """The learned prior of one child: samples, the fitted mixture, shrinkage to uniform."""
 
-    def __init__(self, *, components: int = 3, shrink_samples: float = 1.0, max_samples: int = 500) -> None:
+    def __init__(self, *, components: int = 3, shrink_samples: float = 0.5, max_samples: int = 500) -> None:
         self.components = components
         self.shrink_samples = shrink_samples
         self.max_samples = max_samples

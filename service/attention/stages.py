@@ -17,7 +17,7 @@ from gazetable.core.rig import Rig, SensorSpec
 from gazetable.core.types import ELSEWHERE, AttentionEstimate, FrameSet, TableObject, vec3
 from gazetable.service.attention.episodes import EpisodeTracker
 from gazetable.service.attention.events import EventInbox
-from gazetable.service.attention.heatmap import mean_in_boxes, saliency_map
+from gazetable.service.attention.heatmap import attention_heatmap, mean_in_boxes, saliency_map
 from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, posterior
 from gazetable.service.attention.prior import PriorBook, features
 from gazetable.service.attention.table import TablePlane, segment_objects, table_points
@@ -36,6 +36,19 @@ def static_targets(rig: Rig, t_ns: int) -> list[TableObject]:
         ext = np.asarray(t.size_mm, dtype=float)
         out.append(TableObject(t.target_id, t.label or t.target_id, vec3(t.position_mm), vec3(ext), (0.0, 0.0),
                                float(np.linalg.norm(ext)), t_ns, t.kind if t.kind != "object" else "area"))
+    return out
+
+
+def object_mass(points_mm: np.ndarray, weights: np.ndarray, objs: list[TableObject], *,
+                margin_mm: float = 10.0) -> dict[str, float]:
+    """Per-target share of the map's attention weight inside its extent box (seed 000's mass)."""
+    total = float(weights.sum())
+    out: dict[str, float] = {}
+    for o in objs:  # a few targets; each test is vectorised over the points
+        lo = np.asarray(o.centroid_mm) - np.asarray(o.extent_mm) / 2 - margin_mm
+        hi = np.asarray(o.centroid_mm) + np.asarray(o.extent_mm) / 2 + margin_mm
+        inside = np.all((points_mm >= lo) & (points_mm <= hi), axis=1)
+        out[o.object_id] = float(weights[inside].sum()) / total if total > 0 else 0.0
     return out
 
 
@@ -113,14 +126,17 @@ class AttentionStage:
     name = "attention"
 
     def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
-                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 5.0,
-                 map_voxel_mm: float = 6.0) -> None:
+                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 2.0,
+                 map_voxel_mm: float = 6.0, heatmap_sensor: str | None = None,
+                 table_margin_mm: float = 8.0) -> None:
         self.priors = priors or PriorBook()
         self.model = model
         self.saliency_sensor = saliency_sensor
         self.epsilon_deg, self.theta_deg = epsilon_deg, theta_deg
         self.map_voxel_mm = map_voxel_mm  # occluders must be 2 voxels nearer (see visibility.gap_mm)
         self.errors = 0
+        self.table_margin_mm = table_margin_mm
+        self.heatmap_sensor = heatmap_sensor  # e.g. "oak_table": a per-frame heatmap for the dashboard
 
     def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject]) -> np.ndarray:
         spec = _depth_sensor(rig, "table_depth", self.saliency_sensor)
@@ -137,6 +153,13 @@ class AttentionStage:
         s = mean_in_boxes(sal, boxes)
         s[~front | (s <= 0)] = float(sal.mean())  # out of the top view (robot, therapist): neutral
         return s
+
+    def _heatmap(self, frameset: FrameSet, rig: Rig, pts: np.ndarray, w: np.ndarray) -> np.ndarray:
+        spec = rig.sensor(self.heatmap_sensor)
+        f = frameset.frames.get(spec.sensor_id)
+        img = f.image if f is not None and f.image is not None and f.image.ndim == 3 else None
+        cam = spec.camera if img is None else spec.camera.scaled(img.shape[1], img.shape[0])
+        return attention_heatmap(pts, w, cam, spec.T_table_sensor, image_bgr=img)
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         t_ns = frameset.t_ref_ns
@@ -157,12 +180,21 @@ class AttentionStage:
             est = posterior(ctx.gaze, ts, model=self.model)
             ctx.extras["attention_reason"] = "ok" if est.map_target != ELSEWHERE else "elsewhere"
             pts = ctx.extras.get("map_points_mm")
+            if isinstance(pts, np.ndarray) and pts.size:
+                # the table top is background: only points above it carry attention
+                n_, d_ = np.asarray(ctx.rig.table_plane[:3]), float(ctx.rig.table_plane[3])
+                pts = pts[pts @ n_ + d_ > self.table_margin_mm]
             if isinstance(pts, np.ndarray) and pts.size and ctx.gaze is not None and est.map_target != ELSEWHERE:
                 sh, _ = self.model.sigma_deg(ctx.gaze.head_yaw_deg)
-                ctx.extras["map_weights"] = attended_points(
+                w = attended_points(
                     pts, np.asarray(ctx.gaze.origin_mm), np.asarray(ctx.gaze.direction),
                     epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
                     gap_mm=2.0 * self.map_voxel_mm)
+                ctx.extras["attention_points_mm"] = pts  # the points ``map_weights`` belong to
+                ctx.extras["map_weights"] = w
+                ctx.extras["attention_mass"] = object_mass(pts, w, objs)
+                if self.heatmap_sensor is not None:
+                    ctx.extras["attention_heatmap"] = self._heatmap(frameset, ctx.rig, pts, w)
         except Exception as exc:  # noqa: BLE001 - the issue: bad input gives "elsewhere", never an exception
             self.errors += 1
             if self.errors == 1 or self.errors % 100 == 0:

@@ -129,14 +129,15 @@ def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarr
     # knight moves make it a 5x5 chamfer: within ~2 % of Euclidean instead of 8 % (octagonal)
     knight = np.array([[0, 1, 0, 1, 0], [1, 0, 0, 0, 1], [0, 0, 0, 0, 0], [1, 0, 0, 0, 1], [0, 1, 0, 1, 0]], np.uint8)
     reach = int(math.ceil(tan_t * depth_span / h)) + 1
-    for _ in range(reach):
+    for it in range(reach):
         e_ax = cv2.erode(F, cross, borderType=cv2.BORDER_CONSTANT, borderValue=1e9) + c_axis
         e_dg = cv2.erode(F, square, borderType=cv2.BORDER_CONSTANT, borderValue=1e9) + c_diag
         e_kn = cv2.erode(F, knight, borderType=cv2.BORDER_CONSTANT, borderValue=1e9) + c_knight
         F_new = np.minimum(np.minimum(F, e_kn), np.minimum(e_ax, e_dg))
-        if np.array_equal(F_new, F):
-            break
+        done = it % 8 == 7 and np.array_equal(F_new, F)  # converged early (short depth range)
         F = F_new
+        if done:
+            break
     Ff = F.reshape(-1)
     fx, fy = f1, f2
     env = ((1 - fx) * (1 - fy) * Ff[base] + (1 - fx) * fy * Ff[base + 1]

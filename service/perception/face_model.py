@@ -29,8 +29,10 @@ EYE_LIDS = np.array([[386, 374], [159, 145]])
 IRIS_CENTRE = np.array([473, 468])
 IRIS_RING = np.array([[474, 475, 476, 477], [469, 470, 471, 472]])
 NOSE_BRIDGE = 168
-# Points that move little with expression: eye corners, nose, forehead, cheekbones, chin.
-RIGID_POINTS = np.array([33, 133, 362, 263, 168, 6, 197, 195, 5, 4, 1, 10, 151, 9, 8, 234, 454,
+# Points that move little with expression or gaze: nose, forehead, cheekbones, face sides, chin.
+# Not the eye corners: MediaPipe moves them with the lids, and the lids follow vertical gaze, so
+# with them the head's pitch (and every gaze angle measured in the head) drifted with the eyes.
+RIGID_POINTS = np.array([168, 6, 197, 195, 5, 4, 1, 10, 151, 9, 8, 234, 454,
                          127, 356, 93, 323, 152, 199, 175, 50, 280, 116, 345, 123, 352, 98, 327])
 
 # Canonical (x = subject's left, y up, z out of the face) -> head (x fwd, y left, z up).

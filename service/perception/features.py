@@ -15,6 +15,7 @@ from gazetable.calibration.gaze_model import EyeSide, GazeSample, angles_from_he
 from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
 from gazetable.core.types import FaceObservation
+from gazetable.service.perception.face_model import EYE_CORNERS
 
 logger = logging.getLogger(__name__)
 
@@ -54,7 +55,7 @@ def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_wid
                      closed_below: float = 0.2, camera: CameraModel | None = None) -> list[EyeFeature]:
     """The usable eyes of ``obs``: pupil from ``eye_centres`` (Eq. 1 / mix) or ``iris`` landmarks.
 
-    With ``camera`` the corners and pupil are first frontalised into the head frame (see
+    With ``camera`` the horizontal feature is measured frontalised into the head frame (see
     :func:`frontalise`); without it Eq. (2) runs on the image pixels as in the paper.
     Confidence grows with openness and apparent eye width (a foreshortened far eye counts less);
     eyes that are missing, closed or not finite are left out.
@@ -82,7 +83,12 @@ def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_wid
             # Eq. (2) in the face plane seen from the front: (y, z) of the head frame, with the
             # image-like axes (x right = the child's left as a camera in front sees it, y down).
             to2d = lambda q: np.array([q[..., 1], -q[..., 2]]).T  # noqa: E731
-            h, v, _ = eye_features(to2d(c3[0]), to2d(c3[1]), to2d(p3), eye=side)
+            h, _, _ = eye_features(to2d(c3[0]), to2d(c3[1]), to2d(p3), eye=side)
+            # Vertical stays in the image as in the paper, against the corner landmarks: on the twin
+            # its correlation with the true eye pitch was 0.80 so, 0.68 against the model's corners
+            # and ~0 frontalised (a millimetre of head-pose translation is ~0.05 L of v).
+            lm_corners = obs.landmarks_px[EYE_CORNERS[e]] if obs.landmarks_px.shape[0] >= 468 else corners
+            _, v, _ = eye_features(lm_corners[0], lm_corners[1], p, eye=side)
         else:
             h, v, _ = eye_features(corners[0], corners[1], p, eye=side)
         if not (np.isfinite(h) and np.isfinite(v)) or width < 4.0:

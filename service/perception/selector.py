@@ -71,7 +71,9 @@ class CameraSelector:
         if self.phase != "tracking" or self.chosen is None:
             return False
         obs = faces.get(self.chosen)
-        return obs is None or obs.frontalness_deg > self.limit_deg(self.chosen)
+        if obs is None:
+            return True
+        return obs.frontalness_deg > self.limit_deg(self.chosen)
 
     def update(self, faces: Mapping[str, FaceObservation], *, ran: tuple[str, ...] | list[str] = ()
                ) -> tuple[str | None, str]:

@@ -31,7 +31,8 @@ def test_stages_find_the_looked_at_object_and_score_joint_attention(tmp_path):
     try:
         priors = PriorBook(store)
         inbox = EventInbox()
-        stages = [ObjectsStage(), MapStage(voxel_mm=10.0, stride=6), AttentionStage(priors=priors),
+        stages = [ObjectsStage(), MapStage(voxel_mm=10.0, stride=6),
+                  AttentionStage(priors=priors, map_voxel_mm=10.0, heatmap_sensor="oak_table"),
                   EpisodeStage(inbox=inbox, priors=priors)]
         twin = ObservationTwin(RIG, seed=1, noise=NoiseModel(mae_h_deg=(1.0, 1.5, 2.0), mae_v_deg=(1.0, 1.5, 2.0)))
         episodes, maps = [], []
@@ -59,6 +60,10 @@ def test_stages_find_the_looked_at_object_and_score_joint_attention(tmp_path):
         stored = json.loads(store.get_child_param("C007", PRIOR_KEY))
         assert len(stored["samples"]) == 1  # the confirmed fixation taught the prior
         assert "map_weights" in ctx.extras and float(ctx.extras["map_weights"].max()) > 0
+        mass = ctx.extras["attention_mass"]
+        assert max(mass, key=mass.get) == red_id  # the looked-at object holds the most attention
+        hm = ctx.extras["attention_heatmap"]
+        assert hm.shape == depth.shape and float(hm.max()) == 1.0
         # bad input: NaN gaze, ray from inside the head pointing away: elsewhere, low confidence
         for bad in (GazeRay(2 * 10**9, (np.nan, 0.0, 0.0), (1.0, 0.0, 0.0), 0.9, "cam"),
                     GazeRay(2 * 10**9, tuple(RIG.child_eye_mm), (-1.0, 0.0, 0.0), 0.9, "cam")):

@@ -21,7 +21,7 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def twin_images(tmp_path_factory) -> Path:
     dst = tmp_path_factory.mktemp("twin") / "images"
-    return calibrate_cmd.twin_capture(default_rig(), BoardSpec(), dst, seed=0, kinds=("table", "seat"))
+    return calibrate_cmd.twin_capture(default_rig(), BoardSpec(), dst, seed=0, kinds=("table", "seat", "robot"))
 
 
 def _ok(result) -> str:
@@ -65,6 +65,9 @@ def test_guided_run_resumes_and_writes_a_usable_rig(tmp_path, twin_images) -> No
     for sid, s in truth.sensors.items():
         assert np.linalg.norm(rig.sensors[sid].T_table_sensor.t - s.T_table_sensor.t) < 20.0, sid
         assert rig.sensors[sid].rms_px < 1.5 and rig.sensors[sid].date
+    # The board held against the robot's face located the robot's head.
+    assert "robot:" in out and "measured" in out
+    assert np.linalg.norm(rig.targets["robot"].position_mm - truth.targets["robot"].position_mm) < 30.0
     out = _ok(runner.invoke(app, ["calibrate", "run", "--work", str(work), "--from", str(twin_images)]))
     assert "extrinsics: done earlier" in out and "targets: done earlier" in out
 

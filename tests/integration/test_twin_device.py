@@ -122,3 +122,14 @@ def test_render_session_replays_with_truth(tmp_path: Path) -> None:
     assert float(np.mean(np.abs(f.image.astype(int) - live.image.astype(int)))) < 4.0
     d = next(f for f in frames if f.sensor_id == "oak_table").depth_mm
     assert d.dtype == np.uint16 and (d > 0).mean() > 0.8
+
+
+def test_cached_session_renders_once(tmp_path: Path) -> None:
+    from gazetable.drivers.twin.session import cached_session
+    a = cached_session("cue_reactive", rig=RIG, seed=1, seconds=0.2, fps=5.0, cache_dir=tmp_path)
+    stamp = (a / "manifest.json").stat().st_mtime_ns
+    b = cached_session("cue_reactive", rig=RIG, seed=1, seconds=0.2, fps=5.0, cache_dir=tmp_path)
+    c = cached_session("cue_reactive", rig=RIG, seed=2, seconds=0.2, fps=5.0, cache_dir=tmp_path)
+    assert a == b and (b / "manifest.json").stat().st_mtime_ns == stamp
+    assert c != a and (c / ".complete").is_file()
+    assert not list(tmp_path.glob(".*partial"))

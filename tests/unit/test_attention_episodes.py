@@ -8,8 +8,7 @@ import threading
 import pytest
 
 from gazetable.core.types import ELSEWHERE, AttentionEstimate, Cue, Marker, TableObject
-from gazetable.service.attention.captions import CaptionTemplates
-from gazetable.service.attention.episodes import EpisodeTracker
+from gazetable.service.attention.episodes import CaptionTemplates, EpisodeTracker
 from gazetable.service.attention.events import EventInbox
 
 MS = 1_000_000

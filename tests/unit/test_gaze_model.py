@@ -76,8 +76,10 @@ def test_eye_features_are_roll_and_scale_invariant_and_mirror_between_eyes():
 
 
 def test_default_params_predict_plausible_angles_and_direction_round_trip():
-    th, de = predict_angles_deg(DEFAULT_PARAMS, np.array([0.03, 0.2]), np.array([0.0, 0.1]), "left")
-    assert th[0] == pytest.approx(0.0) and 20 < th[1] < 30 and 10 < de[1] < 20
+    p = DEFAULT_PARAMS
+    th, de = predict_angles_deg(p, np.array([p.a1, p.a1 + 0.17]), np.array([p.b1, p.b1 + 0.1]), "left")
+    assert th[0] == pytest.approx(0.0) and de[0] == pytest.approx(0.0) and 20 < th[1] < 30 and 10 < de[1] < 20
+    assert not p.calibrated and p.offsets("right") == (p.a1, p.b1)
     d = head_direction_from_angles(np.array([10.0, -25.0]), np.array([5.0, -12.0]))
     assert np.allclose(np.linalg.norm(d, axis=-1), 1.0) and d[0, 1] > 0 and d[1, 2] < 0
     t2, d2 = angles_from_head_direction(d)

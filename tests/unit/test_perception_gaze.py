@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gazetable.calibration.gaze_model import DEFAULT_PARAMS, head_direction_from_angles, predict_angles_deg
+from gazetable.calibration.gaze_model import (DEFAULT_PARAMS, eye_features, head_direction_from_angles,
+                                              predict_angles_deg)
 from gazetable.core.geometry import Pose, angle_between_deg, look_at, normalize
 from gazetable.core.rig import default_rig
 from gazetable.core.types import FaceObservation, Frame, FrameSet
+from gazetable.service.perception.face_model import EYE_CORNERS
 from gazetable.service.perception.features import PUPIL_PLANE_MM, calibration_samples, eye_feature_list
 from gazetable.service.perception.gaze_stage import GazeStage
 from gazetable.service.perception.origin import IRIS_DIAMETER_MM, depth_at_head, eq3_backproject, gaze_origin
@@ -54,6 +56,7 @@ def make_obs(T_table_head: Pose, *, openness=(1.0, 1.0), iris=True, sensor=CAM, 
         h, v = FEATURES[side]
         pupils[e] = 0.5 * (n + t) + L * (h * u + v * up)
     lm = np.tile(cam.project(T_cam_head.t[None])[0], (478, 1))
+    lm[EYE_CORNERS] = corners  # the corner landmarks where the corners are
     if iris:
         r_px = cam.fx * IRIS_DIAMETER_MM / 2 / T_cam_head.t[2]
         for centre, ring in ((pupils[0], [474, 475, 476, 477]), (pupils[1], [469, 470, 471, 472])):
@@ -64,9 +67,12 @@ def make_obs(T_table_head: Pose, *, openness=(1.0, 1.0), iris=True, sensor=CAM, 
                            eye_openness=openness)
 
 
-def expected_direction(T_table_head: Pose) -> np.ndarray:
+def expected_direction(T_table_head: Pose, obs: FaceObservation | None = None) -> np.ndarray:
+    """Eq. (2) on FEATURES; with ``obs``, v is re-measured in the image (the stage's vertical)."""
     ds = []
-    for side, (h, v) in FEATURES.items():
+    for e, (side, (h, v)) in enumerate(FEATURES.items()):
+        if obs is not None:
+            v = eye_features(obs.eye_corners_px[e, 0], obs.eye_corners_px[e, 1], obs.eye_centres_px[e], eye=side)[1]
         th, de = predict_angles_deg(DEFAULT_PARAMS, np.array(h), np.array(v), side)
         ds.append(T_table_head.R @ head_direction_from_angles(th, de))
     return normalize(np.mean(ds, axis=0))
@@ -95,10 +101,11 @@ def run(stage: GazeStage, obs: FaceObservation | None, t_ns: int, frames: dict |
 @pytest.mark.parametrize("yaw,frontal", [(0.0, True), (20.0, True), (-30.0, True), (20.0, False)])
 def test_direction_is_the_model_rotated_through_head_pose_and_rig(yaw, frontal):
     T = head_pose_table(yaw)
-    ctx = run(GazeStage(RIG, filter_on=False, frontalise=frontal), make_obs(T, frontal=frontal), 1)
+    obs = make_obs(T, frontal=frontal)
+    ctx = run(GazeStage(RIG, filter_on=False, frontalise=frontal), obs, 1)
     g = ctx.gaze
     assert g.source == "face" and g.sensor_id == CAM and "2 eye(s)" in g.reason
-    assert angle_between_deg(np.array(g.direction), expected_direction(T)) < 0.05
+    assert angle_between_deg(np.array(g.direction), expected_direction(T, obs if frontal else None)) < 0.05
     assert abs(g.head_yaw_deg - yaw) < 1e-6
 
 

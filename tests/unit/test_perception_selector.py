@@ -56,11 +56,15 @@ def test_lost_face_or_pose_past_limit_runs_the_others_in_the_same_frameset():
     ran, chosen, reason = step(sel, {"face_right": 15, "face_left": 60})  # centre lost the face
     assert ran == ["face_centre", "face_right", "face_left"] and chosen == "face_right"
     assert "lost face on face_centre" in reason
-    ran, chosen, _ = step(sel, {"face_right": 24, "face_centre": 30, "face_left": 50})
-    assert chosen == "face_right"  # 24 < default limit 25: stays tracking on one camera
-    assert ran == ["face_right"]
+    for _ in range(3):
+        ran, chosen, _ = step(sel, {"face_right": 24, "face_centre": 30, "face_left": 50})
+        assert chosen == "face_right"  # 24 < default limit 25: stays tracking on one camera
+        assert ran == ["face_right"]
     ran, chosen, reason = step(sel, {"face_right": 35, "face_centre": 6, "face_left": 50})
     assert len(ran) == 3 and chosen == "face_centre" and "limit" in reason
+    # Past every camera's limit: no other view is better, so it stays (and says it is tracking).
+    _, chosen, reason = step(sel, {"face_right": 70, "face_centre": 40, "face_left": 80})
+    assert chosen == "face_centre" and reason == "tracking on face_centre"
 
 
 def test_no_face_anywhere_returns_to_detection_and_says_so():

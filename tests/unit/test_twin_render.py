@@ -61,6 +61,7 @@ def test_truth_is_json_and_names_visible_things(demo: TwinWorld) -> None:
         tr = dict(r.truth)
         idb = tr.pop("id_buffer")
         assert idb.dtype == np.uint16 and idb.shape == r.image.shape[:2]
+        assert np.all(idb != ids.NONE)  # the room encloses every view (only depth is cleared)
         json.dumps(tr)
         assert tr["looked_at"] == "robot" and tr["present"]
         assert tr["sensor_id"] == r.sensor_id
@@ -111,3 +112,28 @@ def test_led_follows_schedule(demo: TwinWorld) -> None:
     px_off = off.image[off.truth["id_buffer"] == ids.LED]
     assert len(px_on) > 10 and px_on[:, 2].mean() > px_off[:, 2].mean() + 80
     assert on.latency_ns > 0
+
+
+def test_textured_board_at_a_pose(demo: TwinWorld) -> None:
+    from gazetable.core.geometry import Pose
+    squares = (np.indices((8, 12)).sum(axis=0) % 2).astype(np.uint8) * 255
+    rgb = np.repeat(np.kron(squares, np.ones((40, 40), np.uint8))[:, :, None], 3, axis=2)
+    m = demo.moment(3.0)
+    # face up, flat on the table (z out of the face = table up), corner at (-300, -200)
+    m.state.board = (Pose(np.diag([1.0, 1.0, 1.0]), np.array([-300.0, -200.0, 1.0])), rgb, (360.0, 240.0))
+    img, idb, _ = demo.renderer.render(m.state, "oak_table")
+    on = idb == ids.BOARD
+    assert on.sum() > 2000
+    grey = img[on].mean(axis=1)
+    assert (grey < 60).mean() > 0.25 and (grey > 120).mean() > 0.25  # both square colours show
+
+
+def test_face_turned_away_is_not_visible() -> None:
+    w = TwinWorld("yaw_sweep", rig=RIG, seed=0, sensor_ids=["face_right", "face_left"])
+    try:
+        right, left = w.render(7.0)  # head yaw 60 toward the child's left: face_right sees its side
+    finally:
+        w.close()
+    assert right.truth["camera"]["facing_deg"] > 90 and not right.truth["camera"]["face_visible"]
+    assert right.truth["camera"]["pupil_pixels"] == {"left": 0, "right": 0}
+    assert left.truth["camera"]["facing_deg"] < 30 and left.truth["camera"]["face_visible"]

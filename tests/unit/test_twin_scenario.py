@@ -70,6 +70,8 @@ def test_yaw_sweep_steps() -> None:
     (GOOD.replace('shape = "box"', 'shape = "cone"'), 6, "objects[0].shape"),
     (GOOD.replace("hold_s = 1.0", "hold_s = -1"), 12, "script[0].hold_s"),
     (GOOD.replace("size_mm = [50, 50, 50]", "size_mm = [50, 50]"), 7, "objects[0].size_mm"),
+    (GOOD.replace("duration_s = 5.0", "duration_s = 5.0\n[child]\nposition_mm = [0, 0, 300]"), 4, "child.position_mm"),
+    (GOOD + "\n[[events]]\nt_s = 9.0\nkind = \"blink\"\n", 15, "events[0].t_s"),
 ])
 def test_bad_scenario_names_line_and_field(bad: str, line: int, field: str) -> None:
     with pytest.raises(ScenarioError) as exc:
