@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gazetable.core.geometry import normalize
+from gazetable.core.camera import CameraModel
+from gazetable.core.geometry import Pose, normalize
 from gazetable.core.rig import Rig
 from gazetable.core.types import GazeRay, TableObject, vec3
 
@@ -152,7 +153,7 @@ class BoxScene:
         self.table_bgr = table_bgr
         self.rng = np.random.default_rng(seed)
 
-    def render(self, camera, T_table_cam, *, depth_noise_mm: float = 0.0,
+    def render(self, camera: CameraModel, T_table_cam: Pose, *, depth_noise_mm: float = 0.0,
                dropout: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(BGR uint8 HxWx3, depth uint16 mm HxW (0 invalid), ids int32 HxW) for one camera."""
         h, w = camera.height, camera.width

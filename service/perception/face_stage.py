@@ -102,9 +102,30 @@ class FaceStage:
         ran: list[str] = []
         first = self.selector.cameras_to_run(available)
         self._run(first, frameset, ctx, notes, ran)
-        if self.selector.needs_others(ctx.faces):
-            self._run([s for s in available if s not in ran], frameset, ctx, notes, ran)
+        chosen = ctx.faces.get(self.selector.chosen) if self.selector.chosen else None
+        predicted = self.predicted_frontalness(chosen) if chosen is not None else {}
+        extra = self.selector.extra_cameras(ctx.faces, predicted, available)
+        self._run([s for s in extra if s not in ran], frameset, ctx, notes, ran)
         ctx.extras["face_cameras_run"] = tuple(ran)
+
+    def predicted_frontalness(self, obs: FaceObservation) -> dict[str, float]:
+        """Each face camera's angle to the head's forward axis, from ``obs``'s pose and the rig."""
+        spec = self.rig.sensors.get(obs.sensor_id)
+        if spec is None:
+            return {}
+        T = spec.T_table_sensor
+        fwd = T.R @ np.asarray(obs.head_R_cam, dtype=np.float64)[:, 0]
+        head = T.apply(np.asarray(obs.head_t_cam_mm, dtype=np.float64))
+        out = {}
+        for sid in self.selector.sensor_ids:
+            other = self.rig.sensors.get(sid)
+            if other is None:
+                continue
+            d = other.T_table_sensor.t - head
+            n = float(np.linalg.norm(d))
+            if n > 1e-6:
+                out[sid] = float(np.degrees(np.arccos(np.clip(fwd @ d / n, -1.0, 1.0))))
+        return out
 
     def _run(self, sensors: list[str], frameset: FrameSet, ctx: FrameContext, notes: dict[str, str],
              ran: list[str]) -> None:

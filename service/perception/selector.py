@@ -1,9 +1,10 @@
 """Seed 002 Section II-D: detection / tracking camera selection with hysteresis.
 
 Detection stage: the face stage runs on every face camera and the best view wins. Tracking
-stage: only the chosen camera runs, until its face is lost or turns past that camera's limit
-(then the other cameras run in the same FrameSet, so no frame is lost to the switch), or a
-periodic check finds another camera clearly better (by ``switch_margin_deg``, so no flapping).
+stage: only the chosen camera runs, until its face is lost (then the others run in the same
+FrameSet, so no frame is lost to the switch) or turns past that camera's limit, or a periodic
+check finds another camera clearly better (by ``switch_margin_deg``, so no flapping); for those
+two, only the cameras the current head pose predicts to be better are run.
 
 Views are scored in degrees of "badness": the head's frontalness to the camera plus penalties
 for a missing eye, a small face and low landmark quality; lower is better.
@@ -48,6 +49,7 @@ class CameraSelector:
     phase: Phase = "detection"
     chosen: str | None = None
     _since_check: int = 0
+    _checked: bool = False
 
     def __post_init__(self) -> None:
         if not self.sensor_ids:
@@ -62,24 +64,40 @@ class CameraSelector:
     def cameras_to_run(self, available: tuple[str, ...] | list[str]) -> list[str]:
         """The cameras the face stage should run first this FrameSet."""
         avail = [s for s in self.sensor_ids if s in available]
-        if self.phase == "tracking" and self.chosen in avail and self._since_check < self.check_period - 1:
+        if self.phase == "tracking" and self.chosen in avail:
             return [self.chosen]  # type: ignore[list-item]
         return avail
 
-    def needs_others(self, faces: Mapping[str, FaceObservation]) -> bool:
-        """After the tracking camera ran: is its view lost or past its limit?"""
+    def extra_cameras(self, faces: Mapping[str, FaceObservation], predicted_deg: Mapping[str, float],
+                      available: tuple[str, ...] | list[str]) -> list[str]:
+        """After the tracking camera ran: which others to run in this same FrameSet.
+
+        All of them when the face was lost. When the head is past the camera's limit, or a
+        periodic check is due, only those the current head pose predicts to see the face more
+        frontally (``predicted_deg``: each camera's angle to the head's forward axis, from the
+        rig) -- by the switch margin for a periodic check -- so a check costs at most the
+        camera(s) the head turns toward, not all of them.
+        """
         if self.phase != "tracking" or self.chosen is None:
-            return False
+            return []
+        others = [s for s in self.sensor_ids if s in available and s != self.chosen and s not in faces]
         obs = faces.get(self.chosen)
         if obs is None:
-            return True
-        return obs.frontalness_deg > self.limit_deg(self.chosen)
+            return others
+        due = self._since_check >= self.check_period - 1
+        past = obs.frontalness_deg > self.limit_deg(self.chosen)
+        if not (due or past):
+            return []
+        self._checked = True
+        margin = 0.0 if past else self.switch_margin_deg
+        return [s for s in others if predicted_deg.get(s, -1.0) < obs.frontalness_deg - margin]
 
     def update(self, faces: Mapping[str, FaceObservation], *, ran: tuple[str, ...] | list[str] = ()
                ) -> tuple[str | None, str]:
         """Choose the camera for this FrameSet from the faces found (``ran``: cameras that ran)."""
-        ran_all = len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
-        self._since_check = 0 if ran_all else self._since_check + 1
+        checked = self._checked or len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
+        self._since_check = 0 if checked else self._since_check + 1
+        self._checked = False
         costs = {sid: view_cost_deg(obs) for sid, obs in faces.items()}
         if not costs:
             prev, self.phase, self.chosen = self.chosen, "detection", None
@@ -102,7 +120,7 @@ class CameraSelector:
         return cur, f"tracking on {cur}"
 
     def reset(self) -> None:
-        self.phase, self.chosen, self._since_check = "detection", None, 0
+        self.phase, self.chosen, self._since_check, self._checked = "detection", None, 0, False
 
 
 class SelectorStage:

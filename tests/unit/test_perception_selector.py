@@ -23,10 +23,10 @@ def step(sel: CameraSelector, views: dict[str, float]) -> tuple[list[str], str |
     """One FrameSet the way the face stage drives the selector: first run, fallback, update."""
     ran = sel.cameras_to_run(list(CAMS))
     faces = {s: obs(s, views[s]) for s in ran if s in views}
-    if sel.needs_others(faces):
-        extra = [s for s in CAMS if s not in ran]
-        ran += extra
-        faces.update({s: obs(s, views[s]) for s in extra if s in views})
+    # The head pose predicts the other views exactly here (the face stage uses the rig).
+    extra = [s for s in sel.extra_cameras(faces, views, list(CAMS)) if s not in ran]
+    ran += extra
+    faces.update({s: obs(s, views[s]) for s in extra if s in views})
     chosen, reason = sel.update(faces, ran=ran)
     return ran, chosen, reason
 
@@ -43,11 +43,14 @@ def test_periodic_check_runs_all_every_period_and_switches_only_when_clearly_bet
     sel = CameraSelector(CAMS, check_period=4, switch_margin_deg=5.0)
     step(sel, {"face_right": 30, "face_centre": 10, "face_left": 50})
     runs = [len(step(sel, {"face_right": 12, "face_centre": 14, "face_left": 50})[0]) for _ in range(8)]
-    assert runs.count(3) == 2 and runs.count(1) == 6  # one full check every 4 FrameSets
-    assert sel.chosen == "face_centre"  # 12 vs 14 deg: within the margin, no flapping
+    # 12 vs 14 deg is within the margin: the checks (every 4th FrameSet) run no other camera.
+    assert runs == [1] * 8 and sel.chosen == "face_centre"
+    runs = []
     for _ in range(4):
-        _, chosen, reason = step(sel, {"face_right": 2, "face_centre": 14, "face_left": 50})
+        ran, chosen, reason = step(sel, {"face_right": 2, "face_centre": 14, "face_left": 50})
+        runs.append(ran)
     assert chosen == "face_right" and "clearly better" in reason
+    assert ["face_centre", "face_right"] in runs and all(len(r) <= 2 for r in runs)  # only the better one ran
 
 
 def test_lost_face_or_pose_past_limit_runs_the_others_in_the_same_frameset():
@@ -61,7 +64,7 @@ def test_lost_face_or_pose_past_limit_runs_the_others_in_the_same_frameset():
         assert chosen == "face_right"  # 24 < default limit 25: stays tracking on one camera
         assert ran == ["face_right"]
     ran, chosen, reason = step(sel, {"face_right": 35, "face_centre": 6, "face_left": 50})
-    assert len(ran) == 3 and chosen == "face_centre" and "limit" in reason
+    assert ran == ["face_right", "face_centre"] and chosen == "face_centre" and "limit" in reason
     # Past every camera's limit: no other view is better, so it stays (and says it is tracking).
     _, chosen, reason = step(sel, {"face_right": 70, "face_centre": 40, "face_left": 80})
     assert chosen == "face_centre" and reason == "tracking on face_centre"
