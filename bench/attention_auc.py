@@ -9,10 +9,17 @@ buffer stands in for them. Gaze rays: the observation twin at seed 002's noise, 
 attended object. The project's own gaze stage is not run here (needs rendered faces).
 
 Only map points above the table plane carry attention (the table top is background, as in the
-attention stage); with the table kept, full ROC/PR were 0.954/0.342 on --quick.
+attention stage); with the table kept, full ROC/PR were 0.954/0.342 on --quick. Occlusion at
+theta 5 deg with per-point object labels (the box each map point lies in, 10 mm margin; the
+stage takes them from its tracked objects), so an object's own faces never shadow it;
+``--no-labels`` shows the old self-shadowing.
 Variants as in seed 000: Gaze (cone + Gaussian weights), Gaze+occlusion, Gaze+occlusion+saliency.
-Score: pixels of the attended object in the table camera's id buffer are positives, all other
-pixels negatives; ROC-AUC by ranks and PR-AUC as average precision, averaged over rays.
+Score: pixels of the attended object in a camera's id buffer are positives, all other pixels
+negatives; ROC-AUC by ranks and PR-AUC as average precision, averaged over rays. Cameras:
+``eye`` (seed 000's egocentric scene camera: 320x240, 90 deg, at the child's eye facing
+the table centre) and ``table`` (default, as before: the rig's top camera, which also sees the parts of the object
+hidden from the child, so occlusion is penalised there for being right); both are printed, the
+JSON is for ``--view``.
 Paper: ROC 0.889 / 0.917 / 0.920, PR 0.230 / 0.395 / 0.408. Goal: ROC >= 0.95, PR >= 0.55.
 """
 
@@ -29,6 +36,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from gazetable.core.camera import CameraModel  # noqa: E402
+from gazetable.core.geometry import look_at  # noqa: E402
 from gazetable.core.rig import default_rig, load_rig  # noqa: E402
 from gazetable.drivers.twin.observation import Box, BoxScene, NoiseModel, ObservationTwin  # noqa: E402
 from gazetable.service.attention.heatmap import attention_heatmap  # noqa: E402
@@ -36,7 +45,7 @@ from gazetable.service.attention.posterior import GazeErrorModel  # noqa: E402
 from gazetable.service.attention.visibility import attended_points  # noqa: E402
 from gazetable.service.attention.voxelmap import VoxelMap  # noqa: E402
 
-THETA_DEG = 2.0  # occluder cone half-angle; 5 deg shadowed whole object sides (ROC 0.939 full run)
+THETA_DEG = 5.0  # occluder cone half-angle (seed 000's default); objects do not occlude themselves (labels)
 TABLE_TOP_MARGIN_MM = 8.0  # map points this close to the table plane carry no attention (as the stage)
 PAPER = {"roc": (0.889, 0.917, 0.920), "pr": (0.230, 0.395, 0.408)}
 COLOURS = [(30, 30, 220), (220, 60, 30), (40, 200, 40), (30, 200, 230), (200, 40, 200), (230, 230, 40)]
@@ -70,6 +79,16 @@ def roc_pr_auc(score: np.ndarray, positive: np.ndarray) -> tuple[float, float]:
     return float(roc), ap
 
 
+def box_labels(pts: np.ndarray, boxes: list[Box], *, margin_mm: float = 10.0) -> np.ndarray:
+    """Per map point the index of the box holding it (as the stage's point_labels), else -1."""
+    lab = np.full(pts.shape[0], -1, dtype=np.int64)
+    for k, b in enumerate(boxes):
+        half = np.asarray(b.size_mm) / 2 + margin_mm
+        inside = np.all(np.abs(pts - np.asarray(b.centre_mm)) <= half, axis=1) & (lab < 0)
+        lab[inside] = k
+    return lab
+
+
 def make_scene(rng: np.random.Generator, eye: np.ndarray) -> tuple[BoxScene, int]:
     boxes = []
     while len(boxes) < 6:
@@ -92,6 +111,8 @@ def main() -> None:
     ap.add_argument("--rig", default=None)
     ap.add_argument("--seed", type=int, default=None, help="one seed; default seeds 0-4")
     ap.add_argument("--rays", type=int, default=4, help="noisy rays per scene")
+    ap.add_argument("--view", choices=("eye", "table"), default="table", help="camera of the JSON figures")
+    ap.add_argument("--no-labels", action="store_true", help="let objects occlude themselves (old behaviour)")
     a = ap.parse_args()
     if a.scenario != "occluders":
         raise SystemExit(f"--scenario {a.scenario!r}: only 'occluders' is defined")
@@ -100,7 +121,8 @@ def main() -> None:
     seeds = [a.seed] if a.seed is not None else ([0] if a.quick else [0, 1, 2, 3, 4])
     n_scenes = 4 if a.quick else 12
     model = GazeErrorModel()
-    res = {k: [] for k in ("gaze", "occl", "full")}
+    res = {(v, k): [] for v in ("eye", "table") for k in ("gaze", "occl", "full")}
+    eye_cam = CameraModel.from_fov(320, 240, 90.0)
     t0 = time.perf_counter()
     for seed in seeds:
         rng = np.random.default_rng(seed)
@@ -115,28 +137,36 @@ def main() -> None:
             pts = vm.points()
             pts = pts[pts[:, 2] > TABLE_TOP_MARGIN_MM]  # the table top is background, not a target
             box = scene.boxes[attended - 1]
-            positive = ids == attended
+            T_eye = look_at(twin.eye_mm, np.array([100.0, 0.0, 0.0]))
+            img_eye, _, ids_eye = scene.render(eye_cam, T_eye)
+            views = {"table": (top.camera, top.T_table_sensor, img, ids == attended),
+                     "eye": (eye_cam, T_eye, img_eye, ids_eye == attended)}
+            labels = None if a.no_labels else box_labels(pts, scene.boxes)
             for _ in range(a.rays):
                 ray = twin.gaze_at(np.array(box.centre_mm), 0)
                 sh, _ = model.sigma_deg(ray.head_yaw_deg)
-                kw = dict(epsilon_deg=20.0, theta_deg=THETA_DEG, sigma_deg=float(sh), gap_mm=2 * vm.voxel_mm)
+                kw = dict(epsilon_deg=20.0, theta_deg=THETA_DEG, sigma_deg=float(sh), gap_mm=2 * vm.voxel_mm,
+                          labels=labels)
                 o, d = np.array(ray.origin_mm), np.array(ray.direction)
                 w_g = attended_points(pts, o, d, occlusion=False, **kw)
                 w_o = attended_points(pts, o, d, occlusion=True, **kw)
-                for key, w, im in (("gaze", w_g, None), ("occl", w_o, None), ("full", w_o, img)):
-                    hm = attention_heatmap(pts, w, top.camera, top.T_table_sensor, image_bgr=im)
-                    res[key].append(roc_pr_auc(hm, positive))
+                for view, (cam, T, im, positive) in views.items():
+                    for key, w, sal in (("gaze", w_g, None), ("occl", w_o, None), ("full", w_o, im)):
+                        hm = attention_heatmap(pts, w, cam, T, image_bgr=sal)
+                        res[(view, key)].append(roc_pr_auc(hm, positive))
     dt = time.perf_counter() - t0
     out = {}
-    print(f"{len(res['gaze'])} rays over {len(seeds) * n_scenes} scenes in {dt:.1f} s (seed 002 noise)")
-    for i, key in enumerate(("gaze", "occl", "full")):
-        r = np.array(res[key], dtype=float)
+    print(f"{len(res[('eye', 'gaze')])} rays over {len(seeds) * n_scenes} scenes in {dt:.1f} s (seed 002 noise)")
+    for view, key in res:
+        i = ("gaze", "occl", "full").index(key)
+        r = np.array(res[(view, key)], dtype=float)
         roc, pr = np.nanmean(r[:, 0]), np.nanmean(r[:, 1])
-        out[f"roc_auc_{key}"], out[f"pr_auc_{key}"] = round(float(roc), 4), round(float(pr), 4)
-        print(f"  {key:5s} ROC-AUC {roc:.3f} (paper {PAPER['roc'][i]:.3f}, ratio {roc / PAPER['roc'][i]:.2f})"
+        if view == a.view:
+            out[f"roc_auc_{key}"], out[f"pr_auc_{key}"] = round(float(roc), 4), round(float(pr), 4)
+        print(f"  {view:5s} {key:5s} ROC-AUC {roc:.3f} (paper {PAPER['roc'][i]:.3f}, ratio {roc / PAPER['roc'][i]:.2f})"
               f"  PR-AUC {pr:.3f} (paper {PAPER['pr'][i]:.3f}, ratio {pr / PAPER['pr'][i]:.2f})")
     print("  own gaze stage: not run (needs the rendered twin's faces)")
-    print("goals: ROC-AUC >= 0.95, PR-AUC >= 0.55 (full)")
+    print(f"goals: ROC-AUC >= 0.95, PR-AUC >= 0.55 (full, {a.view} view)")
     print(json.dumps({k: out[k] for k in ("roc_auc_gaze", "roc_auc_occl", "roc_auc_full",
                                          "pr_auc_gaze", "pr_auc_occl", "pr_auc_full")}))
 

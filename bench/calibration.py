@@ -1,7 +1,9 @@
 """Calibration benchmark: recover the twin rig's lenses and poses from rendered ChArUco views.
 
-For each seed, the default capture plan (anchor + table + seat placements, <= 20 views per
-sensor) is rendered through the true rig (drivers/twin/board.py: distortion, blur, noise), the
+For each seed, the capture plan (the anchor, 4 table placements laid parallel to it, 26 seat
+placements, two in three aimed over a face camera's image) is rendered through the true rig
+(drivers/twin/board.py: distortion, blur, noise); each sensor keeps at most 20 views, the first
+in plan order (the protocol's limit, table views included). The
 board is detected, 1 px Gaussian noise is added to every detected corner (the issue's noise
 level), and the wizard's solver runs. Figures per sensor: focal and principal point error (%),
 position (mm) and rotation (deg) error, before (pose-graph chaining, per-sensor lenses) and after
@@ -27,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from gazetable.calibration.board import BoardSpec, corner_points_mm  # noqa: E402
 from gazetable.calibration.detect import BoardDetector, BoardView  # noqa: E402
-from gazetable.calibration.plan import capture_plan  # noqa: E402
+from gazetable.calibration.plan import aim_from_rig, capture_plan  # noqa: E402
 from gazetable.calibration.solve import pose_errors, solve_rig  # noqa: E402
 from gazetable.core.camera import CameraModel  # noqa: E402
 from gazetable.core.rig import Rig, default_rig, load_rig  # noqa: E402
@@ -37,10 +39,12 @@ logger = logging.getLogger(__name__)
 
 
 def render_views(rig: Rig, spec: BoardSpec, *, seed: int, n_seat: int, n_table: int,
-                 corner_noise_px: float, depth_noise_mm: float = 8.0) -> tuple[list[BoardView], dict[str, np.ndarray]]:
+                 corner_noise_px: float, depth_noise_mm: float = 8.0,
+                 max_views: int = 20) -> tuple[list[BoardView], dict[str, np.ndarray]]:
     """Render every placement through every sensor of ``rig`` and detect the board.
 
     Also returns each depth unit's depth of the bare table top (taken with the anchor view).
+    A sensor keeps at most ``max_views`` views (the protocol's limit), the first in plan order.
     """
     rng = np.random.default_rng(1000 + seed)
     tex = BoardTexture.charuco(squares_x=spec.squares_x, squares_y=spec.squares_y, square_mm=spec.square_mm,
@@ -49,8 +53,12 @@ def render_views(rig: Rig, spec: BoardSpec, *, seed: int, n_seat: int, n_table: 
     corners = corner_points_mm(spec)
     views: list[BoardView] = []
     table_depth: dict[str, np.ndarray] = {}
-    for pl in capture_plan(spec, child_eye_mm=rig.child_eye_mm, n_seat=n_seat, n_table=n_table, seed=seed):
+    # Seat views aimed over each face camera's image, as the coverage guide asks (nominal rig).
+    for pl in capture_plan(spec, child_eye_mm=rig.child_eye_mm, n_seat=n_seat, n_table=n_table, seed=seed,
+                           aim=aim_from_rig(rig)):
         for sid, s in rig.sensors.items():
+            if sum(1 for v in views if v.sensor_id == sid) >= max_views:
+                continue
             T_cb = s.T_table_sensor.inverse() @ pl.T_table_board
             _, _, vis = render_board(tex, s.camera, T_cb, corners_mm=corners)
             if vis.sum() < 6:
@@ -117,7 +125,9 @@ def main() -> None:
     rig = load_rig(args.rig) if args.rig else default_rig()
     spec = BoardSpec()
     seeds = [args.seed] if args.seed is not None else ([0] if args.quick else [0, 1, 2, 3, 4])
-    n_seat, n_table = (14, 3) if args.quick else (19, 4)
+    # More seat placements than any sensor may keep: the busy sensors stop at 20 views (plan
+    # order) while the side webcams, which miss the boards aimed elsewhere, collect more.
+    n_seat, n_table = (14, 3) if args.quick else (26, 4)
     results = [run_seed(rig, spec, seed=s, n_seat=n_seat, n_table=n_table) for s in seeds]
 
     def worst(key: str, *, webcams_only: bool = False) -> float:

@@ -39,7 +39,7 @@ TABLE_II = {0: (4.21, 5.90), 15: (5.49, 8.72), 30: (8.28, 13.48)}
 
 
 def run_pass(rig, session: Path, params: GazeModelParams, *, fps: float, collect_fix: set[int] | None = None,
-             head_pose_method: str = "pnp") -> dict:
+             head_pose_method: str = "mediapipe") -> dict:
     """Perception over one session; per-frame errors (or calibration samples for ``collect_fix``)."""
     stages = build_perception_stages(rig, params=params, head_pose_method=head_pose_method)  # type: ignore[arg-type]
     rows, truths, samples = [], [], []
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rig", default=None, help="rig file (default: the embedded default rig)")
     ap.add_argument("--seed", default=None, help="comma-separated seeds (default 0-4; --quick: 0)")
     ap.add_argument("--fps", type=float, default=None, help="render rate (default 10; --quick 2)")
-    ap.add_argument("--head-pose", default="pnp", choices=("pnp", "mediapipe"))
+    ap.add_argument("--head-pose", default="mediapipe", choices=("pnp", "mediapipe"))
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     rig = load_rig(args.rig) if args.rig else default_rig()

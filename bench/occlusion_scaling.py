@@ -19,6 +19,7 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import time  # noqa: E402
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gazetable.service.attention.visibility import (occluded_fast, occluded_reference,  # noqa: E402
@@ -60,13 +61,24 @@ def cloud(rng: np.random.Generator, n_visible: int, *, voxel_mm: float = 0.0) ->
 
 
 def time_best(fn, repeats: int) -> tuple[float, object]:
-    """Best-of CPU time of this thread (the machine is shared: wall time counts others' load)."""
+    """Best-of CPU time of this thread (the machine is shared: wall time counts others' load).
+
+    OpenCV is set to one thread in main(), so this thread's CPU time is all the work."""
     best, out = float("inf"), None
     for _ in range(repeats):
         t = time.thread_time()
         out = fn()
         best = min(best, time.thread_time() - t)
     return best, out
+
+
+def time_wall(fn, repeats: int) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
 
 
 def main() -> None:
@@ -76,6 +88,7 @@ def main() -> None:
     ap.add_argument("--theta-deg", type=float, default=5.0)
     ap.add_argument("--raw", action="store_true", help="raw random clouds instead of voxel-map clouds")
     a = ap.parse_args()
+    cv2.setNumThreads(1)  # thread CPU time then counts all of the fast version's work
     rng = np.random.default_rng(a.seed)
     ref_full = 5000 if a.quick else 20000
     rows = 1000 if a.quick else 4000
@@ -84,7 +97,8 @@ def main() -> None:
     for n in (1000, 5000, 20000, 200000):
         S = cloud(rng, n, voxel_mm=0.0 if a.raw else 4.0)
         tf, fast = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
-        line = f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU  hidden {np.mean(fast):.3f}"
+        tw = time_wall(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
+        line = f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU ({tw * 1e3:.2f} wall)  hidden {np.mean(fast):.3f}"
         if n <= ref_full:
             tr, ref = time_best(lambda: occluded_reference(S, EYE, D, theta_deg=a.theta_deg), 1)
             agree = float(np.mean(ref == fast))

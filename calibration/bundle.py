@@ -23,7 +23,26 @@ from gazetable.core.geometry import Pose
 
 logger = logging.getLogger(__name__)
 
-N_INTR = 8  # fx fy cx cy k1 k2 p1 p2
+N_INTR = 8  # fx fy cx cy k1 k2 p1 p2 (the full lens, as stored)
+# Free lens parameters per model. "radial": square pixels (fx = fy) and no tangential terms, the
+# usual webcam assumption; it removes the parameters most correlated with the principal point,
+# which otherwise wanders 1-2 % with <= 20 views and drags the camera's rotation with it.
+LENS_MODELS = {"full": 8, "radial": 5}
+
+
+def expand_lens(ip: np.ndarray, model: str) -> np.ndarray:
+    """Full (N, 8) fx fy cx cy k1 k2 p1 p2 from a model's free parameters (N, n)."""
+    if model == "full":
+        return ip
+    z = np.zeros(ip.shape[0])
+    return np.stack([ip[:, 0], ip[:, 0], ip[:, 1], ip[:, 2], ip[:, 3], ip[:, 4], z, z], axis=1)
+
+
+def reduce_lens(full: np.ndarray, model: str) -> np.ndarray:
+    """A model's free parameters (N, n) from full (N, 8) ones (the start of the refinement)."""
+    if model == "full":
+        return full
+    return np.stack([0.5 * (full[:, 0] + full[:, 1]), full[:, 2], full[:, 3], full[:, 4], full[:, 5]], axis=1)
 
 
 def rodrigues_batch(rvecs: np.ndarray) -> np.ndarray:
@@ -54,14 +73,25 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
                   T_table_sensor: dict[str, Pose], T_table_board: dict[str, Pose],
                   refine_intrinsics: set[str] | frozenset[str] = frozenset(), anchor: str = ANCHOR_VIEW,
                   table_points_mm: dict[str, np.ndarray] | None = None, loss: str = "soft_l1",
-                  f_scale_px: float = 2.0, max_nfev: int = 200) -> BundleResult:
+                  f_scale_px: float = 2.0, max_nfev: int = 200, lens_model: str = "full",
+                  aligned_views: set[str] | frozenset[str] = frozenset(), align_sigma_deg: float = 0.15,
+                  flat_sigma_mm: float = 0.5) -> BundleResult:
     """Refine every pose (and the named sensors' lenses) against every detected corner.
 
     ``table_points_mm`` are depth points (sensor frame, mm) of the table top seen by a depth
     unit: they must lie on z = 0 of the table frame. A board's tilt is poorly measured from far
     away, so the table plane from thousands of depth points fixes the table frame's tilt and
     height far better than the anchor board alone; the anchor still fixes x, y and yaw.
+    ``lens_model`` ("full" or "radial", see ``LENS_MODELS``) is what the refined lenses may vary.
+
+    ``aligned_views`` are table placements laid like the anchor (flat, edges parallel to the
+    table's, only shifted): a prior ties their rotation to the anchor's (``align_sigma_deg``) and
+    their surface to z = 0 (``flat_sigma_mm``). The table frame's yaw then rests on several
+    boards spread over the table instead of one board's 24 corners (~0.15 deg at 1 px noise).
     """
+    if lens_model not in LENS_MODELS:
+        raise ValueError(f"bundle_adjust: lens_model {lens_model!r} not one of {sorted(LENS_MODELS)}")
+    n_lens = LENS_MODELS[lens_model]
     sensors = sorted(T_table_sensor)
     vids = sorted(v for v in T_table_board if v != anchor)
     s_idx = {s: i for i, s in enumerate(sensors)}
@@ -84,7 +114,7 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
 
     def unpack(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return (x[:6 * nS].reshape(nS, 6), x[6 * nS:6 * (nS + nV)].reshape(nV, 6),
-                x[6 * (nS + nV):].reshape(nI, N_INTR))
+                expand_lens(x[6 * (nS + nV):].reshape(nI, n_lens), lens_model))
 
     def project(x: np.ndarray) -> np.ndarray:
         sp, vp, ip = unpack(x)
@@ -118,14 +148,29 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
         # z of R^T (p - t), the point's height in the table frame
         return np.einsum("ni,ni->n", Rs[pp][:, :, 2], P - sp[pp, 3:])
 
+    al = np.array([v_idx[v] for v in sorted(aligned_views) if v in v_idx], dtype=int)
+    sigma_rad = np.radians(align_sigma_deg)
+
+    def align_prior(x: np.ndarray) -> np.ndarray:
+        vp = x[6 * nS:6 * (nS + nV)].reshape(nV, 6)[al]
+        M = rodrigues_batch(vp[:, :3]) @ anchor_R.T  # identity when laid exactly like the anchor
+        # Small-angle rotation vector from the skew part (smooth, exact to second order).
+        rot = 0.5 * np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], axis=1)
+        return np.concatenate([rot / sigma_rad, (vp[:, 5] - anchor_t[2])[:, None] / flat_sigma_mm], axis=1).ravel()
+
     def residuals(x: np.ndarray) -> np.ndarray:
-        r = (project(x) - uv).ravel()
-        return np.concatenate([r, plane_dist(x) / sigma_mm]) if P.shape[0] else r
+        parts = [(project(x) - uv).ravel()]
+        if P.shape[0]:
+            parts.append(plane_dist(x) / sigma_mm)
+
+        if al.size:
+            parts.append(align_prior(x))
+        return np.concatenate(parts)
 
     x0 = np.concatenate([
         np.concatenate([np.r_[T_table_sensor[s].inverse().rvec(), T_table_sensor[s].inverse().t] for s in sensors]),
         np.concatenate([np.r_[T_table_board[v].rvec(), T_table_board[v].t] for v in vids]) if nV else np.zeros(0),
-        fixed_intr[[s_idx[s] for s in intr_list], :8].ravel() if nI else np.zeros(0),
+        reduce_lens(fixed_intr[[s_idx[s] for s in intr_list], :8], lens_model).ravel() if nI else np.zeros(0),
     ])
     if P.shape[0]:
         # Depth noise from the data (MAD about each unit's own best plane, independent of the pose),
@@ -137,8 +182,11 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
             mads.append(1.4826 * np.median(np.abs((p - c) @ normal)))
         sigma_mm = max(float(np.max(mads)), 0.5)
     n_par = x0.size
-    n_res = 2 * X.shape[0] + P.shape[0]
+    n_res = 2 * X.shape[0] + P.shape[0] + 4 * al.size
     pattern = lil_matrix((n_res, n_par), dtype=np.int8)
+    prior_rows = 2 * X.shape[0] + P.shape[0] + np.arange(4 * al.size)
+    for k in range(6):
+        pattern[prior_rows, 6 * nS + 6 * np.repeat(al, 4) + k] = 1
     for k in range(6):
         pattern[2 * X.shape[0] + np.arange(P.shape[0]), 6 * pp + k] = 1
     rows = np.arange(X.shape[0])
@@ -149,8 +197,8 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
         for k in range(6):
             pattern[r2[mv], 6 * nS + 6 * pv[mv] + k] = 1
         mi = pi >= 0
-        for k in range(N_INTR):
-            pattern[r2[mi], 6 * (nS + nV) + N_INTR * pi[mi] + k] = 1
+        for k in range(n_lens):
+            pattern[r2[mi], 6 * (nS + nV) + n_lens * pi[mi] + k] = 1
     n_px = 2 * X.shape[0]
     r0 = residuals(x0)[:n_px].reshape(-1, 2)
     sol = least_squares(residuals, x0, jac_sparsity=pattern, loss=loss, f_scale=f_scale_px, method="trf",
@@ -158,7 +206,7 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
     r1 = sol.fun[:n_px].reshape(-1, 2)
     if P.shape[0]:
         logger.info("table plane: %d depth points, sigma %.1f mm, residual median %.2f mm", P.shape[0], sigma_mm,
-                    float(np.median(np.abs(sol.fun[n_px:]))) * sigma_mm)
+                    float(np.median(np.abs(sol.fun[n_px:n_px + P.shape[0]]))) * sigma_mm)
     sp, vp, ip = unpack(sol.x)
     out_sensor = {s: Pose.from_rvec(sp[i, :3], sp[i, 3:]).inverse() for s, i in s_idx.items()}
     out_board = {v: Pose.from_rvec(vp[i, :3], vp[i, 3:]) for v, i in v_idx.items()}
@@ -177,3 +225,4 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
     logger.info("bundle adjustment: %d corners, %d unknowns, %d evaluations, pixel RMS %.3f -> %.3f",
                 X.shape[0], n_par, sol.nfev, float(np.sqrt(np.mean(r0 ** 2))), float(np.sqrt(np.mean(r1 ** 2))))
     return BundleResult(out_sensor, out_board, cams, before, after, outl)
+

@@ -2,7 +2,8 @@
 
 OpenCV 4.13's ``CharucoDetector`` reports corners about +0.5 px off in both axes (measured on
 its own ``generateImage`` output, where the square edges are known exactly); a final
-``cornerSubPix`` from its estimate removes that bias, so we always run it.
+``cornerSubPix`` from its estimate removes that bias, so we always run it, with a window per
+corner small enough to stay clear of the markers (see ``_subpix_windows``).
 """
 
 from __future__ import annotations
@@ -73,22 +74,34 @@ class BoardDetector:
         ids = ids.reshape(-1).astype(np.int64)
         if self._board.checkCharucoCornersCollinear(ids.reshape(-1, 1).astype(np.int32)):
             return None  # corners on one line give no pose: not a usable view
-        pts = corners.reshape(-1, 1, 2).astype(np.float32)
-        win = _subpix_window(ids, pts.reshape(-1, 2), self.spec.squares_x - 1)
-        pts = cv2.cornerSubPix(grey, pts, (win, win), (-1, -1),
-                               (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3))
+        raw = corners.reshape(-1, 2).astype(np.float32)
+        wins = _subpix_windows(ids, raw, self.spec.squares_x - 1)
+        pts = raw.copy()
+        for win in np.unique(wins):  # a few distinct window sizes per view: one call each
+            m = wins == win
+            pts[m] = cv2.cornerSubPix(grey, raw[m].reshape(-1, 1, 2).copy(), (int(win), int(win)), (-1, -1),
+                                      (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-3)).reshape(-1, 2)
         uv = pts.reshape(-1, 2).astype(np.float64)
         order = np.argsort(ids)
         h, w = grey.shape[:2]
         return BoardView(sensor_id, view_id, ids[order], uv[order], (w, h), _sharpness(grey, uv))
 
 
-def _subpix_window(ids: np.ndarray, uv: np.ndarray, nx: int) -> int:
-    """Half-window about a third of a square: large enough to average noise, inside one square."""
+def _subpix_windows(ids: np.ndarray, uv: np.ndarray, nx: int, *, fraction: float = 0.1) -> np.ndarray:
+    """Per-corner half-window: ``fraction`` of the corner's shortest neighbouring square side.
+
+    The window must stay inside the white margin around the markers (1/8 of a square for the
+    default board) in every direction, or the marker edges pull the corner: on tilted views a
+    window sized from the median side drifted corners by 1-3 px along the foreshortened axis.
+    """
     pos = {int(i): k for k, i in enumerate(ids)}
-    d = [np.linalg.norm(uv[pos[i + 1]] - uv[pos[i]]) for i in pos if (i + 1) in pos and (i + 1) % nx != 0]
-    square_px = float(np.median(d)) if d else 12.0
-    return int(np.clip(square_px * 0.3, 2, 10))
+    side = np.full(len(ids), np.inf)
+    for i, k in pos.items():
+        for j in (i - 1, i + 1, i - nx, i + nx):
+            if j in pos and (abs(j - i) == nx or j // nx == i // nx):
+                side[k] = min(side[k], float(np.linalg.norm(uv[pos[j]] - uv[k])))
+    side[~np.isfinite(side)] = float(np.median(side[np.isfinite(side)])) if np.isfinite(side).any() else 20.0
+    return np.clip((side * fraction).astype(int), 2, 10)
 
 
 def _sharpness(grey: np.ndarray, uv: np.ndarray) -> float:

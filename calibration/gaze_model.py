@@ -26,6 +26,9 @@ from typing import Any, Literal, Sequence
 import numpy as np
 from scipy.optimize import least_squares
 
+from gazetable.calibration.eye_model import (DEFAULT_EYE_MODEL, EyeModelError, EyeModelParams, fit_eye_model,
+                                             visual_axes_head)
+
 logger = logging.getLogger(__name__)
 
 EyeSide = Literal["left", "right"]  # the child's own left / right eye
@@ -39,6 +42,7 @@ DEFAULT_A0 = 2.8
 DEFAULT_A1 = 0.05
 DEFAULT_B0 = 3.0
 DEFAULT_B1 = 0.12
+GAIN_RANGE = (1.0, 12.0)  # bounds of a0, b0 in the fit
 
 
 class GazeModelError(ValueError):
@@ -61,6 +65,10 @@ class GazeModelParams:
     # so the fit estimates them per eye by default.
     a1_right: float | None = None
     b1_right: float | None = None
+    # The 3D eye model (calibration/eye_model.py) averaged with Eq. (2) at ``eye3d_weight``;
+    # None (e.g. parameters stored before it existed) means Eq. (2) alone.
+    eye3d: EyeModelParams | None = DEFAULT_EYE_MODEL
+    eye3d_weight: float = 0.5
 
     def offsets(self, eye: EyeSide) -> tuple[float, float]:
         """(a1, b1) of one eye."""
@@ -78,6 +86,9 @@ class GazeModelParams:
             out["a1_right"] = self.a1_right
         if self.b1_right is not None:
             out["b1_right"] = self.b1_right
+        if self.eye3d is not None:
+            out["eye3d"] = self.eye3d.to_list()
+            out["eye3d_weight"] = self.eye3d_weight
         return out
 
     @staticmethod
@@ -100,9 +111,19 @@ class GazeModelParams:
                 raise GazeModelError(f"{source}.{key}: expected a finite number or null, got {v!r}")
             right[key] = None if v is None else float(v)
         res = data.get("residual_deg")
+        eye3d = None
+        if data.get("eye3d") is not None:
+            try:
+                eye3d = EyeModelParams.from_list(data["eye3d"], source=f"{source}.eye3d")
+            except EyeModelError as exc:
+                raise GazeModelError(str(exc)) from None
+        w3 = data.get("eye3d_weight", 0.5)
+        if isinstance(w3, bool) or not isinstance(w3, (int, float)) or not 0.0 <= float(w3) <= 1.0:
+            raise GazeModelError(f"{source}.eye3d_weight: expected a number in [0, 1], got {w3!r}")
         return GazeModelParams(**vals, calibrated=bool(data.get("calibrated", True)),
                                residual_deg=float(res) if isinstance(res, (int, float)) else math.nan,
-                               n_samples=int(data.get("n_samples", 0) or 0), **right)
+                               n_samples=int(data.get("n_samples", 0) or 0), **right, eye3d=eye3d,
+                               eye3d_weight=float(w3))
 
 
 DEFAULT_PARAMS = GazeModelParams()
@@ -122,6 +143,9 @@ class GazeSample:
     delta_deg: float
     eye: EyeSide
     weight: float = 1.0
+    # 3D eye-model inputs (see calibration/eye_model.py), head-oriented camera coordinates.
+    anchor_head_mm: tuple[float, float, float] | None = None
+    ray_head: tuple[float, float, float] | None = None
 
 
 def eye_features(nasal_px: np.ndarray, temporal_px: np.ndarray, pupil_px: np.ndarray, *,
@@ -195,11 +219,29 @@ def _temporal_sign(eye: np.ndarray | Sequence[str] | str, shape: tuple[int, ...]
 def angular_error_deg(params: GazeModelParams, samples: Sequence[GazeSample]) -> np.ndarray:
     """Per-sample 3D angle between predicted and true head-frame directions, degrees."""
     h, v, th, de, eye, _ = _arrays(samples)
-    pt, pd = predict_angles_deg(params, h, v, eye)
-    a = head_direction_from_angles(pt, pd)
+    geo = all(s.anchor_head_mm is not None and s.ray_head is not None for s in samples)
+    a = predict_head_directions(params, h, v, eye,
+                                anchor_head_mm=np.array([s.anchor_head_mm for s in samples]) if geo else None,
+                                ray_head=np.array([s.ray_head for s in samples]) if geo else None)
     b = head_direction_from_angles(th, de)
     cross = np.linalg.norm(np.cross(a, b), axis=-1)
     return np.degrees(np.arctan2(cross, np.sum(a * b, axis=-1)))
+
+
+def predict_head_directions(params: GazeModelParams, h: np.ndarray, v: np.ndarray, eye: np.ndarray | Sequence[str],
+                            *, anchor_head_mm: np.ndarray | None = None, ray_head: np.ndarray | None = None
+                            ) -> np.ndarray:
+    """Unit gaze directions (N, 3) in the head frame: Eq. (2), averaged with the 3D eye model at
+    ``params.eye3d_weight`` when the parameters have one and the 3D inputs are given."""
+    pt, pd = predict_angles_deg(params, h, v, eye)
+    d = head_direction_from_angles(pt, pd).reshape(-1, 3)
+    if params.eye3d is None or anchor_head_mm is None or ray_head is None or params.eye3d_weight <= 0:
+        return d
+    d3 = visual_axes_head(params.eye3d, anchor_head_mm, ray_head, np.asarray(eye).reshape(-1))
+    mix = (1.0 - params.eye3d_weight) * d + params.eye3d_weight * d3
+    ok = np.all(np.isfinite(mix), axis=1)
+    mix[~ok] = d[~ok]  # a 3D input that is not finite leaves Eq. (2) alone
+    return mix / np.linalg.norm(mix, axis=1, keepdims=True)
 
 
 def _arrays(samples: Sequence[GazeSample]) -> tuple[np.ndarray, ...]:
@@ -216,13 +258,15 @@ def _arrays(samples: Sequence[GazeSample]) -> tuple[np.ndarray, ...]:
 
 
 def fit_gaze_model(samples: Sequence[GazeSample], *, loss_scale_deg: float = 2.0, min_samples: int = 4,
-                   per_eye_offsets: bool = True) -> tuple[GazeModelParams, float]:
+                   per_eye_offsets: bool = True, with_eye3d: bool = True) -> tuple[GazeModelParams, float]:
     """Robust least squares for (a0, a1, b0, b1); returns the params and the RMS residual (deg).
 
     Non-finite samples are dropped (counted in the log). Each axis is linear in tan(angle)
     (tan = a0 h - a0 a1), so a weighted linear solve starts a soft-L1 refinement on the angle
     residuals in degrees, which keeps a mislabelled or blink sample from pulling the fit.
     With ``per_eye_offsets`` (and samples of both eyes) the right eye gets its own a1, b1.
+    With ``with_eye3d`` and 3D geometry in every sample the 3D eye model is fitted too (else the
+    result has ``eye3d=None``: Eq. 2 alone, never a calibrated Eq. 2 beside an uncalibrated eye).
     The residual is the RMS 3D angular error over the kept samples.
     """
     h, v, th, de, eye, w = _arrays(samples)
@@ -240,7 +284,7 @@ def fit_gaze_model(samples: Sequence[GazeSample], *, loss_scale_deg: float = 2.0
     def linear(x: np.ndarray, ang_deg: np.ndarray) -> tuple[float, float]:
         A = np.stack([x, np.ones_like(x)], axis=1) * np.sqrt(w)[:, None]
         sol, *_ = np.linalg.lstsq(A, np.tan(np.radians(ang_deg)) * np.sqrt(w), rcond=None)
-        gain = float(sol[0]) if sol[0] > 1e-3 else DEFAULT_A0
+        gain = float(np.clip(sol[0], *GAIN_RANGE)) if sol[0] > 1e-3 else DEFAULT_A0
         return gain, float(-sol[1] / gain)
 
     a0, a1 = linear(h, th_temporal)
@@ -267,18 +311,33 @@ def fit_gaze_model(samples: Sequence[GazeSample], *, loss_scale_deg: float = 2.0
         return np.concatenate([rt * sw, rd * sw])
 
     x0 = [a0, a1, b0, b1] + ([a1, b1] if split else [])
-    lo = [1e-3, -1.0, 1e-3, -1.0] + ([-1.0, -1.0] if split else [])
-    hi = [100.0, 1.0, 100.0, 1.0] + ([1.0, 1.0] if split else [])
+    # Plausible anatomy only: a gain below 1 (the pupil moving a whole eye width per 45 deg) or an
+    # offset past half the eye width is a fit to features that do not follow the targets (twin
+    # seed 3's vertical went to b0 0.36, b1 1.0 and predicted almost no vertical gaze).
+    lo = [GAIN_RANGE[0], -0.5, GAIN_RANGE[0], -0.5] + ([-0.5, -0.5] if split else [])
+    hi = [GAIN_RANGE[1], 0.5, GAIN_RANGE[1], 0.5] + ([0.5, 0.5] if split else [])
     sol = least_squares(resid, np.clip(np.array(x0), np.array(lo) + 1e-9, np.array(hi) - 1e-9), loss="soft_l1",
                         f_scale=loss_scale_deg, bounds=(lo, hi))
     x = [float(c) for c in sol.x]
     extra = {"a1_right": x[4], "b1_right": x[5]} if split else {}
-    params = GazeModelParams(x[0], x[1], x[2], x[3], calibrated=True, n_samples=int(h.size), **extra)
+    params = GazeModelParams(x[0], x[1], x[2], x[3], calibrated=True, n_samples=int(h.size), **extra, eye3d=None)
     kept = [s for s, k in zip(samples, keep) if k]
     err = angular_error_deg(params, kept)
     residual = float(np.sqrt(np.mean(err ** 2)))
+    eye3d: EyeModelParams | None = None
+    geo = [s for s in kept if s.anchor_head_mm is not None and s.ray_head is not None]
+    if with_eye3d and len(geo) == len(kept):
+        # The 3D eye model is fitted on the same samples; the residual is then the combined one.
+        eye3d, _ = fit_eye_model(np.array([s.anchor_head_mm for s in geo]), np.array([s.ray_head for s in geo]),
+                                 np.array([s.eye for s in geo]),
+                                 head_direction_from_angles(np.array([s.theta_deg for s in geo]),
+                                                            np.array([s.delta_deg for s in geo])),
+                                 weight=np.array([s.weight for s in geo]), loss_scale_deg=loss_scale_deg)
+        probe = GazeModelParams(x[0], x[1], x[2], x[3], calibrated=True, **extra, eye3d=eye3d)
+        err = angular_error_deg(probe, kept)
+        residual = float(np.sqrt(np.mean(err ** 2)))
     params = GazeModelParams(x[0], x[1], x[2], x[3], calibrated=True, residual_deg=residual,
-                             n_samples=int(h.size), **extra)
-    logger.info("gaze fit: a0=%.3f a1=%.4f b0=%.3f b1=%.4f residual %.2f deg over %s samples",
-                params.a0, params.a1, params.b0, params.b1, residual, h.size)
+                             n_samples=int(h.size), **extra, eye3d=eye3d)
+    logger.info("gaze fit: a0=%.3f a1=%.4f b0=%.3f b1=%.4f%s residual %.2f deg over %s samples",
+                params.a0, params.a1, params.b0, params.b1, " + 3D eye model" if eye3d else "", residual, h.size)
     return params, residual

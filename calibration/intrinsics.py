@@ -105,8 +105,11 @@ def view_tilts_deg(views: list[BoardView], spec: BoardSpec, camera: CameraModel)
 
 def calibrate_intrinsics(views: list[BoardView], *, spec: BoardSpec, sensor_id: str,
                          image_size: tuple[int, int], guess: CameraModel | None = None,
-                         min_views: int = MIN_VIEWS) -> IntrinsicsResult:
-    """Fit fx, fy, cx, cy and k1, k2, p1, p2 (k3 fixed at 0) from the sensor's board views.
+                         min_views: int = MIN_VIEWS, lens_model: str = "radial") -> IntrinsicsResult:
+    """Fit the lens from the sensor's board views (k3 fixed at 0).
+
+    ``lens_model`` "radial" (default: webcams have square pixels and negligible tangential
+    distortion) fits f, cx, cy, k1, k2; "full" fits fx, fy, cx, cy, k1, k2, p1, p2.
 
     Raises:
         CalibrationError: no board in any view, too few usable views, or a degenerate set.
@@ -131,7 +134,11 @@ def calibrate_intrinsics(views: list[BoardView], *, spec: BoardSpec, sensor_id: 
     obj = corner_points_mm(spec)
     obj_pts = [obj[v.ids].astype(np.float32) for v in kept]
     img_pts = [v.corners_px.astype(np.float32).reshape(-1, 1, 2) for v in kept]
+    if lens_model not in ("radial", "full"):
+        raise ValueError(f"calibrate_intrinsics: lens_model {lens_model!r} not 'radial' or 'full'")
     flags = cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_K3
+    if lens_model == "radial":
+        flags |= cv2.CALIB_FIX_ASPECT_RATIO | cv2.CALIB_ZERO_TANGENT_DIST
     rms, K, D, _, _ = cv2.calibrateCamera(obj_pts, img_pts, (w, h), cam0.K.copy(), np.zeros(5), flags=flags,
                                           criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-10))
     D = np.asarray(D, dtype=np.float64).reshape(-1)[:5]

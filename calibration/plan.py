@@ -23,10 +23,14 @@ from gazetable.calibration.bundle import BundleResult
 from gazetable.calibration.detect import BoardView
 from gazetable.calibration.errors import CalibrationError
 from gazetable.calibration.posegraph import ANCHOR_VIEW, T_table_board_anchor, board_pose_pnp
+from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose, rotation_about
 from gazetable.core.rig import Rig, Target
 
 logger = logging.getLogger(__name__)
+
+TABLE_VIEW_PREFIX = "table_"  # flat placements laid parallel to the anchor (bundle_adjust's aligned_views)
+ALIGN_SIGMA_DEG = 0.1  # how well an operator lays a board parallel to the table's edges along a ruler
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,22 +62,59 @@ def table_pose(spec: BoardSpec, *, centre_mm: np.ndarray, yaw_deg: float, tilt_d
     return Pose(R, np.asarray(centre_mm, dtype=float) - R @ centre_b)
 
 
+# Image cells (fractions of width, height) an aimed view centres the board on, in an order that
+# spreads consecutive views; corners and edges pin the principal point and distortion.
+AIM_CELLS = ((0.25, 0.25), (0.75, 0.75), (0.75, 0.25), (0.25, 0.75), (0.5, 0.5), (0.5, 0.2), (0.2, 0.5),
+             (0.8, 0.5), (0.5, 0.8))
+
+
+def aimed_pose(spec: BoardSpec, *, camera: CameraModel, T_table_cam: Pose, cell: tuple[float, float],
+               distance_mm: float, tilt_deg: float, tilt_axis_deg: float, roll_deg: float) -> Pose:
+    """``T_table_board`` of the board centred on image ``cell`` of a camera, facing it, tilted.
+
+    What the coverage guide asks of the operator ("cover the top-left of camera X's image, tilted").
+    """
+    d = np.array([(cell[0] * camera.width - camera.cx) / camera.fx, (cell[1] * camera.height - camera.cy) / camera.fy, 1.0])
+    d /= np.linalg.norm(d)
+    x = np.array([1.0, 0.0, 0.0]) - d[0] * d
+    x /= np.linalg.norm(x)
+    R0 = np.stack([x, np.cross(d, x), d], axis=1)  # board z along the ray: printed side to the camera
+    phi = np.radians(tilt_axis_deg)
+    axis = np.cos(phi) * R0[:, 0] + np.sin(phi) * R0[:, 1]
+    R = rotation_about(axis, tilt_deg) @ R0 @ rotation_about(np.array([0.0, 0.0, 1.0]), roll_deg)
+    centre_b = np.array([spec.width_mm / 2.0, spec.height_mm / 2.0, 0.0])
+    return T_table_cam @ Pose(R, d * distance_mm - R @ centre_b)
+
+
+def aim_from_rig(rig: Rig) -> dict[str, tuple[CameraModel, Pose]]:
+    """The face cameras' nominal lenses and poses (the rig template's), for ``capture_plan(aim=)``."""
+    return {sid: (s.camera, s.T_table_sensor) for sid, s in rig.sensors.items() if s.role == "face_cam"}
+
+
 def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14, n_table: int = 5,
-                 seed: int = 0) -> list[Placement]:
+                 seed: int = 0, aim: dict[str, tuple[CameraModel, Pose]] | None = None) -> list[Placement]:
     """The default plan: the anchor, ``n_table`` table placements and ``n_seat`` seat placements.
 
     Seat placements alternate between upright (face cameras) and tilted back 28-42 deg (also seen
-    by the overhead unit); tilts and turns vary so intrinsics are observable.
+    by the overhead unit); tilts and turns vary so intrinsics are observable. With ``aim`` (face
+    camera id -> nominal lens and ``T_table_sensor``, e.g. the rig template's) two seat views in
+    three are instead aimed at each camera in turn, centred on a different image cell each time,
+    so every lens gets corners over its whole image.
     """
+    aimed = sorted(aim or {})
     rng = np.random.default_rng(seed)
     eye = np.asarray(child_eye_mm, dtype=float)
     plan = [Placement(ANCHOR_VIEW, "anchor", "lay the board flat at the table centre, printed side up, "
                       "its first row toward the child", T_table_board_anchor(spec))]
     for k in range(n_table):
-        c = np.array([rng.uniform(-250, 250), rng.uniform(-200, 200), 0.0])
-        yaw = float(rng.uniform(-40, 40))
-        plan.append(Placement(f"table_{k:02d}", "table",
-                              f"lay the board flat on the table near ({c[0]:.0f}, {c[1]:.0f}) mm, turned {yaw:+.0f} deg",
+        # Laid like the anchor (edges parallel to the table's, against a ruler) but shifted toward
+        # the table's quadrants in turn: the spread boards pin the table frame's yaw (bundle prior).
+        qx, qy = (1, 1, -1, -1)[k % 4], (1, -1, -1, 1)[k % 4]
+        c = np.array([qx * rng.uniform(170, 300), qy * rng.uniform(100, 200), 0.0])
+        yaw = float(rng.normal(0.0, ALIGN_SIGMA_DEG))  # the operator's alignment error
+        plan.append(Placement(f"{TABLE_VIEW_PREFIX}{k:02d}", "table",
+                              f"lay the board flat on the table near ({c[0]:.0f}, {c[1]:.0f}) mm, its edges "
+                              "parallel to the table's edges like the first one (push it along a ruler)",
                               table_pose(spec, centre_mm=c, yaw_deg=yaw)))
     for k in range(n_seat):
         back = float(rng.uniform(28, 42)) if k % 2 else float(rng.uniform(-10, 20))
@@ -81,12 +122,31 @@ def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14,
         # gets tilted, well-spread views; the jitter keeps views distinct.
         yaw = (-32.0, 0.0, 32.0)[k % 3] + float(rng.uniform(-10, 10))
         c = eye + np.array([rng.uniform(150, 260), rng.uniform(-120, 120), rng.uniform(-170, -60)])
+        roll = float(rng.uniform(-15, 15))
+        if aimed and k % 3 != 2:  # every third stays tilted back: it links the overhead unit
+            n_aimed = k - k // 3
+            cam_id = aimed[n_aimed % len(aimed)]
+            cell = AIM_CELLS[(n_aimed // len(aimed)) % len(AIM_CELLS)]
+            cam, T_tc = aim[cam_id]  # type: ignore[index]
+            plan.append(Placement(f"seat_{k:02d}", "seat",
+                                  f"hold the board near the child's seat so it covers {_cell_words(cell)} of "
+                                  f"{cam_id}'s image, tilted about 30 deg",
+                                  aimed_pose(spec, camera=cam, T_table_cam=T_tc, cell=cell,
+                                             distance_mm=float(rng.uniform(420, 560)),
+                                             tilt_deg=float(rng.uniform(20, 40)),
+                                             tilt_axis_deg=float(rng.uniform(0, 360)), roll_deg=roll)))
+            continue
         what = "tilted back (face up) so the overhead unit sees it too" if k % 2 else "facing the cameras"
         plan.append(Placement(f"seat_{k:02d}", "seat",
                               f"hold the board at the child's seat, {what}, turned {yaw:+.0f} deg",
-                              seat_pose(spec, centre_mm=c, tilt_back_deg=back, yaw_deg=yaw,
-                                        roll_deg=float(rng.uniform(-15, 15)))))
+                              seat_pose(spec, centre_mm=c, tilt_back_deg=back, yaw_deg=yaw, roll_deg=roll)))
     return plan
+
+
+def _cell_words(cell: tuple[float, float]) -> str:
+    row = "top" if cell[1] < 0.4 else ("bottom" if cell[1] > 0.6 else "middle")
+    col = "left" if cell[0] < 0.4 else ("right" if cell[0] > 0.6 else "centre")
+    return "the centre" if (row, col) == ("middle", "centre") else f"the {row}-{col}"
 
 
 TARGET_VIEWS = {"robot": "robot", "therapist": "therapist"}  # target id -> view id

@@ -16,6 +16,7 @@ from gazetable.calibration.bundle import BundleResult, bundle_adjust
 from gazetable.calibration.detect import BoardView
 from gazetable.calibration.errors import CalibrationError
 from gazetable.calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics
+from gazetable.calibration.plan import ALIGN_SIGMA_DEG, TABLE_VIEW_PREFIX
 from gazetable.calibration.posegraph import ANCHOR_VIEW, initial_poses
 from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
@@ -47,7 +48,8 @@ def solve_rig(views: list[BoardView], *, spec: BoardSpec, device_cameras: dict[s
               webcam_sizes: dict[str, tuple[int, int]], guesses: dict[str, CameraModel] | None = None,
               refine_device_intrinsics: bool = False, anchor: str = ANCHOR_VIEW,
               table_depth_mm: dict[str, np.ndarray] | None = None, max_plane_points: int = 3000,
-              seed: int = 0) -> RigSolution:
+              seed: int = 0, lens_model: str = "radial",
+              aligned_views: set[str] | None = None) -> RigSolution:
     """Calibrate webcams' lenses, chain all sensors from the anchor, then bundle-adjust.
 
     Args:
@@ -56,6 +58,9 @@ def solve_rig(views: list[BoardView], *, spec: BoardSpec, device_cameras: dict[s
         webcam_sizes: (width, height) of each webcam whose lens is fitted from its views.
         table_depth_mm: per depth unit, an aligned depth image (uint16 mm) of the bare table top
             (the anchor view's), which fixes the table plane in the joint refinement.
+        lens_model: what a fitted lens may vary ("radial" or "full", see bundle.LENS_MODELS).
+        aligned_views: table placements laid parallel to the anchor (default: the plan's
+            ``table_NN`` views), tied to it by a prior in the joint refinement.
     """
     overlap = set(device_cameras) & set(webcam_sizes)
     if overlap:
@@ -65,13 +70,16 @@ def solve_rig(views: list[BoardView], *, spec: BoardSpec, device_cameras: dict[s
     intr: dict[str, IntrinsicsResult] = {}
     for sid, size in sorted(webcam_sizes.items()):
         own = [v for v in views if v.sensor_id == sid]
-        intr[sid] = calibrate_intrinsics(own, spec=spec, sensor_id=sid, image_size=size, guess=guesses.get(sid))
+        intr[sid] = calibrate_intrinsics(own, spec=spec, sensor_id=sid, image_size=size, guess=guesses.get(sid),
+                                        lens_model=lens_model)
     cameras = {**device_cameras, **{s: r.camera for s, r in intr.items()}}
     for sid in cameras:
         if not any(v.sensor_id == sid for v in views):
             raise CalibrationError("no board found in any view", sensor=sid,
                                    todo="check the sensor is connected and the board is in its view")
     T_s0, T_b0 = initial_poses(views, cameras, spec, anchor=anchor)
+    aligned = aligned_views if aligned_views is not None else \
+        {v.view_id for v in views if v.view_id.startswith(TABLE_VIEW_PREFIX)}
     refine = set(webcam_sizes) | (set(device_cameras) if refine_device_intrinsics else set())
     rng = np.random.default_rng(seed)
     plane: dict[str, np.ndarray] = {}
@@ -84,7 +92,8 @@ def solve_rig(views: list[BoardView], *, spec: BoardSpec, device_cameras: dict[s
                                    todo="clear the table, light it, and check the depth stream is enabled")
         plane[sid] = pts[rng.choice(pts.shape[0], size=min(max_plane_points, pts.shape[0]), replace=False)]
     ba = bundle_adjust(views, cameras, spec, T_table_sensor=T_s0, T_table_board=T_b0, refine_intrinsics=refine,
-                       anchor=anchor, table_points_mm=plane)
+                       anchor=anchor, table_points_mm=plane, lens_model=lens_model,
+                       aligned_views=aligned, align_sigma_deg=1.5 * ALIGN_SIGMA_DEG)
     return RigSolution(intr, cameras, T_s0, T_b0, ba)
 
 

@@ -246,6 +246,7 @@ class EventBox:
 
     def _read_until_error(self, port: serial.SerialBase) -> None:
         buf = b""
+        discarding = False  # inside an overlong line already counted: drop up to its newline
         while not self._stop.is_set():
             try:
                 chunk = port.read(max(1, port.in_waiting))
@@ -258,9 +259,15 @@ class EventBox:
             rx_ns = time.monotonic_ns()
             buf += chunk
             *lines, buf = buf.split(b"\n")
-            if len(buf) > 4 * MAX_LINE:  # a box sending no newlines: drop, count
+            if discarding:  # the overlong line's tail is not another bad line
+                if lines:
+                    lines.pop(0)
+                    discarding = False
+                else:
+                    buf = b""
+            if len(buf) > 4 * MAX_LINE:  # a box sending no newlines: drop, count once
                 self.parser.feed(buf, rx_ns=rx_ns)
-                buf = b""
+                buf, discarding = b"", True
             for line in lines:
                 marker = self.parser.feed(line, rx_ns=rx_ns)
                 if marker is not None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,12 +87,16 @@ class ReplayDevice(Device):
         start_ns: host time the session's first stamp maps to (default: when :meth:`open` runs).
         timestamps: ``"shifted"`` (onto the host clock, above) or ``"recorded"`` (verbatim).
         max_lag_s: in realtime, frames this overdue are skipped (counted in ``skipped``).
+        depth_cache: decode each depth folder once into a raw ``.<sensor>.depth.u16`` file beside
+            it and play depth from that raw file (a real OAK delivers raw depth; inflating a
+            640x400 16-bit PNG costs ~4 ms a frame, which a looped demo or benchmark need not
+            pay again every lap). A read-only session folder falls back to the PNGs.
     """
 
     def __init__(self, path: str | Path, *, realtime: bool = True, loop: bool = False, speed: float = 1.0,
                  sensors: list[str] | None = None, start_ns: int | None = None,
                  timestamps: Literal["shifted", "recorded"] = "shifted", max_lag_s: float = 0.1,
-                 device_id: str | None = None) -> None:
+                 device_id: str | None = None, depth_cache: bool = False) -> None:
         if speed <= 0:
             raise ValueError(f"replay speed must be > 0, got {speed}")
         if loop and timestamps == "recorded":
@@ -118,6 +123,8 @@ class ReplayDevice(Device):
         self._lap_ns = 0
         self._start_ns = 0
         self.skipped = 0
+        self.depth_cache = depth_cache
+        self._depth_maps: list[tuple[Any, int] | None] = []
 
     @property
     def manifest(self) -> SessionManifest:
@@ -146,6 +153,8 @@ class ReplayDevice(Device):
         self._lap_ns = max(e[1] for e in edges) - self._t0 + period_ns
         self._build_schedule()
         self._open_captures()
+        self._depth_maps = [self._depth_map(s, len(ix.t_ns)) if self.depth_cache else None
+                            for s, ix in zip(self._streams, self._indexes)]
         self._start_ns = time.monotonic_ns() if self._start_ns_arg is None else int(self._start_ns_arg)
         # a reopen (after a stall) of a looping realtime replay resumes in the current lap
         behind_ns = (time.monotonic_ns() - self._start_ns) * self.speed
@@ -268,7 +277,13 @@ class ReplayDevice(Device):
                                      f"{info.width}x{info.height}")
         self._decoded[k] += 1
         depth = None
-        if info.has_depth and s.depth is not None:
+        raw = self._depth_maps[k] if k < len(self._depth_maps) else None
+        if info.has_depth and s.depth is not None and raw is not None and i < raw[1]:
+            depth = np.empty((info.height, info.width), np.uint16)
+            # pread into a fresh array: no mapping to pin, so RSS stays the frames in flight
+            if os.preadv(raw[0].fileno(), [depth], i * depth.nbytes) != depth.nbytes:
+                raise SessionFormatError(f"{raw[0].name}: depth cache shorter than its size said")
+        elif info.has_depth and s.depth is not None:
             png = self.path / s.depth / f"{i:06d}.png"
             depth = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
             if depth is None:
@@ -281,7 +296,41 @@ class ReplayDevice(Device):
         return Frame(info.sensor_id, int(ix.seq[i]) + self._lap * len(ix.t_ns), t_ns, img, depth,
                      ix.truth[i], ix.device_t_ns[i])
 
+    def _depth_map(self, s: SessionStream, n: int) -> tuple[Any, int] | None:
+        """The raw depth cache of stream ``s`` (built on first use) as (open file, frames), or
+        None to decode PNGs.
+
+        Frames up to the first unreadable PNG are cached; later ones decode (and fail) as usual.
+        """
+        info = s.info
+        if not info.has_depth or s.depth is None or n == 0:
+            return None
+        raw = self.path / f".{info.sensor_id}.depth.u16"
+        frame_bytes = info.height * info.width * 2
+        if not raw.is_file() or raw.stat().st_size % frame_bytes or raw.stat().st_mtime < \
+                (self.path / s.depth).stat().st_mtime:
+            t0 = time.monotonic()
+            tmp = raw.with_name(f"{raw.name}.{os.getpid()}.partial")  # two players may build it at once
+            try:
+                with open(tmp, "wb") as f:
+                    for i in range(n):
+                        d = cv2.imread(str(self.path / s.depth / f"{i:06d}.png"), cv2.IMREAD_UNCHANGED)
+                        if d is None or d.dtype != np.uint16 or d.shape != (info.height, info.width):
+                            break
+                        f.write(np.ascontiguousarray(d).tobytes())
+                tmp.replace(raw)
+            except OSError as exc:
+                logger.warning("%s: cannot write the depth cache (%s); decoding PNGs", raw, exc)
+                return None
+            logger.info("%s: depth cache built in %.1f s", raw, time.monotonic() - t0)
+        count = raw.stat().st_size // frame_bytes
+        return (open(raw, "rb"), count) if count else None  # noqa: SIM115 - closed in close()
+
     def close(self) -> None:
+        for entry in self._depth_maps:
+            if entry is not None:
+                entry[0].close()
+        self._depth_maps = []
         for cap in self._caps:
             if cap is not None:
                 cap.release()

@@ -37,6 +37,8 @@ def robot(
 ) -> None:
     """Speak what the child looks at and run joint-attention trials over gazetable's Zenoh interface."""
     try:
+        if mode not in ("peer", "client"):
+            raise ValueError(f"--mode: {mode!r} is not peer or client")
         script = load_script(trials) if trials else None
         backend = make_backend(speech, voice=voice, wav_dir=wav_dir, command=speech_command)
     except (TrialScriptError, ValueError) as exc:
@@ -44,7 +46,12 @@ def robot(
         raise typer.Exit(2)
     speaker = Speaker(backend, repeat_s=repeat_s, quiet=quiet)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+
+    def on_term(*_: object) -> None:
+        stop.set()
+        if script is not None:  # trials (and the wait for gazetable) block: end them like Ctrl-C
+            raise KeyboardInterrupt
+    signal.signal(signal.SIGTERM, on_term)
 
     def on_episode(ep: dict[str, Any]) -> None:
         if captions and ep.get("kind") in SPOKEN_KINDS and ep.get("caption"):
@@ -53,6 +60,8 @@ def robot(
     try:
         with RobotBus(table=table, connect=connect, mode=mode, open_timeout_s=wait_s) as bus:
             bus.on("episodes", on_episode)
+            if not bus.wait_alive(0.5):
+                logger.info("waiting up to %.0f s for gazetable on table %s at %s", wait_s, table, connect)
             if not bus.wait_alive(wait_s):
                 typer.echo(f"error: gazetable on table {table!r} not seen at {connect} within {wait_s:.0f} s", err=True)
                 raise typer.Exit(3)
@@ -73,6 +82,9 @@ def robot(
     except ConnectionError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(3)
+    except KeyboardInterrupt:  # Ctrl-C, or SIGTERM with a trial script: the bus is closed, the log written
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(130) from None
 
 
 def register(app: typer.Typer) -> None:

@@ -93,12 +93,16 @@ class Speaker:
         self._thread.start()
         self.suppressed = 0
 
-    def say(self, text: str, *, urgent: bool = False) -> bool:
-        """Queue a sentence; False when rate-limited, quiet, or already talking (non-urgent)."""
+    def say(self, text: str, *, urgent: bool = False, repeat: bool = False) -> bool:
+        """Queue a sentence; False when rate-limited, quiet, or already talking (non-urgent).
+
+        ``repeat=True`` skips the same-sentence window: a trial's prompt or praise must be said
+        every trial even when the previous trial said the same words seconds ago.
+        """
         now = time.monotonic()
         if self.quiet or not text:
             return False
-        if now - self._last.get(text, -1e9) < self.repeat_s:
+        if not repeat and now - self._last.get(text, -1e9) < self.repeat_s:
             self.suppressed += 1
             return False
         if not urgent and (self._busy.is_set() or not self._q.empty()):
@@ -123,6 +127,7 @@ class Speaker:
             if text is None:
                 return
             self._busy.set()
+            logger.info("saying: %s", text)  # the record of what was said, whatever the back end
             try:
                 self.backend.say(text)
             except Exception as exc:  # a broken speech back end must not stop the client

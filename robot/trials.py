@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import logging
 import queue
+import string
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -21,6 +22,9 @@ from gazetable.robot.bus import RobotBus
 from gazetable.robot.speech import Speaker
 
 logger = logging.getLogger(__name__)
+OBJECTS_WAIT_S = 5.0
+COLOUR_WORDS = frozenset({"white", "grey", "gray", "black", "red", "orange", "yellow", "green", "cyan", "blue",
+                          "purple", "pink", "brown"})
 
 
 class TrialScriptError(ValueError):
@@ -77,6 +81,12 @@ def load_script(path: str | Path) -> TrialScript:
         if not isinstance(lv, dict) or not isinstance(lv.get("prompt"), str):
             raise TrialScriptError(f"{p}: levels[{i}].prompt: missing")
         levels.append(Level(str(lv.get("name", f"level{i + 1}")), lv["prompt"], bool(lv.get("eye_contact_first", False))))
+    fields = {"label", "colour", "side", "target"}
+    for i, lv in enumerate(levels):  # a typo in a placeholder must fail here, not mid-session
+        used = {f for _, f, _, _ in string.Formatter().parse(lv.prompt) if f is not None}
+        if used - fields:
+            raise TrialScriptError(f"{p}: levels[{i}].prompt: unknown placeholder(s) {sorted(used - fields)}; "
+                                   f"use {sorted(fields)}")
     s = d.get("settings", {})
     try:
         return TrialScript(tuple(c["target"] for c in cues), tuple(levels), tuple(s.get("praise", ["Well done!"])),
@@ -91,8 +101,9 @@ def describe(target: str, objects: dict[str, dict[str, Any]]) -> dict[str, str]:
     obj = objects.get(target) or next((o for o in objects.values() if o.get("label") == target), None)
     if obj is None:
         return {"label": target, "colour": "", "side": "", "target": target}
-    label = str(obj.get("label", target))
-    colour = label.split()[1] if len(label.split()) >= 3 else label.split()[0]
+    label = str(obj.get("label") or target)
+    # gazetable's default labels are "[size] colour shape..."; a therapist's ("teddy") has no colour
+    colour = next((w for w in label.lower().split() if w in COLOUR_WORDS), label)
     y = float(obj.get("centroid_mm", [0, 0, 0])[1])
     side = "left" if y > 60 else "right" if y < -60 else "middle"
     return {"label": label, "colour": colour, "side": side, "target": obj["object_id"]}
@@ -138,7 +149,7 @@ class TrialRunner:
         for i, level in enumerate(self.script.levels, start=1):
             result.level_reached, result.level_name = i, level.name
             if level.eye_contact_first:
-                self.speaker.say(self.script.look_at_me, urgent=True)
+                self.speaker.say(self.script.look_at_me, urgent=True, repeat=True)
                 self._wait_episode(kind="eye_contact", timeout_s=self.script.eye_contact_timeout_s)
             cue_id = f"t{n}-l{i}-{time.monotonic_ns() % 10**9}"
             result.cue_ids.append(cue_id)
@@ -146,11 +157,11 @@ class TrialRunner:
                                      "target_id": tid, "cue_id": cue_id})
             self._marker("prompt", tid, level.name)
             result.prompts += 1
-            self.speaker.say(level.prompt.format(**words), urgent=True)
+            self.speaker.say(level.prompt.format(**words), urgent=True, repeat=True)
             ep = self._wait_episode(kind="joint_attention", cue_id=cue_id, timeout_s=self.script.timeout_s)
             if ep is not None and ep.get("success"):
                 result.success, result.latency_s = True, ep.get("latency_s")
-                self.speaker.say(self.script.praise[(n - 1) % len(self.script.praise)], urgent=True)
+                self.speaker.say(self.script.praise[(n - 1) % len(self.script.praise)], urgent=True, repeat=True)
                 self._marker("reward", tid, level.name)
                 break
         self._marker("trial_end", tid, "success" if result.success else "failure")
@@ -159,13 +170,25 @@ class TrialRunner:
               f"success={result.success} latency={lat}", flush=True)
         return result
 
+    def wait_objects(self, timeout_s: float) -> bool:
+        """Wait for the first object list: prompts name the object's colour and side from it."""
+        end = time.monotonic() + timeout_s
+        while not self.bus.objects and time.monotonic() < end:
+            time.sleep(0.05)
+        if not self.bus.objects:
+            logger.warning("no object list from gazetable within %.1f s; prompts use the cue targets' names", timeout_s)
+        return bool(self.bus.objects)
+
     def run(self) -> list[TrialResult]:
-        results = []
-        for n, target in enumerate(self.script.cues, start=1):
-            results.append(self.run_trial(n, target))
-            time.sleep(self.script.pause_s)
-        if self.log_csv is not None:
-            write_log(results, self.log_csv)
+        self.wait_objects(OBJECTS_WAIT_S)
+        results: list[TrialResult] = []
+        try:
+            for n, target in enumerate(self.script.cues, start=1):
+                results.append(self.run_trial(n, target))
+                time.sleep(self.script.pause_s)
+        finally:  # interrupted (Ctrl-C, SIGTERM): the trials done so far are still logged
+            if self.log_csv is not None:
+                write_log(results, self.log_csv)
         return results
 
 

@@ -10,9 +10,9 @@ from __future__ import annotations
 import json
 import logging
 import time
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Path, Query, Request
 from fastapi.responses import HTMLResponse, Response
 
 from gazetable.core.types import Marker
@@ -23,6 +23,9 @@ from gazetable.web.storeview import StoreView, StoreViewError
 logger = logging.getLogger(__name__)
 
 router = APIRouter()
+
+# SQLite integers are 64-bit: a larger id is a 422 naming the field, not an OverflowError (500).
+SessionId = Annotated[int, Path(ge=1, le=2**63 - 1, description="Session id.")]
 
 
 def _view(request: Request) -> StoreView:
@@ -75,7 +78,7 @@ def start_session(request: Request, body: SessionStart) -> SessionOut:
 
 
 @router.post("/sessions/{session_id}/stop", response_model=SessionOut, tags=["sessions"])
-def stop_session(request: Request, session_id: int) -> SessionOut:
+def stop_session(request: Request, session_id: SessionId) -> SessionOut:
     view = _view(request)
     _call(view.stop_session, session_id)
     hook = request.app.state.controls.on_session_stop
@@ -85,12 +88,12 @@ def stop_session(request: Request, session_id: int) -> SessionOut:
 
 
 @router.get("/sessions/{session_id}", response_model=SessionDetail, tags=["sessions"])
-def session_detail(request: Request, session_id: int) -> SessionDetail:
+def session_detail(request: Request, session_id: SessionId) -> SessionDetail:
     return SessionDetail.model_validate(_call(_view(request).session_detail, session_id))
 
 
 @router.post("/sessions/{session_id}/markers", response_model=MarkerOut, status_code=201, tags=["markers"])
-def add_marker(request: Request, session_id: int, body: MarkerIn) -> MarkerOut:
+def add_marker(request: Request, session_id: SessionId, body: MarkerIn) -> MarkerOut:
     """A trial marker from the therapist (source ``api``); stored and handed to the pipeline."""
     marker = Marker(t_ns=body.t_ns if body.t_ns is not None else time.monotonic_ns(), kind=body.kind,
                     source="api", note=body.note, target_id=body.target_id)
@@ -139,7 +142,7 @@ def calibration_status(request: Request) -> CalibrationStatus:
 
 
 @router.get("/sessions/{session_id}/report", response_class=HTMLResponse, tags=["reports"])
-def session_report(request: Request, session_id: int) -> HTMLResponse:
+def session_report(request: Request, session_id: SessionId) -> HTMLResponse:
     """A self-contained HTML report with embedded plots."""
     from gazetable.web.report import render_report
 
@@ -148,7 +151,7 @@ def session_report(request: Request, session_id: int) -> HTMLResponse:
 
 
 @router.get("/sessions/{session_id}/export", tags=["reports"])
-def export_session(request: Request, session_id: int,
+def export_session(request: Request, session_id: SessionId,
                    format: Literal["csv", "json", "dream"] = Query(default="csv")) -> Response:
     """Gaze samples with the attention decision per frame (CSV or JSON), or a DREAM 1.1 document."""
     view = _view(request)

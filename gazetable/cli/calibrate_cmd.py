@@ -31,7 +31,7 @@ from gazetable.calibration.gaze_procedure import (calibrate_gaze, compare_fits, 
 from gazetable.calibration.images import (detect_folder, load_depth, load_gaze_recordings, save_gaze_recording,
                                           save_view_images)
 from gazetable.calibration.intrinsics import calibrate_intrinsics, coverage_advice, coverage_grid
-from gazetable.calibration.plan import TARGET_INSTRUCTIONS, capture_plan, locate_targets, seat_pose
+from gazetable.calibration.plan import TARGET_INSTRUCTIONS, aim_from_rig, capture_plan, locate_targets, seat_pose
 from gazetable.calibration.posegraph import connectivity
 from gazetable.calibration.solve import RigSolution, rig_from_solution, solve_rig
 from gazetable.calibration.state import WizardState
@@ -90,7 +90,8 @@ def twin_capture(rig: Rig, spec: BoardSpec, dst: Path, *, seed: int, kinds: tupl
 
     tex = BoardTexture.charuco(squares_x=spec.squares_x, squares_y=spec.squares_y, square_mm=spec.square_mm,
                                marker_mm=spec.marker_mm, dictionary=spec.dictionary)
-    plan = [(p.view_id, p.T_table_board) for p in capture_plan(spec, child_eye_mm=rig.child_eye_mm, seed=seed)]
+    plan = [(p.view_id, p.T_table_board)
+            for p in capture_plan(spec, child_eye_mm=rig.child_eye_mm, seed=seed, aim=aim_from_rig(rig))]
     if "robot" in kinds and "robot" in rig.targets:  # board against the robot's face, face tilted up 40 deg
         R = seat_pose(spec, centre_mm=np.zeros(3), tilt_back_deg=40.0, yaw_deg=180.0).R
         centre = rig.targets["robot"].position_mm - 90.0 * R[:, 2]
@@ -359,7 +360,7 @@ def capture_cmd(config: Optional[Path] = typer.Option(None, "--config", help="Se
         devices = build_devices(cfg, rig=rig)
     except (CalibrationError, ConfigError, RigError) as exc:
         _fail(exc)
-    plan = {p.view_id: p.instruction for p in capture_plan(spec, child_eye_mm=rig.child_eye_mm)}
+    plan = {p.view_id: p.instruction for p in capture_plan(spec, child_eye_mm=rig.child_eye_mm, aim=aim_from_rig(rig))}
     plan.update(TARGET_INSTRUCTIONS)
     wanted = list(plan) if views == "plan" else [v.strip() for v in views.split(",") if v.strip()]
     det = BoardDetector(spec)

@@ -28,6 +28,7 @@ logger = logging.getLogger(__name__)
 
 TWIN_MODULE = "gazetable.drivers.twin.device"
 DEFAULT_SCENARIO = "demo"
+HEAVY_PERIOD_S = 0.2  # objects and voxel-map update period (bench/end_to_end.py measured why)
 
 
 class WiringError(RuntimeError):
@@ -108,7 +109,9 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     face, selector, gaze = build_perception_stages(rig, model_path=path)
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
-    return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None), MapStage(),
+    # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
+    return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
+            MapStage(period_s=HEAVY_PERIOD_S),
             AttentionStage(priors=priors), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
 
 

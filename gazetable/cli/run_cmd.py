@@ -100,11 +100,14 @@ def _merge_controls(first: Any, second: Any) -> Any:
                                          for f in dataclasses.fields(second)})
 
 
-def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | None], inbox: Any = None) -> Any:
+def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | None], inbox: Any = None,
+             cue_sinks: list[Callable[[Any], None]] | None = None) -> Any:
     """The table's Zenoh session (explicit endpoints, no multicast).
 
     Cues and markers that arrive go to the store (in the running session) and, when ``inbox``
-    is given, to the episode stage (joint attention, trial structure).
+    is given, to the episode stage (joint attention, trial structure). Cues also go to every
+    callable in ``cue_sinks`` (filled later: the twin devices' ``handle_cue``, so the scripted
+    child reacts to the robot's live cues).
     """
     from gazetable.service.bus import BusConfig, TableBus
 
@@ -120,7 +123,15 @@ def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | Non
             if sid is not None:
                 add(sid, msg)
         return on
-    return TableBus(bus_cfg, on_cue=keep(store.add_cue, inbox.put_cue if inbox is not None else None),
+    def on_cue(cue: Any) -> None:
+        if inbox is not None:
+            inbox.put_cue(cue)
+        for sink in list(cue_sinks or ()):
+            try:
+                sink(cue)
+            except Exception:  # noqa: BLE001 - a device's cue hook must not break the bus callback
+                logger.exception("cue sink failed for cue %s", getattr(cue, "cue_id", "?"))
+    return TableBus(bus_cfg, on_cue=keep(store.add_cue, on_cue),
                     on_marker=keep(store.add_marker, inbox.put_marker if inbox is not None else None)).open()
 
 
@@ -140,12 +151,32 @@ def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = 
     return EventBox(config.eventbox.url, on_marker=on_marker, baudrate=config.eventbox.baudrate).start()
 
 
+def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
+                       noise_scale: float) -> tuple[list[Any], list[Stage]]:
+    """Twin devices wrapped in truth taps and the stages with perception bypassed (see twin_gaze)."""
+    from gazetable.cli.compose import build_devices
+    from gazetable.cli.twin_gaze import TruthTap, TwinGazeStage
+    from gazetable.drivers.twin.device import TwinDevice
+    from gazetable.service.attention import AttentionStage, EpisodeStage
+    from gazetable.service.attention.prior import PriorBook
+
+    devices = [TruthTap(d) if isinstance(d, TwinDevice) else d for d in build_devices(config, rig=rig)]
+    taps = [d for d in devices if isinstance(d, TruthTap)]
+    priors = PriorBook(store)
+    return devices, [TwinGazeStage(taps, rig=rig, noise_scale=noise_scale), AttentionStage(priors=priors),
+                     EpisodeStage(inbox=inbox, priors=priors)]
+
+
 def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,
-          with_bus: bool = False, with_analysis: bool = True) -> int:
+          with_bus: bool = False, with_analysis: bool = True, gaze: str = "perception",
+          gaze_noise: float = 1.0) -> int:
     """Build the daemon from ``config`` (with the bus and web sides) and run it until a signal or ``duration_s``.
 
-    Resources are opened in dependency order (store, bus, dashboard, daemon, web) and released
-    in reverse; a failure while building is one line naming what failed, exit code 2.
+    ``gaze="observation"`` bypasses perception on a twin device (gaze from the twin's true eyes
+    with ``gaze_noise`` x the seed-002 error; see :mod:`gazetable.cli.twin_gaze`). Cues from the
+    bus reach every twin device (``handle_cue``). Resources are opened in dependency order
+    (store, bus, dashboard, daemon, web) and released in reverse; a failure while building is
+    one line naming what failed, exit code 2.
     """
     with contextlib.ExitStack() as stack:
         try:
@@ -155,16 +186,24 @@ def serve(config: Config, *, duration_s: float | None = None, with_web: bool = F
             sinks: list[Stage] = []
             before: list[Stage] = []
             inbox = None
+            devices = None
+            if gaze not in ("perception", "observation"):
+                raise ValueError(f"--gaze: {gaze!r} is not perception or observation")
             if with_analysis:
                 from gazetable.service.attention import EventInbox
 
                 inbox = EventInbox()
-                before = analysis_stages(config, rig=rig, store=store, inbox=inbox)
+                if gaze == "observation":
+                    devices, before = observation_stages(config, rig=rig, store=store, inbox=inbox,
+                                                         noise_scale=gaze_noise)
+                else:
+                    before = analysis_stages(config, rig=rig, store=store, inbox=inbox)
             holder: dict[str, Daemon] = {}
+            cue_sinks: list[Callable[[Any], None]] = []
             if with_bus:
                 from gazetable.service.bus import BusStage
 
-                bus = open_bus(config, store=store, inbox=inbox,
+                bus = open_bus(config, store=store, inbox=inbox, cue_sinks=cue_sinks,
                                session_id=lambda: holder["d"].session_id if "d" in holder else None)
                 stack.callback(bus.close)
                 sinks.append(BusStage(bus))
@@ -175,8 +214,10 @@ def serve(config: Config, *, duration_s: float | None = None, with_web: bool = F
                 # Until the web handle owns it (its stop() also stops the dashboard), stop it here.
                 stack.callback(lambda: None if web_stops_dashboard or dashboard is None else dashboard.stop())
                 sinks += dash_sinks
-            daemon = make_daemon(config, store=store, before=before, sinks=sinks, close_store=False)
+            daemon = make_daemon(config, devices=devices, store=store, before=before, sinks=sinks, close_store=False)
             holder["d"] = daemon
+            # The composition root hands each live cue to the twin (a replay cannot react).
+            cue_sinks += [d.handle_cue for d in daemon.devices if callable(getattr(d, "handle_cue", None))]
             if config.eventbox is not None:
                 box = open_eventbox(config, store=store, daemon=daemon, inbox=inbox,
                                     bus=bus if with_bus else None)
@@ -208,11 +249,16 @@ def register(app: typer.Typer) -> None:
     def run(config_file: Optional[Path] = typer.Option(None, "--config", "-c", help="Config TOML (default: twin)."),
             seconds: Optional[float] = typer.Option(None, "--seconds", help="Stop after this long (default: run until SIGTERM)."),
             no_analysis: bool = typer.Option(False, "--no-analysis", help="Capture and store only (no perception/attention)."),
+            gaze: str = typer.Option("perception", "--gaze",
+                                     help="perception, or observation: on a twin device, gaze from the twin's true "
+                                          "eyes plus the seed-002 error (no face/gaze perception; for live-cue tests)."),
+            gaze_noise: float = typer.Option(1.0, "--gaze-noise", help="With --gaze observation: x the seed-002 gaze error (0 = exact)."),
+            no_web: bool = typer.Option(False, "--no-web", help="No web server or dashboard (bus and store only)."),
             log_level: str = typer.Option("INFO", "--log-level", help="DEBUG, INFO, WARNING or ERROR.")) -> None:
         """Run the service: devices, capture, synchronizer, stages, store (and the web server)."""
         _setup_logging(log_level)
-        raise typer.Exit(serve(_load(config_file), duration_s=seconds, with_web=True, with_bus=True,
-                              with_analysis=not no_analysis))
+        raise typer.Exit(serve(_load(config_file), duration_s=seconds, with_web=not no_web, with_bus=True,
+                              with_analysis=not no_analysis, gaze=gaze, gaze_noise=gaze_noise))
 
     @app.command("demo")
     def demo(replay: Optional[Path] = typer.Option(None, "--replay", help="Replay this session folder instead of the twin."),

@@ -18,7 +18,10 @@ logger = logging.getLogger(__name__)
 
 PRIOR_KEY = "object_prior"
 _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-size (~28 %)
-_REG = 3.0  # covariance floor in scaled units (tuned on the trials bench), keeps EM stable on few samples
+# covariance floor in scaled units, keeps EM stable on few samples. Checked 2026-12-13 on tuning
+# seed 101 (the bench evaluates seeds 0-4): first try over trials 16-20 / ceiling 0.90 at 3,
+# 0.87 at 1 and 5, 0.72 at 8; 6-10 components or a kernel density (bandwidth 1-2) are no better.
+_REG = 3.0
 
 
 class PriorStore(Protocol):

@@ -52,6 +52,20 @@ def object_mass(points_mm: np.ndarray, weights: np.ndarray, objs: list[TableObje
     return out
 
 
+def point_labels(points_mm: np.ndarray, objs: list[TableObject], *, margin_mm: float = 10.0) -> np.ndarray:
+    """Per map point: the index of the movable object whose extent box holds it, else -1.
+
+    Fed to the occlusion test so an object never shadows its own top and sides (visibility.py)."""
+    lab = np.full(points_mm.shape[0], -1, dtype=np.int64)
+    for k, o in enumerate(objs):  # a few objects; each test is vectorised over the points
+        if o.kind != "object":
+            continue
+        lo = np.asarray(o.centroid_mm) - np.asarray(o.extent_mm) / 2 - margin_mm
+        hi = np.asarray(o.centroid_mm) + np.asarray(o.extent_mm) / 2 + margin_mm
+        lab[np.all((points_mm >= lo) & (points_mm <= hi), axis=1) & (lab < 0)] = k
+    return lab
+
+
 def _depth_sensor(rig: Rig, role: str, sensor_id: str | None) -> SensorSpec | None:
     if sensor_id is not None:
         return rig.sensor(sensor_id)
@@ -64,19 +78,27 @@ class ObjectsStage:
 
     name = "objects"
 
-    def __init__(self, *, sensor_id: str | None = None, stride: int = 2, tracker: ObjectTracker | None = None) -> None:
+    def __init__(self, *, sensor_id: str | None = None, stride: int = 2, tracker: ObjectTracker | None = None,
+                 period_s: float = 0.0) -> None:
         self.sensor_id = sensor_id
         self.stride = stride
         self.tracker = tracker or ObjectTracker()
         self.plane: TablePlane | None = None
+        # The table changes slowly: segmenting at e.g. 5 Hz (period_s=0.2) frees CPU for the 30 Hz
+        # gaze path; between updates the tracker's objects (and their staleness) are reported.
+        self.period_ns = int(period_s * 1e9)
+        self._last_update_ns: int | None = None
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         spec = _depth_sensor(ctx.rig, "table_depth", self.sensor_id)
         if self.plane is None:
             self.plane = TablePlane(prior=ctx.rig.table_plane)
-        objs = self.tracker.objects(frameset.t_ref_ns)
+        t = frameset.t_ref_ns
+        objs = self.tracker.objects(t)
         frame = frameset.frames.get(spec.sensor_id) if spec is not None else None
-        if frame is not None and frame.depth_mm is not None and frame.depth_mm.ndim == 2:
+        due = self._last_update_ns is None or t - self._last_update_ns >= self.period_ns or t < self._last_update_ns
+        if due and frame is not None and frame.depth_mm is not None and frame.depth_mm.ndim == 2:
+            self._last_update_ns = t
             pts, rc = table_points(frame.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride)
             img = frame.image
             if img is not None and img.shape[:2] == frame.depth_mm.shape:
@@ -97,12 +119,24 @@ class MapStage:
 
     name = "map"
 
-    def __init__(self, *, voxel_mm: float = 6.0, stride: int = 4, head_radius_mm: float = 160.0) -> None:
+    def __init__(self, *, voxel_mm: float = 6.0, stride: int = 4, head_radius_mm: float = 160.0,
+                 period_s: float = 0.0) -> None:
         self.map = VoxelMap(voxel_mm=voxel_mm)
         self.stride = stride
         self.head_radius_mm = head_radius_mm
+        # The map is slow-moving: updating it at e.g. 5 Hz (period_s=0.2) and handing the same
+        # points to attention in between costs nothing in accuracy of the 30 Hz gaze path.
+        self.period_ns = int(period_s * 1e9)
+        self._last_update_ns: int | None = None
+        self._points: np.ndarray | None = None
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        t = frameset.t_ref_ns
+        last = self._last_update_ns
+        if self._points is not None and last is not None and 0 <= t - last < self.period_ns:
+            ctx.extras["map_points_mm"] = self._points
+            return
+        self._last_update_ns = t
         head = np.asarray(ctx.gaze.origin_mm if ctx.gaze is not None else ctx.rig.child_eye_mm, dtype=float)
         if not np.all(np.isfinite(head)):
             head = np.asarray(ctx.rig.child_eye_mm, dtype=float)
@@ -114,7 +148,8 @@ class MapStage:
                 continue
             self.map.update(f.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride,
                             exclude_centre_mm=head, exclude_radius_mm=self.head_radius_mm)
-        ctx.extras["map_points_mm"] = self.map.points()
+        self._points = self.map.points()
+        ctx.extras["map_points_mm"] = self._points
 
     def close(self) -> None:
         pass
@@ -126,7 +161,7 @@ class AttentionStage:
     name = "attention"
 
     def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
-                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 2.0,
+                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 5.0,
                  map_voxel_mm: float = 6.0, heatmap_sensor: str | None = None,
                  table_margin_mm: float = 8.0) -> None:
         self.priors = priors or PriorBook()
@@ -189,7 +224,7 @@ class AttentionStage:
                 w = attended_points(
                     pts, np.asarray(ctx.gaze.origin_mm), np.asarray(ctx.gaze.direction),
                     epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
-                    gap_mm=2.0 * self.map_voxel_mm)
+                    gap_mm=2.0 * self.map_voxel_mm, labels=point_labels(pts, objs))
                 ctx.extras["attention_points_mm"] = pts  # the points ``map_weights`` belong to
                 ctx.extras["map_weights"] = w
                 ctx.extras["attention_mass"] = object_mass(pts, w, objs)

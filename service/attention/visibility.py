@@ -9,10 +9,15 @@ half-angle theta with apex s and axis d: |w(q) - w(s)| < tan(theta) (a(q) - a(s)
 Two implementations of the occlusion test:
 - :func:`occluded_reference`: the definition, pairwise, in blocks (O(N^2)); the ground truth.
 - :func:`occluded_fast`: an orthographic buffer across d holding the lower envelope of the
-  occluders' cones, F(w) = min_s a(s) + |w - w(s)| / tan(theta) (exact splats at the cell
-  corners around each point, then a 5x5 chamfer min-plus propagation); q is hidden when
-  F(w(q)) < a(q), F read back by bilinear interpolation.
-  O(N + cells * reach); a few milliseconds at 200k points.
+  occluders' cones, F(w) = min_s a(s) + |w - w(s)| / tan(theta) (see envelope.py: exact splats,
+  fine 5x5 chamfer, coarse level for the long reach); q is hidden when F(w(q)) < a(q), F read
+  back by bilinear interpolation. O(N + cells); milliseconds at 200k points.
+
+Self-occlusion: both take ``labels`` (one int per point, -1 = none). An occluder never hides a
+point with its own label (>= 0), so an object's near face does not shadow its own top and sides
+where the orthographic cone along d grazes them; other objects and the background still do.
+The fast version keeps, per cell, the best envelope of the unlabelled points and the best two
+from different labels, so a point reads the best envelope of everything but its own object.
 """
 
 from __future__ import annotations
@@ -23,10 +28,13 @@ import math
 import cv2
 import numpy as np
 
+from gazetable.service.attention.envelope import FAR, cone_envelope
+
 logger = logging.getLogger(__name__)
 
-_MAX_CELLS = 384  # per side of the fast buffer: bounds memory and time for wide cones
-_MAX_REACH_CELLS = 48  # chamfer iterations; beyond it the cell grows
+_MAX_CELLS = 768  # per side of the fast buffer: bounds memory and time for wide cones
+_MAX_REACH_CELLS = 256  # bounds the coarse chamfer passes; beyond it the cell grows
+_ROW = 1024  # points per row of the remap map
 
 
 def _basis(d: np.ndarray) -> np.ndarray:
@@ -43,11 +51,22 @@ def _basis(d: np.ndarray) -> np.ndarray:
     return np.stack([d, e1, e2])
 
 
+def _coord_columns(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray) -> list[np.ndarray]:
+    """a, w1, w2 as contiguous float32 arrays.
+
+    Column arithmetic, not ``v @ B.T``: an (N, 3) x (3, 3) BLAS product takes ~20 ms at 200k
+    points on this machine against ~2 ms here."""
+    B = _basis(direction)
+    P = np.asarray(points_mm).reshape(-1, 3)
+    off = B @ np.asarray(eye_mm, dtype=np.float64).reshape(3)
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    return [np.ascontiguousarray(x * B[i, 0] + y * B[i, 1] + z * B[i, 2] - off[i], dtype=np.float32)
+            for i in range(3)]
+
+
 def sightline_coords(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """(N, 3) columns a (along d), w1, w2 (across d), float32 for speed."""
-    B = _basis(direction).astype(np.float32)
-    v = np.asarray(points_mm, dtype=np.float32).reshape(-1, 3) - np.asarray(eye_mm, dtype=np.float32).reshape(3)
-    return v @ B.T
+    return np.stack(_coord_columns(points_mm, eye_mm, direction), axis=1)
 
 
 def visible_mask(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
@@ -60,16 +79,28 @@ def visible_mask(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarra
         return (a > 0) & (np.maximum(lat - radius_mm, 0.0) < math.tan(math.radians(epsilon_deg)) * a)
 
 
+def _check_labels(labels: np.ndarray | None, n: int) -> np.ndarray | None:
+    if labels is None:
+        return None
+    lab = np.asarray(labels).reshape(-1)
+    if lab.shape[0] != n or not np.issubdtype(lab.dtype, np.integer):
+        raise ValueError(f"occlusion labels must be {n} integers (one per point), got {lab.dtype} {lab.shape}")
+    return lab.astype(np.int64, copy=False)
+
+
 def occluded_reference(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
-                       theta_deg: float, block: int = 512, gap_mm: float = 0.0) -> np.ndarray:
+                       theta_deg: float, block: int = 512, gap_mm: float = 0.0,
+                       labels: np.ndarray | None = None) -> np.ndarray:
     """The occlusion definition, pairwise in blocks of ``block`` x N (bool (N,) hidden).
 
     ``points_mm`` must already be the visible set S. ``gap_mm`` > 0 moves each occluder's cone
     apex back by that much along d (|dw| < tan(theta) (da - gap)): on a voxel map a surface
-    otherwise hides itself wherever d nearly lines up with a lattice diagonal.
+    otherwise hides itself wherever d nearly lines up with a lattice diagonal. ``labels``: an
+    occluder never hides a point with the same label >= 0 (see the module doc).
     """
     c = sightline_coords(points_mm, eye_mm, direction).astype(np.float64)
     n = c.shape[0]
+    lab = _check_labels(labels, n)
     tan_t = math.tan(math.radians(theta_deg))
     hidden = np.zeros(n, dtype=bool)
     a_all, w_all = c[:, 0], c[:, 1:]
@@ -80,69 +111,108 @@ def occluded_reference(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.
         dw2 = ((w_q[:, None, 0] - w_all[None, :, 0]) ** 2 + (w_q[:, None, 1] - w_all[None, :, 1]) ** 2)
         # |w_q - w_s| < tan(theta) (a_q - a_s) with a_s < a_q; squared, both sides positive
         hit = (da > 0) & (dw2 < (tan_t * da) ** 2)
+        if lab is not None:
+            lq = lab[i0:i0 + block, None]
+            hit &= (lq < 0) | (lq != lab[None, :])
         hidden[i0:i0 + block] = hit.any(axis=1)
     return hidden
 
 
 def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
-                  theta_deg: float, cell_mm: float = 2.0, gap_mm: float = 0.0) -> np.ndarray:
-    """Fast occlusion through a chamfer-propagated orthographic depth buffer (bool (N,) hidden).
+                  theta_deg: float, cell_mm: float | None = None, gap_mm: float = 0.0,
+                  labels: np.ndarray | None = None) -> np.ndarray:
+    """Fast occlusion through the cone envelope buffer of envelope.py (bool (N,) hidden).
 
-    Each point writes its exact cone value a_s + |c - w_s| / tan(theta) at the four cell centres c
-    around it (no snapping of occluders); a 5x5 chamfer min-plus pass spreads the cones further;
-    each point reads the envelope back by bilinear interpolation. A cone is convex, so the
-    interpolated value of a point's own cone is never below its own a: no self-occlusion margin
-    is needed, and the remaining error is second order in the cell size.
+    Same meaning as :func:`occluded_reference` (``gap_mm``, ``labels``). The buffer's cells are
+    ``cell_mm`` wide (default 1 mm up to 50k points, where the cells dominate the cost anyway and
+    sparse cones need them: agreement 99.3-99.7 % instead of 98.7-99.4 % at 1.5 mm; 1.5 mm above),
+    coarser only when the cloud spans more than _MAX_CELLS - 2 cells across d. Per-point
+    passes go through OpenCV (cv2.transform for the coordinates, cv2.remap for the bilinear
+    read): numpy's strided (N, 3) arithmetic and 4-way gathers cost several times more.
     """
-    c = sightline_coords(points_mm, eye_mm, direction)
-    n = c.shape[0]
+    pts = np.asarray(points_mm).reshape(-1, 3)
+    n = pts.shape[0]
     if n == 0:
         return np.zeros(0, dtype=bool)
+    lab = _check_labels(labels, n)
+    if cell_mm is None:
+        cell_mm = 1.0 if n <= 50_000 else 1.5
+    # padded to whole rows of 1024 with copies of point 0 (remap takes < 32767 per side)
+    npad = -(-n // _ROW) * _ROW
+    P = np.empty((npad, 1, 3), np.float32)
+    P[:n, 0] = pts
+    P[n:, 0] = pts[0]
+    if not np.all(np.isfinite(P[:1])) or not np.isfinite(P.sum()):
+        raise ValueError("occlusion points must be finite (take the visible set S first)")
+    B = _basis(direction)
+    off = B @ np.asarray(eye_mm, dtype=np.float64).reshape(3)
+    c = cv2.transform(P, np.c_[B, -off]).reshape(npad, 3)  # a, w1, w2
     tan_t = math.tan(math.radians(theta_deg))
-    inv_t = np.float32(1.0 / tan_t)
-    # contiguous float32 columns: ufunc.at and reductions take their fast paths only so
-    a = np.ascontiguousarray(c[:, 0])
-    w1, w2 = np.ascontiguousarray(c[:, 1]), np.ascontiguousarray(c[:, 2])
-    lo1, lo2 = float(w1.min()), float(w2.min())
-    span = max(float(w1.max()) - lo1, float(w2.max()) - lo2)
-    depth_span = float(a.max() - a.min())
-    h = max(cell_mm, span / (_MAX_CELLS - 2), tan_t * depth_span / _MAX_REACH_CELLS, 1e-3)
-    g1 = (w1 - np.float32(lo1)) * np.float32(1.0 / h)  # continuous cell coordinates; centres at integers
-    g2 = (w2 - np.float32(lo2)) * np.float32(1.0 / h)
-    i1, i2 = g1.astype(np.int32), g2.astype(np.int32)  # >= 0, so truncation is floor
-    f1, f2 = g1 - i1.astype(np.float32), g2 - i2.astype(np.float32)  # in [0, 1), float32
-    rows = int(i1.max()) + 2
-    cols = int(i2.max()) + 2
-    buf = np.full(rows * cols, np.float32(1e9), dtype=np.float32)
-    base = i1 * cols + i2
-    corners = ((0, 0), (0, 1), (1, 0), (1, 1))
-    hf = np.float32(h) * inv_t
-    for di, dj in corners:  # four exact splats per point
-        dist = np.sqrt((f1 - np.float32(di)) ** 2 + (f2 - np.float32(dj)) ** 2)
-        np.minimum.at(buf, base + (di * cols + dj), a + dist * hf)
-    F = buf.reshape(rows, cols)
-    c_axis = np.float32(h / tan_t)
-    c_diag = np.float32(h * math.sqrt(2.0) / tan_t)
-    c_knight = np.float32(h * math.sqrt(5.0) / tan_t)
-    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-    square = np.ones((3, 3), np.uint8)
-    # knight moves make it a 5x5 chamfer: within ~2 % of Euclidean instead of 8 % (octagonal)
-    knight = np.array([[0, 1, 0, 1, 0], [1, 0, 0, 0, 1], [0, 0, 0, 0, 0], [1, 0, 0, 0, 1], [0, 1, 0, 1, 0]], np.uint8)
-    reach = int(math.ceil(tan_t * depth_span / h)) + 1
-    for it in range(reach):
-        e_ax = cv2.erode(F, cross, borderType=cv2.BORDER_CONSTANT, borderValue=1e9) + c_axis
-        e_dg = cv2.erode(F, square, borderType=cv2.BORDER_CONSTANT, borderValue=1e9) + c_diag
-        e_kn = cv2.erode(F, knight, borderType=cv2.BORDER_CONSTANT, borderValue=1e9) + c_knight
-        F_new = np.minimum(np.minimum(F, e_kn), np.minimum(e_ax, e_dg))
-        done = it % 8 == 7 and np.array_equal(F_new, F)  # converged early (short depth range)
-        F = F_new
-        if done:
-            break
-    Ff = F.reshape(-1)
-    fx, fy = f1, f2
-    env = ((1 - fx) * (1 - fy) * Ff[base] + (1 - fx) * fy * Ff[base + 1]
-           + fx * (1 - fy) * Ff[base + cols] + fx * fy * Ff[base + cols + 1])
-    return env < a - np.float32(gap_mm) - np.float32(1e-3) * inv_t
+    # per column: numpy's axis-0 reduce over (N, 3) is ~10x slower here, cv2.reduce ~3x
+    lo = np.array([c[:, k].min() for k in range(3)], dtype=np.float64)
+    hi = np.array([c[:, k].max() for k in range(3)], dtype=np.float64)
+    span = max(float(hi[1] - lo[1]), float(hi[2] - lo[2]))
+    a_lo, a_hi = float(lo[0]), float(hi[0])
+    h = max(cell_mm, span / (_MAX_CELLS - 2), tan_t * (a_hi - a_lo) / _MAX_REACH_CELLS, 1e-3)
+    # continuous cell coordinates (x = across-2 = column, y = across-1 = row), one cell of margin
+    M = np.stack([B[2] / h, B[1] / h])
+    moff = np.array([(-off[2] - lo[2]) / h + 1.0, (-off[1] - lo[1]) / h + 1.0])
+    g = cv2.transform(P, np.c_[M, moff])  # (npad, 1, 2) float32: a remap map as it is
+    gx, gy = g[:n, 0, 0], g[:n, 0, 1]
+    ix, iy = gx.astype(np.int32), gy.astype(np.int32)  # floor: coordinates are >= 1
+    fx, fy = gx - ix.astype(np.float32), gy - iy.astype(np.float32)
+    rows, cols = int(iy.max()) + 3, int(ix.max()) + 3
+    cell = iy * cols + ix
+    a = c[:n, 0]
+    step = h / tan_t
+
+    def reach(a_min: float) -> int:
+        return int(math.ceil(tan_t * (a_hi - a_min) / h)) + 1
+
+    if lab is None or bool(np.all(lab < 0)):
+        F = cone_envelope(cell, fy, fx, a, shape=(rows, cols), step=step, reach_cells=reach(a_lo))
+        env = cv2.remap(F, g.reshape(-1, _ROW, 2), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=float(FAR)).reshape(-1)[:n]
+    else:
+        env = _labelled_envelope(cell, fy, fx, a, lab, rows, cols, step, reach)
+    return env < a - np.float32(gap_mm) - np.float32(1e-3 / tan_t)
+
+
+def _labelled_envelope(cell, f1, f2, a, lab, rows: int, cols: int, step: float, reach) -> np.ndarray:
+    """Per point: the envelope of all cones except those of its own label (see the module doc)."""
+    free = lab < 0
+    ci, cj = cell // cols, cell % cols
+    if np.any(free):
+        F_free = cone_envelope(cell[free], f1[free], f2[free], a[free], shape=(rows, cols), step=step,
+                               reach_cells=reach(float(a[free].min()))).reshape(-1)
+    else:
+        F_free = np.full(rows * cols, FAR, np.float32)
+    m1 = np.full((rows, cols), FAR, np.float32)  # best labelled envelope, its label, best of other labels
+    l1 = np.full((rows, cols), -1, np.int64)
+    m2 = np.full((rows, cols), FAR, np.float32)
+    order = np.argsort(lab, kind="stable")
+    uniq, starts = np.unique(lab[order], return_index=True)
+    bounds = np.r_[starts, lab.size]
+    for k, L in enumerate(uniq):
+        if L < 0:
+            continue
+        sel = order[bounds[k]:bounds[k + 1]]
+        r = reach(float(a[sel].min()))
+        r0, c0 = max(int(ci[sel].min()) - r - 1, 0), max(int(cj[sel].min()) - r - 1, 0)
+        r1, c1 = min(int(ci[sel].max()) + r + 2, rows), min(int(cj[sel].max()) + r + 2, cols)
+        FL = cone_envelope((ci[sel] - r0) * (c1 - c0) + (cj[sel] - c0), f1[sel], f2[sel], a[sel],
+                           shape=(r1 - r0, c1 - c0), step=step, reach_cells=r)
+        v1, vl, v2 = m1[r0:r1, c0:c1], l1[r0:r1, c0:c1], m2[r0:r1, c0:c1]  # views: updated in place
+        better = FL < v1
+        np.copyto(v2, np.where(better, v1, np.minimum(v2, FL)))
+        np.copyto(v1, np.where(better, FL, v1))
+        np.copyto(vl, np.where(better, L, vl))
+    G = np.minimum(F_free, m1.reshape(-1))  # for points of another label than l1
+    H = np.minimum(F_free, m2.reshape(-1))  # for points of label l1
+    l1f = l1.reshape(-1)
+    base = cell
+    corner = [np.where(l1f[b] == lab, H[b], G[b]) for b in (base, base + 1, base + cols, base + cols + 1)]
+    return (1 - f1) * ((1 - f2) * corner[0] + f2 * corner[1]) + f1 * ((1 - f2) * corner[2] + f2 * corner[3])
 
 
 def gaussian_weights(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
@@ -158,8 +228,12 @@ def gaussian_weights(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.nd
 
 def attended_points(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
                     epsilon_deg: float, theta_deg: float, sigma_deg: float, radius_mm: float = 0.0,
-                    occlusion: bool = True, gap_mm: float = 0.0) -> np.ndarray:
-    """Per-point attention weight (N,): Gaussian weight inside the cone, 0 if outside or hidden."""
+                    occlusion: bool = True, gap_mm: float = 0.0,
+                    labels: np.ndarray | None = None) -> np.ndarray:
+    """Per-point attention weight (N,): Gaussian weight inside the cone, 0 if outside or hidden.
+
+    ``labels`` (one int per point, -1 = none, e.g. the object each map point belongs to) keep an
+    object from occluding itself."""
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     out = np.zeros(pts.shape[0], dtype=np.float32)
     vis = visible_mask(pts, eye_mm, direction, epsilon_deg=epsilon_deg, radius_mm=radius_mm)
@@ -169,6 +243,8 @@ def attended_points(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.nda
     sub = pts[idx]
     keep = np.ones(idx.size, dtype=bool)
     if occlusion:
-        keep = ~occluded_fast(sub, eye_mm, direction, theta_deg=theta_deg, gap_mm=gap_mm)
+        lab = _check_labels(labels, pts.shape[0])
+        keep = ~occluded_fast(sub, eye_mm, direction, theta_deg=theta_deg, gap_mm=gap_mm,
+                              labels=None if lab is None else lab[idx])
     out[idx[keep]] = gaussian_weights(sub[keep], eye_mm, direction, sigma_deg=sigma_deg)
     return out

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import socket
 import threading
 import time
 from typing import Any, Callable, Mapping, Sequence
@@ -32,6 +34,13 @@ def _dumps(data: Mapping[str, Any]) -> bytes:
 
 class BusClosedError(RuntimeError):
     """Publishing on a bus that is not open."""
+
+
+class TableInUseError(RuntimeError):
+    """Another daemon already serves this table id on the reachable Zenoh network."""
+
+
+_OWNER_WAIT_S = 1.0  # how long a start waits for an existing owner's answers
 
 
 class TableBus:
@@ -70,8 +79,13 @@ class TableBus:
         if self._session is not None:
             return self
         s = zenoh.open(zenoh_config(self.config))
-        self._session = s
         k = self.keys
+        try:
+            self._refuse_if_served(s)
+        except BaseException:
+            s.close()
+            raise
+        self._session = s
         fast = dict(encoding=_JSON, express=True,
                     congestion_control=zenoh.CongestionControl.DROP)
         # Episodes, objects and markers are rare and matter: block rather than drop.
@@ -85,8 +99,10 @@ class TableBus:
             "marker": s.declare_publisher(k.marker, **sure),
         }
         remote = zenoh.Locality.REMOTE
+        owner = _dumps({"pid": os.getpid(), "host": socket.gethostname(), "table_id": self.config.table_id})
         self._decls = [
             s.liveliness().declare_token(k.alive),
+            s.declare_queryable(self._owner_key, lambda q: q.reply(self._owner_key, owner, encoding=_JSON)),
             s.declare_queryable(k.state, self._answer_state),
             s.declare_queryable(k.session, self._answer_session),
             s.declare_subscriber(k.cue, lambda smp: self._cue_in.feed(smp.payload.to_bytes()),
@@ -98,6 +114,26 @@ class TableBus:
         logger.info("bus open: table %s, mode %s, listen %s, connect %s", self.config.table_id,
                     self.config.mode, list(self.config.listen), list(self.config.connect))
         return self
+
+    @property
+    def _owner_key(self) -> str:
+        return f"{self.keys.prefix}/owner"
+
+    def _refuse_if_served(self, s: zenoh.Session) -> None:
+        """Two daemons on one table id would interleave their gaze streams: refuse, naming the other."""
+        if not list(s.liveliness().get(self.keys.alive, timeout=_OWNER_WAIT_S)):
+            return
+        who = "another process"
+        for reply in s.get(self._owner_key, timeout=_OWNER_WAIT_S):
+            try:
+                info = json.loads(reply.ok.payload.to_bytes())
+                who = f"process {int(info['pid'])} on host {info['host']}"
+                break
+            except (AttributeError, KeyError, TypeError, ValueError):  # an error reply or an old peer
+                continue
+        raise TableInUseError(f"table {self.config.table_id!r} is already served by {who} "
+                              f"(its liveliness token {self.keys.alive} is on the bus); stop it first "
+                              "or give this table another table_id")
 
     def close(self) -> None:
         """Undeclare everything (the liveliness token goes away) and close the session."""

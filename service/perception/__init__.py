@@ -26,7 +26,7 @@ __all__ = ["CameraSelector", "FaceStage", "GazeStage", "SelectorStage", "build_p
 def build_perception_stages(rig: Rig, *, face_sensors: list[str] | None = None, model_path: Path | None = None,
                             params: GazeModelParams = DEFAULT_PARAMS,
                             child_params: Mapping[str, GazeModelParams] | None = None,
-                            head_pose_method: HeadPoseMethod = "pnp", eye_method: EyeMethod = "mix",
+                            head_pose_method: HeadPoseMethod = "mediapipe", eye_method: EyeMethod = "mix",
                             frontal_limit_deg: Mapping[str, float] | None = None,
                             check_period: int = 10, corner_source: CornerSource = "model",
                             ) -> tuple[FaceStage, SelectorStage, GazeStage]:

@@ -50,7 +50,7 @@ class FaceStage:
     name = "face"
 
     def __init__(self, rig: Rig, selector: CameraSelector, *, model_path: Path | None = None,
-                 head_pose_method: HeadPoseMethod = "pnp", eye_method: EyeMethod = "mix",
+                 head_pose_method: HeadPoseMethod = "mediapipe", eye_method: EyeMethod = "mix",
                  ipd_mm: float = CHILD_IPD_MM, min_face_px: float = 40.0,
                  corner_source: CornerSource = "model") -> None:
         path = model_path if model_path is not None else require_model()  # ModelError names file + hash

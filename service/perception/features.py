@@ -15,7 +15,7 @@ from gazetable.calibration.gaze_model import EyeSide, GazeSample, angles_from_he
 from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
 from gazetable.core.types import FaceObservation
-from gazetable.service.perception.face_model import EYE_CORNERS
+from gazetable.service.perception.face_model import CHILD_IPD_MM, EYE_CORNERS
 
 logger = logging.getLogger(__name__)
 
@@ -31,6 +31,10 @@ class EyeFeature:
     v: float
     width_px: float
     confidence: float
+    # 3D eye-model inputs (calibration/eye_model.py): the corner midpoint and the pupil's camera
+    # ray in head-oriented camera coordinates; None without a camera.
+    anchor_head_mm: tuple[float, float, float] | None = None
+    ray_head: tuple[float, float, float] | None = None
 
 
 PUPIL_PLANE_MM = 4.0  # the iris plane lies ~4 mm in front of the canthi (head-frame x)
@@ -49,6 +53,26 @@ def frontalise(obs: FaceObservation, camera: CameraModel, pts_px: np.ndarray, *,
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (plane_x_mm - o[0]) / rays[:, 0]
     return o + s[:, None] * rays
+
+
+def eye_geometry_head(obs: FaceObservation, camera: CameraModel, corners_px: np.ndarray, pupil_px: np.ndarray,
+                      *, eye_index: int) -> tuple[np.ndarray, np.ndarray]:
+    """(anchor, ray) of one eye for the 3D eye model, rotated into the head's orientation.
+
+    The anchor is the corner midpoint's pixel back-projected at the depth the head pose gives the
+    model's corner midpoint: its image position comes from the landmarks around that eye, which
+    on the twin placed the eyeball better than the whole-face pose (whose translation is off by
+    centimetres in depth for a child's face against the adult mesh).
+    """
+    R = np.asarray(obs.head_R_cam, dtype=np.float64)
+    t = np.asarray(obs.head_t_cam_mm, dtype=np.float64)
+    mid_model = np.array([0.0, (0.5 if eye_index == 0 else -0.5) * CHILD_IPD_MM, 0.0])
+    z = float((R @ mid_model + t)[2])
+    rays = camera.pixel_rays(np.stack([np.asarray(corners_px, np.float64).mean(axis=0),
+                                       np.asarray(pupil_px, np.float64).reshape(2)]))
+    anchor = rays[0] / rays[0][2] * z
+    ray = rays[1] / np.linalg.norm(rays[1])
+    return R.T @ anchor, R.T @ ray
 
 
 def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_width_px: float = 24.0,
@@ -89,12 +113,16 @@ def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_wid
             # and ~0 frontalised (a millimetre of head-pose translation is ~0.05 L of v).
             lm_corners = obs.landmarks_px[EYE_CORNERS[e]] if obs.landmarks_px.shape[0] >= 468 else corners
             _, v, _ = eye_features(lm_corners[0], lm_corners[1], p, eye=side)
+            anchor, ray = eye_geometry_head(obs, camera, lm_corners, p, eye_index=e)
         else:
             h, v, _ = eye_features(corners[0], corners[1], p, eye=side)
         if not (np.isfinite(h) and np.isfinite(v)) or width < 4.0:
             continue
         conf = float(np.clip(openness / 0.6, 0.0, 1.0) * np.clip(width / full_width_px, 0.0, 1.0))
-        out.append(EyeFeature(side, float(h), float(v), float(width), conf))
+        geo = {}
+        if camera is not None and np.all(np.isfinite(anchor)) and np.all(np.isfinite(ray)):
+            geo = {"anchor_head_mm": tuple(float(c) for c in anchor), "ray_head": tuple(float(c) for c in ray)}
+        out.append(EyeFeature(side, float(h), float(v), float(width), conf, **geo))
     return out
 
 
@@ -122,5 +150,6 @@ def calibration_samples(obs: FaceObservation, T_table_cam: Pose, origin_table_mm
     fitted parameters match the features at run time.
     """
     th, de = target_angles_head_deg(obs, T_table_cam, origin_table_mm, target_table_mm)
-    return [GazeSample(f.h, f.v, th, de, f.eye, weight=max(f.confidence, 1e-3))
+    return [GazeSample(f.h, f.v, th, de, f.eye, weight=max(f.confidence, 1e-3), anchor_head_mm=f.anchor_head_mm,
+                       ray_head=f.ray_head)
             for f in eye_feature_list(obs, use=use, camera=camera)]

@@ -1,6 +1,7 @@
 """The gaze stage: the selected face -> a filtered ``GazeRay`` in the table frame (``ctx.gaze``).
 
-Per eye, seed 002 Eq. (2) gives head-frame angles; the head pose turns them into the camera
+Per eye, seed 002 Eq. (2) gives head-frame angles, averaged with the 3D eye model
+(calibration/eye_model.py) when the parameters carry one; the head pose turns them into the camera
 frame and the rig into the table frame. Both eyes and the head direction are combined with
 confidence weights as in seed 000 Eq. (2), d = alpha_e (w_l d_l + w_r d_r) + alpha_h d_h, the
 head counting only as much as the eyes are doubtful. The origin comes from seed 002 Eq. (3).
@@ -14,8 +15,7 @@ from typing import Mapping
 
 import numpy as np
 
-from gazetable.calibration.gaze_model import (DEFAULT_PARAMS, GazeModelParams, head_direction_from_angles,
-                                              predict_angles_deg)
+from gazetable.calibration.gaze_model import DEFAULT_PARAMS, GazeModelParams, predict_head_directions
 from gazetable.core.geometry import normalize, yaw_pitch_deg
 from gazetable.core.rig import Rig
 from gazetable.core.types import FaceObservation, FrameSet, GazeRay, vec3
@@ -87,8 +87,10 @@ class GazeStage:
         per_eye: dict[str, np.ndarray] = {}
         weights: dict[str, float] = {}
         for f in eyes:
-            th, de = predict_angles_deg(params, np.array(f.h), np.array(f.v), f.eye)
-            d_head = head_direction_from_angles(th, de)
+            geo = f.anchor_head_mm is not None and f.ray_head is not None
+            d_head = predict_head_directions(params, np.array([f.h]), np.array([f.v]), [f.eye],
+                                             anchor_head_mm=np.array([f.anchor_head_mm]) if geo else None,
+                                             ray_head=np.array([f.ray_head]) if geo else None)[0]
             per_eye[f.eye] = T_table_head.R @ d_head
             weights[f.eye] = f.confidence
         if per_eye:

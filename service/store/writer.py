@@ -50,6 +50,9 @@ def describe(exc: sqlite3.Error, path: Path) -> str:
         return f"{path}: the disk is full ({exc}); free space in {path.parent} and start a new session"
     if code in (sqlite3.SQLITE_READONLY, sqlite3.SQLITE_PERM) or "readonly" in str(exc).lower():
         return f"{path}: the database is read-only ({exc}); check the permissions of {path.parent}"
+    if code == sqlite3.SQLITE_IOERR:  # EFBIG/ENOSPC on some writes surface as I/O errors, not SQLITE_FULL
+        return (f"{path}: cannot write ({exc}): the disk may be full, over a file size limit or failing; "
+                f"check free space in {path.parent} and start a new session")
     return f"{path}: cannot write ({exc})"
 
 

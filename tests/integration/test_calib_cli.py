@@ -108,3 +108,16 @@ def test_gaze_calibration_is_stored_and_compared(tmp_path) -> None:
     assert "previous fit differs by" in out
     _refused(runner.invoke(app, ["calibrate", "gaze", "--child", "C08", "--twin", "--twin-not-fixating",
                                  "--from", str(tmp_path / "rec2")]), "fixated only")
+
+
+def test_live_capture_from_the_twin_device(tmp_path) -> None:
+    # No --config: the composition root builds the twin device, so this is the live path
+    # (open, read frames, detect, save, report links) on rendered frames with no board in them.
+    out_dir = tmp_path / "captured"
+    out = " ".join(_ok(runner.invoke(app, ["calibrate", "capture", "--views", "table", "--yes", "--settle-s", "0.5",
+                                           "--out", str(out_dir)])).split())
+    rig = default_rig()
+    saved = {p.parent.name for p in out_dir.glob("*/table.png")}
+    assert saved == set(rig.sensors), saved
+    assert "no board" in out and "still unlinked" in out and "next: gazetable calibrate run --from" in out
+    assert any(out_dir.glob("*/table.depth.png"))  # the depth units' depth is kept for the plane check

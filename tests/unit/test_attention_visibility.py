@@ -58,17 +58,62 @@ def test_reference_does_not_depend_on_order():
     assert 0.05 < a.mean() < 0.95  # the scene really has occlusion
 
 
+def _labelled_cloud(rng: np.random.Generator, n: int, voxel_mm: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """Like _cloud, voxelised per part, with labels: -1 for the table, 0..5 for the boxes."""
+    parts = [np.c_[rng.uniform(-600, 600, n // 2), rng.uniform(-400, 400, n // 2), np.zeros(n // 2)]]
+    for _ in range(6):
+        c = np.r_[rng.uniform(-300, 500), rng.uniform(-300, 300), 0.0]
+        s = rng.uniform(40, 120, 3)
+        m = n // 12
+        p = rng.uniform(-0.5, 0.5, (m, 3)) * s
+        f = rng.integers(0, 3, m)
+        p[np.arange(m), f] = np.sign(p[np.arange(m), f]) * s[f] / 2
+        parts.append(p + c + [0, 0, s[2] / 2])
+    vox = [np.unique(np.round(p / voxel_mm), axis=0) * voxel_mm for p in parts]
+    labels = np.concatenate([np.full(len(v), k - 1) for k, v in enumerate(vox)])
+    return np.concatenate(vox), labels
+
+
 @pytest.mark.parametrize("seed", [0, 2])
 def test_fast_agrees_with_reference(seed):
-    """Issue goal: >= 99 %. Measured 98.1-98.9 % on these clouds; the test holds the line at 98 %
-    (the fast buffer's 1.8 mm cells miss cone edges within ~0.6 mm; see the report)."""
+    """Issue goal: >= 99 % on random clouds with occluders (measured 99.4-99.5 %)."""
     rng = np.random.default_rng(seed)
     pts = _cloud(rng, 60000)
     S = pts[visible_mask(pts, EYE, D, epsilon_deg=15)]
     ref = occluded_reference(S, EYE, D, theta_deg=5, block=512)
     fast = occluded_fast(S, EYE, D, theta_deg=5)
     assert ref.any() and (~ref).any()
-    assert (ref == fast).mean() >= 0.98
+    assert (ref == fast).mean() >= 0.99
+
+
+@pytest.mark.parametrize("seed", [0, 5])
+def test_labels_stop_self_occlusion_and_fast_agrees(seed):
+    """An object never hides itself; other boxes and the table still hide it (reference and fast)."""
+    rng = np.random.default_rng(seed)
+    pts, lab = _labelled_cloud(rng, 60000)
+    m = visible_mask(pts, EYE, D, epsilon_deg=15)
+    S, L = pts[m], lab[m]
+    plain = occluded_reference(S, EYE, D, theta_deg=5)
+    ref = occluded_reference(S, EYE, D, theta_deg=5, labels=L)
+    fast = occluded_fast(S, EYE, D, theta_deg=5, labels=L)
+    assert not np.any(ref & ~plain)  # labels only ever remove occluders
+    assert ref[L >= 0].mean() < plain[L >= 0].mean() - 0.1  # the boxes' own faces no longer count
+    assert ref[L >= 0].any()  # ... but boxes behind other boxes stay hidden
+    assert (ref == fast).mean() >= 0.99
+
+
+def test_two_parallel_plates_same_label_do_not_occlude_each_other():
+    front = np.stack([EYE + 500 * D + [0, y, z] for y in (-4.0, 0.0, 4.0) for z in (-4.0, 0.0, 4.0)])
+    back = front + 60 * D
+    pts = np.concatenate([front, back])
+    same = np.zeros(len(pts), dtype=np.int64)
+    other = np.r_[np.zeros(len(front), np.int64), np.ones(len(back), np.int64)]
+    for fn in (occluded_reference, occluded_fast):
+        assert fn(pts, EYE, D, theta_deg=5)[len(front):].all()
+        assert not fn(pts, EYE, D, theta_deg=5, labels=same).any()
+        assert fn(pts, EYE, D, theta_deg=5, labels=other)[len(front):].all()
+    with pytest.raises(ValueError, match="labels"):
+        occluded_fast(pts, EYE, D, theta_deg=5, labels=np.zeros(3, np.int64))
 
 
 def test_weights_fall_with_angle_and_hidden_points_get_none():
@@ -82,3 +127,14 @@ def test_weights_fall_with_angle_and_hidden_points_get_none():
 def test_bad_direction_is_a_clear_error():
     with pytest.raises(ValueError, match="sightline direction"):
         visible_mask(np.zeros((1, 3)), EYE, np.array([np.nan, 0, 0]), epsilon_deg=10)
+
+
+def test_stage_point_labels_mark_object_boxes_only():
+    from gazetable.core.types import TableObject
+    from gazetable.service.attention.stages import point_labels
+    ball = TableObject("obj1", "red ball", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0), (-0.1, 0.3), 100.0, 0)
+    robot = TableObject("robot", "robot", (400.0, 0.0, 300.0), (200.0, 200.0, 200.0), (0.0, 0.0), 300.0, 0,
+                        kind="robot")
+    pts = np.array([[0.0, 0.0, 30.0], [0.0, 38.0, 30.0], [0.0, 45.0, 30.0], [400.0, 0.0, 300.0]])
+    # inside; within the 10 mm margin; outside; inside a static target (never labelled)
+    assert point_labels(pts, [ball, robot]).tolist() == [0, 0, -1, -1]

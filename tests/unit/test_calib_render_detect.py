@@ -60,3 +60,30 @@ def test_depth_render_is_the_board_plane(tex: BoardTexture) -> None:
     assert d.dtype == np.uint16 and (d > 0).sum() > 1000
     # The anchor lies on the table (z = 0), the camera is 1300 mm above it, pitched slightly.
     assert 1250 < np.median(d[d > 0]) < 1350
+
+
+def test_subpix_window_stays_inside_the_marker_margin() -> None:
+    # A view foreshortened 4:1 vertically: squares 80 px wide, 20 px high. The window must follow
+    # the short side (the white margin around a marker is 1/8 of a square), not the median side.
+    from gazetable.calibration.detect import _subpix_windows
+
+    nx = SPEC.squares_x - 1
+    ids = np.arange(nx * (SPEC.squares_y - 1))
+    uv = np.stack([80.0 * (ids % nx), 20.0 * (ids // nx)], axis=1) + 100.0
+    win = _subpix_windows(ids, uv, nx)
+    assert win.shape == ids.shape and win.max() <= 20 / 8 and win.min() >= 2
+    big = _subpix_windows(ids, uv * 4.0, nx)  # a close board: larger windows, still clipped
+    assert (big == 8).all()
+
+
+def test_tilted_view_corners_stay_sub_pixel(tex: BoardTexture) -> None:
+    # Tilted back 50 deg: with one window size per view corners drifted up to 3 px toward the markers.
+    rig = default_rig()
+    s = rig.sensors["face_left"]
+    T = seat_pose(SPEC, centre_mm=rig.child_eye_mm + [200, 0, -110], tilt_back_deg=50, yaw_deg=0, roll_deg=5)
+    img, uv, _ = render_board(tex, s.camera, s.T_table_sensor.inverse() @ T, corners_mm=corner_points_mm(SPEC),
+                              blur_sigma_px=0.5, noise_sigma=2.0)
+    v = BoardDetector(SPEC).detect(img, sensor_id="face_left", view_id="tilted")
+    assert v is not None and v.n >= 12
+    err = np.linalg.norm(v.corners_px - uv[v.ids], axis=1)
+    assert np.median(err) < 0.1 and np.percentile(err, 90) < 1.0, err

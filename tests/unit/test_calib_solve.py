@@ -19,12 +19,13 @@ from gazetable.drivers.twin.board import render_table_depth
 SPEC = BoardSpec()
 
 
-def project_views(rig: Rig, *, noise_px: float, seed: int = 0, n_seat: int = 16, n_table: int = 4) -> list[BoardView]:
+def project_views(rig: Rig, *, noise_px: float, seed: int = 0, n_seat: int = 16, n_table: int = 4,
+                  aim: dict | None = None) -> list[BoardView]:
     """What a perfect detector would report (visible, front-facing corners) plus Gaussian noise."""
     rng = np.random.default_rng(seed)
     obj = corner_points_mm(SPEC)
     views = []
-    for pl in capture_plan(SPEC, child_eye_mm=rig.child_eye_mm, n_seat=n_seat, n_table=n_table, seed=seed):
+    for pl in capture_plan(SPEC, child_eye_mm=rig.child_eye_mm, n_seat=n_seat, n_table=n_table, seed=seed, aim=aim):
         for sid, s in rig.sensors.items():
             T_cb = s.T_table_sensor.inverse() @ pl.T_table_board
             if T_cb.R[:, 2] @ T_cb.t <= 0:
@@ -137,3 +138,43 @@ def test_unconnected_sensor_is_named_with_advice() -> None:
                   webcam_sizes=webcams)
     no_anchor = [v for v in views if v.view_id != "table"]
     assert "table centre" in connectivity(no_anchor, sorted(rig.sensors)).advice[0]
+
+
+def _empty_regions(views: list[BoardView], sid: str) -> int:
+    grid = coverage_grid([v for v in views if v.sensor_id == sid], image_size=(1280, 720))
+    return coverage_advice(grid).count("-")
+
+
+def test_aimed_seat_views_cover_each_webcam_image() -> None:
+    from gazetable.calibration.plan import aim_from_rig
+
+    rig = default_rig()
+    plain = project_views(rig, noise_px=0.0, n_seat=18)
+    aimed = project_views(rig, noise_px=0.0, n_seat=18, aim=aim_from_rig(rig))
+    for sid in ("face_right", "face_centre", "face_left"):
+        assert _empty_regions(aimed, sid) <= 1, (sid, _empty_regions(aimed, sid))
+        assert _empty_regions(aimed, sid) <= _empty_regions(plain, sid)
+    assert sum(_empty_regions(aimed, s) for s in ("face_right", "face_left")) < \
+        sum(_empty_regions(plain, s) for s in ("face_right", "face_left"))
+    instr = [p.instruction for p in capture_plan(SPEC, child_eye_mm=rig.child_eye_mm, aim=aim_from_rig(rig))]
+    assert any("face_left's image" in t for t in instr) and any("parallel to the table" in t for t in instr)
+
+
+def test_radial_lens_model_and_aligned_table_boards() -> None:
+    rig = default_rig()
+    views = project_views(rig, noise_px=1.0, seed=3)
+    devices, webcams = _split(rig)
+    truth = {sid: s.T_table_sensor for sid, s in rig.sensors.items()}
+    sol = solve_rig(views, spec=SPEC, device_cameras=devices, webcam_sizes=webcams)
+    for sid in webcams:  # square pixels and no tangential terms, in both steps
+        for cam in (sol.intrinsics[sid].camera, sol.bundle.cameras[sid]):
+            assert cam.fx == pytest.approx(cam.fy) and cam.dist[2] == 0.0 and cam.dist[3] == 0.0
+    full = solve_rig(views, spec=SPEC, device_cameras=devices, webcam_sizes=webcams, lens_model="full")
+    assert full.bundle.cameras["face_left"].fx != full.bundle.cameras["face_left"].fy
+    # The aligned table boards hold the table frame's yaw: without their prior the overhead
+    # unit's rotation rests on the anchor's 24 corners alone.
+    free = solve_rig(views, spec=SPEC, device_cameras=devices, webcam_sizes=webcams, aligned_views=set())
+    tied = pose_errors(sol.bundle.T_table_sensor, truth)["oak_table"][1]
+    assert tied < pose_errors(free.bundle.T_table_sensor, truth)["oak_table"][1]
+    with pytest.raises(ValueError, match="lens_model"):
+        solve_rig(views, spec=SPEC, device_cameras=devices, webcam_sizes=webcams, lens_model="fisheye")

@@ -116,3 +116,11 @@ def test_per_eye_offsets_are_fitted_and_beat_the_shared_model_on_an_asymmetric_f
     # Only one eye seen: no right-eye offsets are invented.
     one, _ = fit_gaze_model([x for x in s if x.eye == "left"])
     assert one.a1_right is None and one.offsets("right") == (one.a1, one.b1)
+
+
+def test_fit_keeps_gains_and_offsets_anatomical_when_a_feature_does_not_follow_the_targets():
+    rng = np.random.default_rng(5)
+    s = [GazeSample(x.h, 0.3 + rng.normal(0, 0.01), x.theta_deg, x.delta_deg, x.eye) for x in _samples(TRUE, rng)]
+    params, _ = fit_gaze_model(s)
+    assert abs(params.a0 - 3.1) < 0.05  # the horizontal still fits
+    assert params.b0 >= 1.0 and abs(params.b1) <= 0.5 and abs(params.offsets("right")[1]) <= 0.5

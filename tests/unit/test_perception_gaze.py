@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,7 @@ from gazetable.service.perception.origin import IRIS_DIAMETER_MM, depth_at_head,
 from gazetable.service.stage import FrameContext
 
 RIG = default_rig()
+EQ2_ONLY = dataclasses.replace(DEFAULT_PARAMS, eye3d=None)  # these tests check Eq. (2) exactly
 CAM = "face_centre"
 HEAD_POS = RIG.child_eye_mm + np.array([10.0, -15.0, 5.0])
 # (h, v) per eye: looking a bit to the child's left and down.
@@ -73,7 +76,7 @@ def expected_direction(T_table_head: Pose, obs: FaceObservation | None = None) -
     for e, (side, (h, v)) in enumerate(FEATURES.items()):
         if obs is not None:
             v = eye_features(obs.eye_corners_px[e, 0], obs.eye_corners_px[e, 1], obs.eye_centres_px[e], eye=side)[1]
-        th, de = predict_angles_deg(DEFAULT_PARAMS, np.array(h), np.array(v), side)
+        th, de = predict_angles_deg(EQ2_ONLY, np.array(h), np.array(v), side)
         ds.append(T_table_head.R @ head_direction_from_angles(th, de))
     return normalize(np.mean(ds, axis=0))
 
@@ -102,7 +105,7 @@ def run(stage: GazeStage, obs: FaceObservation | None, t_ns: int, frames: dict |
 def test_direction_is_the_model_rotated_through_head_pose_and_rig(yaw, frontal):
     T = head_pose_table(yaw)
     obs = make_obs(T, frontal=frontal)
-    ctx = run(GazeStage(RIG, filter_on=False, frontalise=frontal), obs, 1)
+    ctx = run(GazeStage(RIG, params=EQ2_ONLY, filter_on=False, frontalise=frontal), obs, 1)
     g = ctx.gaze
     assert g.source == "face" and g.sensor_id == CAM and "2 eye(s)" in g.reason
     assert angle_between_deg(np.array(g.direction), expected_direction(T, obs if frontal else None)) < 0.05

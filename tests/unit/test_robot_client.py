@@ -56,7 +56,10 @@ def test_speaker_rate_limits_and_never_overlaps():
     assert not sp.say("the robot")  # a caption does not talk over the one being spoken
     assert sp.say("Look at me.", urgent=True)  # prompts queue behind it
     sp.wait_idle()
-    assert be.spoken == ["the red ball", "Look at me."]
+    assert not sp.say("Look at me.", urgent=True)  # within repeat_s
+    assert sp.say("Look at me.", urgent=True, repeat=True)  # a trial's prompt is said every trial
+    sp.wait_idle()
+    assert be.spoken == ["the red ball", "Look at me.", "Look at me."]
     assert be.max_active == 1
     quiet = Speaker(PrintSpeech(), quiet=True)
     assert not quiet.say("anything")
@@ -75,6 +78,9 @@ def test_script_loads_and_errors_name_the_field(tmp_path):
     p.write_text('[[cues]]\ntarget = "obj1"\n[[levels]]\nname = "v"\n')
     with pytest.raises(TrialScriptError, match=r"levels\[0\]\.prompt: missing"):
         load_script(p)
+    p.write_text('[[cues]]\ntarget = "obj1"\n[[levels]]\nprompt = "Look at the {colour} {thing}"\n')
+    with pytest.raises(TrialScriptError, match=r"levels\[0\]\.prompt: unknown placeholder\(s\) \['thing'\]"):
+        load_script(p)
     p.write_text("[[cues]\n")
     with pytest.raises(TrialScriptError, match="not valid TOML"):
         load_script(p)
@@ -86,6 +92,12 @@ def test_describe_uses_label_colour_and_the_childs_side():
     assert describe("obj1", objs) == {"label": "small red box", "colour": "red", "side": "left", "target": "obj1"}
     assert describe("blue ball", objs)["side"] == "right"
     assert describe("robot", objs)["target"] == "robot"
+    objs["obj3"] = {"object_id": "obj3", "label": "red round object", "centroid_mm": [0.0, 0.0, 30.0]}
+    objs["obj4"] = {"object_id": "obj4", "label": "teddy", "centroid_mm": [0.0, 0.0, 30.0]}
+    objs["obj5"] = {"object_id": "obj5", "label": "", "centroid_mm": [0.0, 0.0, 30.0]}
+    assert describe("obj3", objs)["colour"] == "red" and describe("obj3", objs)["side"] == "middle"
+    assert describe("obj4", objs)["colour"] == "teddy"  # no colour word: the label stands in
+    assert describe("obj5", objs)["label"] == "obj5"
 
 
 @pytest.mark.skipif(shutil.which("espeak-ng") is None, reason="espeak-ng not installed")

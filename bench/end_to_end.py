@@ -1,0 +1,399 @@
+"""End-to-end: a pre-rendered twin session replayed at 30 fps through the real daemon wiring.
+
+Five sensors (3 face cameras 1280x720 MJPG, 2 depth units 640x400 colour + 16-bit PNG depth)
+are replayed in real time by ``ReplayDevice`` into the daemon that ``gazetable run`` builds
+(capture threads, synchronizer, face -> selector -> gaze -> objects -> map -> attention ->
+episodes -> store -> bus). A subscriber in ANOTHER process stamps every attention message on
+arrival with ``time.monotonic_ns()`` (one clock for all processes on a Linux host); latency is
+that stamp minus the capture time of the earliest frame in the FrameSet (``Frame.t_ns``), so
+the synchronizer's waiting is included. The same run with the selector off (face stage on all
+three cameras every FrameSet) is the baseline of the ratio.
+
+Last line: JSON with ``fps``, ``dropped_share``, ``latency_p95_ms``, ``latency_p99_ms``,
+``selector_off_fps``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["DEPTHAI_PROTOCOL"] = "usb"
+os.environ["DEPTHAI_TELEMETRY"] = "0"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import signal  # noqa: E402
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any, Callable  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+logger = logging.getLogger("bench.end_to_end")
+FPS = 30.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def load_bench_rig(rig_path: str | None) -> Any:
+    from gazetable.core.rig import default_rig, load_rig
+
+    return load_rig(Path(rig_path)) if rig_path else default_rig()
+
+
+def pre_rendered(scenario: str, *, rig: Any, seed: int, seconds: float) -> Path:
+    """The cached twin render (rendered once per scenario/rig/seed/length)."""
+    from gazetable.drivers.twin.session import cached_session
+
+    t0 = time.monotonic()
+    path = cached_session(scenario, rig=rig, seed=seed, seconds=seconds, fps=FPS)
+    from gazetable.drivers.replay import ReplayDevice
+
+    dev = ReplayDevice(path, realtime=False, depth_cache=True)  # builds the raw depth caches once
+    dev.open()
+    dev.close()
+    logger.info("twin session %s ready in %.1f s", path, time.monotonic() - t0)
+    return path
+
+
+# -- the subscriber process -------------------------------------------------------------------
+def subscriber_main(endpoint: str, key: str, out: Path) -> int:
+    """Child process: stamp every sample on ``key`` on arrival; write them to ``out`` on SIGTERM."""
+    import zenoh
+
+    from gazetable.service.bus import client_config
+
+    got: list[tuple[int, int]] = []
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+
+    def on(sample: Any) -> None:
+        now = time.monotonic_ns()  # stamp first: parsing is not latency of the system under test
+        try:
+            got.append((int(json.loads(bytes(sample.payload.to_bytes()))["t_ns"]), now))
+        except (ValueError, KeyError, TypeError):
+            got.append((-1, now))
+    with zenoh.open(client_config([endpoint])) as z:
+        sub = z.declare_subscriber(key, on)
+        print("ready", flush=True)
+        done.wait()
+        sub.undeclare()
+    np.save(out, np.asarray(got, np.int64).reshape(-1, 2))
+    return 0
+
+
+class Subscriber:
+    """The subscriber process; :meth:`stop` returns its (t_ref_ns, recv_ns) rows."""
+
+    def __init__(self, endpoint: str, key: str, out: Path) -> None:
+        self.out = out
+        self.proc = subprocess.Popen([sys.executable, __file__, "--subscribe", endpoint, "--key", key,
+                                      "--out", str(out)], stdout=subprocess.PIPE, text=True)
+
+    def wait_ready(self, timeout_s: float = 30.0) -> None:
+        assert self.proc.stdout is not None
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            line = self.proc.stdout.readline()
+            if line.strip() == "ready":
+                return
+            if self.proc.poll() is not None:
+                break
+        raise RuntimeError(f"subscriber process did not become ready (exit {self.proc.poll()})")
+
+    def stop(self) -> np.ndarray:
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout=15)
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+        return np.load(self.out) if self.out.is_file() else np.zeros((0, 2), np.int64)
+
+
+# -- the daemon, wired like `gazetable run` ------------------------------------------------------
+@dataclass
+class RunResult:
+    seconds: float
+    fps: float
+    expected: int
+    processed: int
+    complete: int
+    dropped_share: float
+    latency_ms: dict[str, float]
+    received: int
+    stages: dict[str, dict[str, Any]]
+    process_cpu_share: float
+    thread_cpu_share: dict[str, float] = field(default_factory=dict)
+    cores_needed: float = float("nan")  # CPU demand at the full 30 fps, whatever the load let us run
+    sync: dict[str, Any] = field(default_factory=dict)
+
+
+def _all_cameras_selector(sel: Any) -> Any:
+    """A selector that runs the face stage on every available camera (the 'selector off' baseline)."""
+    from gazetable.service.perception.selector import CameraSelector
+
+    class AllCameras(CameraSelector):
+        def cameras_to_run(self, available: tuple[str, ...] | list[str]) -> list[str]:
+            return [s for s in self.sensor_ids if s in available]
+
+        def extra_cameras(self, faces: Any, predicted_deg: Any, available: Any) -> list[str]:
+            return []
+    return AllCameras(sel.sensor_ids, check_period=sel.check_period, frontal_limit_deg=dict(sel.frontal_limit_deg))
+
+
+def sensor_devices(session: Path, *, lead_s: float = 2.0, depth_cache: bool = True) -> list[Any]:
+    """One looping realtime replay per sensor, like the rig's five USB devices: each gets its own
+    capture thread (and decodes its own MJPG there), all on one start time so they stay aligned.
+
+    ``depth_cache``: depth comes raw from a memory map, as from a real OAK, not from PNG inflate
+    (a replay-only cost of ~4 ms per depth frame); False measures the PNG path.
+    """
+    from gazetable.drivers.replay import ReplayDevice
+    from gazetable.drivers.session_format import read_manifest
+
+    start_ns = time.monotonic_ns() + int(lead_s * 1e9)  # after the stages and bus are up
+    devices = [ReplayDevice(session, realtime=True, loop=True, sensors=[s.info.sensor_id], start_ns=start_ns,
+                            device_id=f"replay:{s.info.sensor_id}", depth_cache=depth_cache)
+               for s in read_manifest(session).streams]
+    return devices
+
+
+def thread_cpu_s() -> dict[str, float]:
+    """CPU seconds of every OS thread of this process, keyed by its Python thread name
+    (``native`` for MediaPipe/Zenoh/OpenCV worker threads that Python does not know)."""
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rpartition(")")[2].split()
+        except OSError:
+            continue  # the thread ended meanwhile
+        name = names.get(int(tid), "native")
+        out[f"{name}#{tid}" if name != "native" else f"native#{tid}"] = (int(fields[11]) + int(fields[12])) / tick
+    return out
+
+
+def _cpu_by_group(t0: dict[str, float], t1: dict[str, float]) -> dict[str, float]:
+    """CPU seconds per thread group between two :func:`thread_cpu_s` snapshots."""
+    out: dict[str, float] = {}
+    for key, v in t1.items():
+        group = key.split("#")[0]
+        group = "capture" if group.startswith("capture") else group
+        out[group] = out.get(group, 0.0) + v - t0.get(key, 0.0)
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s: float, selector: bool = True,
+               depth_cache: bool = True, heavy_period_s: float | None = None,
+               sample: Callable[[float], None] | None = None, sample_period_s: float = 1.0) -> RunResult:
+    """Serve the looped replay of ``session`` for ``warmup_s + seconds``; measure the last ``seconds``.
+
+    ``sample(elapsed_s)`` (soak) is called every ``sample_period_s`` from a helper thread.
+    """
+    from gazetable.cli.compose import analysis_stages, make_daemon, replay_config
+    from gazetable.cli.run_cmd import open_bus
+    from gazetable.core.models import default_data_dir
+    from gazetable.service.attention import EventInbox
+    from gazetable.service.bus import BusStage
+    from gazetable.service.bus.config import TableKeys
+    from gazetable.service.config import Config, SessionOptions, ZenohConfig
+    from gazetable.service.store import open_store
+
+    port = _free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    with tempfile.TemporaryDirectory(prefix="gt_e2e_") as tmp:
+        data = Path(tmp)
+        (data / "models").symlink_to(default_data_dir() / "models")  # the verified landmarker, not a copy
+        cfg = Config(table_id="bench", data_dir=data, rig=Path(rig_path) if rig_path else None,
+                     zenoh=ZenohConfig(mode="peer", listen=[endpoint]), session=SessionOptions(child_code="E2E01"))
+        cfg = replay_config(cfg, session, realtime=True, loop=True)
+        rig = cfg.load_rig()
+        store = open_store(data)
+        bus = None
+        sub: Subscriber | None = None
+        try:
+            inbox = EventInbox()
+            before = analysis_stages(cfg, rig=rig, store=store, inbox=inbox)
+            if heavy_period_s is not None:  # objects and map update period (None: as wired)
+                for st in before:
+                    if st.name in ("objects", "map"):
+                        st.period_ns = int(heavy_period_s * 1e9)
+            if not selector:
+                sel = _all_cameras_selector(before[0].selector)
+                before[0].selector = sel
+                before[1].selector = sel
+            holder: dict[str, Any] = {}
+            bus = open_bus(cfg, store=store, inbox=inbox,
+                           session_id=lambda: holder["d"].session_id if "d" in holder else None)
+            daemon = make_daemon(cfg, devices=sensor_devices(session, depth_cache=depth_cache), store=store, before=before,
+                                 sinks=[BusStage(bus)], close_store=False)
+            holder["d"] = daemon
+            sub = Subscriber(endpoint, TableKeys("bench").attention, data / "recv.npy")  # after the bus listens
+            sub.wait_ready()
+            capture: dict[int, int] = {}  # t_ref_ns -> earliest Frame.t_ns of that FrameSet
+            done_ns: list[int] = []
+
+            def on_frameset(ctx: Any) -> None:
+                fs = ctx.frameset
+                if fs.frames:
+                    capture[fs.t_ref_ns] = min(f.t_ns for f in fs.frames.values())
+                done_ns.append(time.monotonic_ns() if not fs.missing else -time.monotonic_ns())
+            daemon.on_frameset = on_frameset
+            marks: dict[str, Any] = {}
+
+            def at_warmup() -> None:
+                marks["t0"] = time.monotonic_ns()
+                marks["cpu0"] = time.process_time_ns()
+                marks["n0"] = len(done_ns)
+                marks["stats0"] = {k: (v.calls, v.cpu_ns, v.wall_ns) for k, v in daemon.pipeline.stats.items()}
+                marks["sync0"] = daemon.synchronizer.stats()
+                marks["threads0"] = thread_cpu_s()
+                marks["skipped0"] = sum(getattr(d, "skipped", 0) for d in daemon.devices)
+            def at_end() -> None:  # before the stop joins the threads, so their CPU is still readable
+                marks["t1"], marks["cpu1"] = time.monotonic_ns(), time.process_time_ns()
+                marks["n1"] = len(done_ns)
+                marks["threads1"] = thread_cpu_s()
+                marks["skipped1"] = sum(getattr(d, "skipped", 0) for d in daemon.devices)
+                marks["n_devices"] = len(daemon.devices)
+                stop_sampling.set()  # the soak's last sample is of the running daemon, not its stop
+            stop_sampling = threading.Event()
+            timer = threading.Timer(warmup_s, at_warmup)
+            timer.start()
+            end_timer = threading.Timer(warmup_s + seconds - 0.05, at_end)
+            end_timer.start()
+            if sample is not None:
+                t_start = time.monotonic()
+
+                def sampler() -> None:
+                    while not stop_sampling.wait(sample_period_s):
+                        sample(time.monotonic() - t_start)
+                threading.Thread(target=sampler, name="bench-sampler", daemon=True).start()
+            try:
+                code = daemon.run(duration_s=warmup_s + seconds)
+            finally:
+                timer.cancel()
+                end_timer.cancel()
+                stop_sampling.set()
+            if code != 0 or "t1" not in marks:
+                raise RuntimeError(f"daemon stopped early (exit {code}): {daemon.stop_reason}")
+        finally:
+            if bus is not None:
+                bus.close()
+            store.close()
+            rows = sub.stop() if sub is not None else np.zeros((0, 2), np.int64)
+        return _result(marks, done_ns, capture, rows, daemon)
+
+
+def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], rows: np.ndarray,
+            daemon: Any) -> RunResult:
+    t0, t1, cpu1 = marks["t0"], marks["t1"], marks["cpu1"]
+    span_s = (t1 - t0) / 1e9
+    window = done_ns[marks["n0"]:marks["n1"]]
+    processed = len(window)
+    complete = sum(1 for d in window if d > 0)
+    expected = int(round(span_s * FPS))
+    # Dropped: slots of the window that never became a complete FrameSet (late, skipped, partial).
+    dropped = max(0, expected - complete)
+    lat = [(recv - capture[t_ref]) / 1e6 for t_ref, recv in rows.tolist()
+           if t_ref in capture and t0 <= capture[t_ref] <= t1]
+    lat_a = np.asarray(lat, float)
+    pct = {f"p{p}": float(np.percentile(lat_a, p)) if lat_a.size else float("nan") for p in (50, 95, 99)}
+    pct["max"] = float(lat_a.max()) if lat_a.size else float("nan")
+    stages = {}
+    for name, st in daemon.pipeline.stats.items():
+        c0, cpu0, w0 = marks["stats0"][name]
+        n = max(1, st.calls - c0)
+        stages[name] = {"calls": st.calls - c0, "cpu_ms_mean": (st.cpu_ns - cpu0) / n / 1e6,
+                        "wall_ms_mean": (st.wall_ns - w0) / n / 1e6,
+                        "cpu_share": (st.cpu_ns - cpu0) / max(1, t1 - t0), "errors": st.errors}
+    sync1 = daemon.synchronizer.stats()
+    sync = {k: sync1[k] - marks["sync0"][k] for k in ("framesets", "complete", "dropped_framesets", "bad_frames")}
+    threads = {k: v / span_s for k, v in _cpu_by_group(marks["threads0"], marks["threads1"]).items()}
+    decoded = max(1, marks["n_devices"] * expected - (marks["skipped1"] - marks["skipped0"]))
+    pipeline_ms = sum(st["cpu_ms_mean"] for st in stages.values())
+    # capture scales with frames decoded, the stage loop and its native helpers with framesets run
+    cores = (threads.get("capture", 0.0) * span_s / decoded * marks["n_devices"] * FPS
+             + (pipeline_ms / 1e3 + threads.get("native", 0.0) * span_s / max(1, processed)) * FPS)
+    return RunResult(seconds=span_s, fps=processed / span_s, expected=expected, processed=processed,
+                     complete=complete, dropped_share=dropped / max(1, expected), latency_ms=pct, received=len(lat),
+                     stages=stages, process_cpu_share=(cpu1 - marks["cpu0"]) / max(1, t1 - t0), sync=sync,
+                     thread_cpu_share=threads, cores_needed=cores)
+
+
+def load_average() -> str:
+    return " ".join(f"{x:.2f}" for x in os.getloadavg())
+
+
+def report(label: str, r: RunResult) -> None:
+    print(f"[{label}] {r.seconds:.1f} s measured: {r.fps:.2f} framesets/s ({r.processed} processed, "
+          f"{r.complete} complete of {r.expected} expected), dropped {100 * r.dropped_share:.2f} %")
+    print(f"[{label}] latency capture->subscriber (n={r.received}): p50 {r.latency_ms['p50']:.1f} ms, "
+          f"p95 {r.latency_ms['p95']:.1f} ms, p99 {r.latency_ms['p99']:.1f} ms, max {r.latency_ms['max']:.1f} ms")
+    print(f"[{label}] process CPU {100 * r.process_cpu_share:.0f} % of one core (what the load left us); "
+          f"CPU demand at 30 fps {r.cores_needed:.2f} cores; synchronizer {r.sync}")
+    print(f"[{label}] CPU by thread (share of one core): "
+          + ", ".join(f"{k} {100 * v:.0f} %" for k, v in r.thread_cpu_share.items() if v >= 0.005))
+    for name, st in r.stages.items():
+        print(f"[{label}]   stage {name:<10} {st['cpu_ms_mean']:7.2f} ms CPU, {st['wall_ms_mean']:7.2f} ms wall "
+              f"per frameset ({100 * st['cpu_share']:5.1f} % core), errors {st['errors']}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="short runs (< 60 s on a warm cache)")
+    ap.add_argument("--scenario", default="demo", help="twin scenario (demo or gaze_eval)")
+    ap.add_argument("--rig", default=None, help="rig TOML (default: the embedded rig)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seconds", type=float, default=None, help="measured seconds per run (default 600; quick 15)")
+    ap.add_argument("--render-seconds", type=float, default=20.0, help="length of the pre-rendered loop")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the selector-off run")
+    ap.add_argument("--heavy-period-s", type=float, default=None,
+                    help="objects/map update period (default: as gazetable wires it; 0 = every frameset)")
+    ap.add_argument("--png-depth", action="store_true", help="decode depth PNGs every frame (no raw depth cache)")
+    ap.add_argument("--subscribe", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--key", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.subscribe:
+        return subscriber_main(a.subscribe, a.key, Path(a.out))
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    seconds = a.seconds if a.seconds is not None else (12.0 if a.quick else 600.0)
+    warmup_s = 4.0 if a.quick else 10.0
+    rig = load_bench_rig(a.rig)
+    session = pre_rendered(a.scenario, rig=rig, seed=a.seed, seconds=a.render_seconds)
+    print(f"end-to-end: scenario {a.scenario} seed {a.seed}, {a.render_seconds:.0f} s render looped, "
+          f"{seconds:.0f} s measured after {warmup_s:.0f} s warm-up; load average {load_average()}; "
+          f"{os.cpu_count()} cores")
+    on = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                    depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s)
+    report("selector on", on)
+    print(f"load average after run: {load_average()}")
+    off_fps = float("nan")
+    if not a.no_baseline:
+        off = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=False,
+                         depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s)
+        report("selector off", off)
+        off_fps = off.fps
+        face_ratio = off.stages["face"]["cpu_ms_mean"] / max(1e-9, on.stages["face"]["cpu_ms_mean"])
+        print(f"ratio selector on/off: fps {on.fps / max(1e-9, off.fps):.2f}x, face-stage CPU per frameset "
+              f"{face_ratio:.2f}x less with the selector; load average {load_average()}")
+    print(json.dumps({"fps": round(on.fps, 3), "dropped_share": round(on.dropped_share, 5),
+                      "latency_p95_ms": round(on.latency_ms["p95"], 2), "latency_p99_ms": round(on.latency_ms["p99"], 2),
+                      "selector_off_fps": round(off_fps, 3)}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
