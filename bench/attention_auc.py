@@ -4,8 +4,8 @@ Scenes: the observation-level twin's box scene (drivers/twin/observation.py BoxS
 on the table and a tall occluder standing between the child and one of them, ray-cast through
 the default rig's two depth units (depth -> the voxel map, erase-before-insert) and its table
 camera (colour for saliency, id buffer for scoring). The full renderer's TwinDevice id buffers
-(drivers/twin/device.py) did not exist when this was written; the box scene's rasterised id
-buffer stands in for them. Gaze rays: the observation twin at seed 002's noise, toward the
+(drivers/twin/device.py, truth["id_buffer"]) now exist but are not used here yet; the box
+scene's rasterised id buffer stands in for them. Gaze rays: the observation twin at seed 002's noise, toward the
 attended object. The project's own gaze stage is not run here (needs rendered faces).
 
 Only map points above the table plane carry attention (the table top is background, as in the
@@ -112,6 +112,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=None, help="one seed; default seeds 0-4")
     ap.add_argument("--rays", type=int, default=4, help="noisy rays per scene")
     ap.add_argument("--view", choices=("eye", "table"), default="table", help="camera of the JSON figures")
+    ap.add_argument("--theta-deg", type=float, default=THETA_DEG, help="occluder cone half-angle")
     ap.add_argument("--no-labels", action="store_true", help="let objects occlude themselves (old behaviour)")
     a = ap.parse_args()
     if a.scenario != "occluders":
@@ -145,7 +146,7 @@ def main() -> None:
             for _ in range(a.rays):
                 ray = twin.gaze_at(np.array(box.centre_mm), 0)
                 sh, _ = model.sigma_deg(ray.head_yaw_deg)
-                kw = dict(epsilon_deg=20.0, theta_deg=THETA_DEG, sigma_deg=float(sh), gap_mm=2 * vm.voxel_mm,
+                kw = dict(epsilon_deg=20.0, theta_deg=a.theta_deg, sigma_deg=float(sh), gap_mm=2 * vm.voxel_mm,
                           labels=labels)
                 o, d = np.array(ray.origin_mm), np.array(ray.direction)
                 w_g = attended_points(pts, o, d, occlusion=False, **kw)
@@ -156,7 +157,8 @@ def main() -> None:
                         res[(view, key)].append(roc_pr_auc(hm, positive))
     dt = time.perf_counter() - t0
     out = {}
-    print(f"{len(res[('eye', 'gaze')])} rays over {len(seeds) * n_scenes} scenes in {dt:.1f} s (seed 002 noise)")
+    print(f"{len(res[('eye', 'gaze')])} rays over {len(seeds) * n_scenes} scenes in {dt:.1f} s (seed 002 noise,"
+          f" theta {a.theta_deg} deg, labels {'off' if a.no_labels else 'on'})")
     for view, key in res:
         i = ("gaze", "occl", "full").index(key)
         r = np.array(res[(view, key)], dtype=float)

@@ -127,7 +127,7 @@ def main() -> None:
     seeds = [args.seed] if args.seed is not None else ([0] if args.quick else [0, 1, 2, 3, 4])
     # More seat placements than any sensor may keep: the busy sensors stop at 20 views (plan
     # order) while the side webcams, which miss the boards aimed elsewhere, collect more.
-    n_seat, n_table = (14, 3) if args.quick else (26, 4)
+    n_seat, n_table = (20, 3) if args.quick else (26, 4)
     results = [run_seed(rig, spec, seed=s, n_seat=n_seat, n_table=n_table) for s in seeds]
 
     def worst(key: str, *, webcams_only: bool = False) -> float:

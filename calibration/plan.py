@@ -74,7 +74,8 @@ def aimed_pose(spec: BoardSpec, *, camera: CameraModel, T_table_cam: Pose, cell:
 
     What the coverage guide asks of the operator ("cover the top-left of camera X's image, tilted").
     """
-    d = np.array([(cell[0] * camera.width - camera.cx) / camera.fx, (cell[1] * camera.height - camera.cy) / camera.fy, 1.0])
+    d = np.array([(cell[0] * camera.width - camera.cx) / camera.fx,
+                  (cell[1] * camera.height - camera.cy) / camera.fy, 1.0])
     d /= np.linalg.norm(d)
     x = np.array([1.0, 0.0, 0.0]) - d[0] * d
     x /= np.linalg.norm(x)

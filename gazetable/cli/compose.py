@@ -28,7 +28,7 @@ logger = logging.getLogger(__name__)
 
 TWIN_MODULE = "gazetable.drivers.twin.device"
 DEFAULT_SCENARIO = "demo"
-HEAVY_PERIOD_S = 0.2  # objects and voxel-map update period (bench/end_to_end.py measured why)
+HEAVY_PERIOD_S = 0.2  # objects, voxel-map and table-saliency update period (bench/end_to_end.py measured why)
 
 
 class WiringError(RuntimeError):
@@ -112,7 +112,7 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
     return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapStage(period_s=HEAVY_PERIOD_S),
-            AttentionStage(priors=priors), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
+            AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
 
 
 def build_stages(config: Config, *, rig: Rig, store: Store | None, before: Sequence[Stage] = (),

@@ -92,9 +92,3 @@ def cone_envelope(idx: np.ndarray, f1: np.ndarray, f2: np.ndarray, a: np.ndarray
         _chamfer(C, step * k, -(-reach_cells // k) + 1)
         np.minimum(F, _cone_upsample(C, k, step, F.shape), out=F)
     return F[:rows, :cols]
-
-
-def read_bilinear(Ff: np.ndarray, base: np.ndarray, cols: int, f1: np.ndarray, f2: np.ndarray) -> np.ndarray:
-    """Bilinear read of a flat buffer at cells ``base`` (row-major, ``cols`` wide) + fractions."""
-    return ((1 - f1) * ((1 - f2) * Ff[base] + f2 * Ff[base + 1])
-            + f1 * ((1 - f2) * Ff[base + cols] + f2 * Ff[base + cols + 1]))

@@ -82,9 +82,12 @@ def gaze_likelihood(origin_mm: np.ndarray, direction: np.ndarray, centres_mm: np
 
 def posterior(ray: GazeRay | None, targets: TargetSet, *, model: GazeErrorModel = GazeErrorModel(),
               elsewhere_sigmas: float = 3.0, elsewhere_prior: float = 0.05, use_prior: bool = True,
-              use_saliency: bool = True) -> AttentionEstimate:
-    """Seed 001 Eq. (3) over the targets plus "elsewhere"; never raises on bad input."""
-    t_ns = ray.t_ns if ray is not None else 0
+              use_saliency: bool = True, t_ns: int | None = None) -> AttentionEstimate:
+    """Seed 001 Eq. (3) over the targets plus "elsewhere"; never raises on bad input.
+
+    ``t_ns`` stamps the estimate (default: the ray's time); without a ray it is the frame's time.
+    """
+    t_ns = t_ns if t_ns is not None else (ray.t_ns if ray is not None else 0)
     sensor = ray.sensor_id if ray is not None else ""
     conf = float(ray.confidence) if ray is not None and math.isfinite(ray.confidence) else 0.0
     # bad input: "elsewhere", and the estimate's confidence (gaze_confidence) says it is not to be trusted

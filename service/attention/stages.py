@@ -161,9 +161,9 @@ class AttentionStage:
     name = "attention"
 
     def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
-                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 5.0,
+                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 2.0,
                  map_voxel_mm: float = 6.0, heatmap_sensor: str | None = None,
-                 table_margin_mm: float = 8.0) -> None:
+                 table_margin_mm: float = 8.0, saliency_period_s: float = 0.0) -> None:
         self.priors = priors or PriorBook()
         self.model = model
         self.saliency_sensor = saliency_sensor
@@ -172,13 +172,22 @@ class AttentionStage:
         self.errors = 0
         self.table_margin_mm = table_margin_mm
         self.heatmap_sensor = heatmap_sensor  # e.g. "oak_table": a per-frame heatmap for the dashboard
+        # The table's saliency (~4.5 ms a 640x400 frame) changes as slowly as the objects: with
+        # saliency_period_s=0.2 it is recomputed at 5 Hz and the per-target means every frame.
+        self.saliency_period_ns = int(saliency_period_s * 1e9)
+        self._sal: np.ndarray | None = None
+        self._sal_t_ns = 0
 
     def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject]) -> np.ndarray:
         spec = _depth_sensor(rig, "table_depth", self.saliency_sensor)
         f = frameset.frames.get(spec.sensor_id) if spec is not None else None
         if f is None or f.image is None or f.image.ndim != 3:
             return np.ones(len(objs))
-        sal = saliency_map(f.image)
+        t = frameset.t_ref_ns
+        if (self._sal is None or self._sal.shape != f.image.shape[:2]
+                or not 0 <= t - self._sal_t_ns < self.saliency_period_ns):
+            self._sal, self._sal_t_ns = saliency_map(f.image), t
+        sal = self._sal
         cam = spec.camera.scaled(f.image.shape[1], f.image.shape[0])
         c = np.array([o.centroid_mm for o in objs])
         p_cam = spec.T_table_sensor.inverse().apply(c)
@@ -212,7 +221,7 @@ class AttentionStage:
             ts = TargetSet(tuple(o.object_id for o in objs), np.array([o.centroid_mm for o in objs]),
                            np.array([0.5 * max(o.extent_mm) for o in objs]),
                            self._saliency(frameset, ctx.rig, objs), prior_p)
-            est = posterior(ctx.gaze, ts, model=self.model)
+            est = posterior(ctx.gaze, ts, model=self.model, t_ns=ctx.gaze.t_ns if ctx.gaze is not None else t_ns)
             ctx.extras["attention_reason"] = "ok" if est.map_target != ELSEWHERE else "elsewhere"
             pts = ctx.extras.get("map_points_mm")
             if isinstance(pts, np.ndarray) and pts.size:

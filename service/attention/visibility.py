@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -128,7 +129,8 @@ def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarr
     sparse cones need them: agreement 99.3-99.7 % instead of 98.7-99.4 % at 1.5 mm; 1.5 mm above),
     coarser only when the cloud spans more than _MAX_CELLS - 2 cells across d. Per-point
     passes go through OpenCV (cv2.transform for the coordinates, cv2.remap for the bilinear
-    read): numpy's strided (N, 3) arithmetic and 4-way gathers cost several times more.
+    read, which quantises the weights to 1/32 cell: ~0.3 mm along d): numpy's strided (N, 3)
+    arithmetic and 4-way gathers cost several times more.
     """
     pts = np.asarray(points_mm).reshape(-1, 3)
     n = pts.shape[0]
@@ -142,7 +144,7 @@ def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarr
     P = np.empty((npad, 1, 3), np.float32)
     P[:n, 0] = pts
     P[n:, 0] = pts[0]
-    if not np.all(np.isfinite(P[:1])) or not np.isfinite(P.sum()):
+    if not np.isfinite(P.sum()):  # one pass; any NaN or inf makes the sum non-finite
         raise ValueError("occlusion points must be finite (take the visible set S first)")
     B = _basis(direction)
     off = B @ np.asarray(eye_mm, dtype=np.float64).reshape(3)
@@ -178,7 +180,8 @@ def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarr
     return env < a - np.float32(gap_mm) - np.float32(1e-3 / tan_t)
 
 
-def _labelled_envelope(cell, f1, f2, a, lab, rows: int, cols: int, step: float, reach) -> np.ndarray:
+def _labelled_envelope(cell: np.ndarray, f1: np.ndarray, f2: np.ndarray, a: np.ndarray, lab: np.ndarray,
+                       rows: int, cols: int, step: float, reach: Callable[[float], int]) -> np.ndarray:
     """Per point: the envelope of all cones except those of its own label (see the module doc)."""
     free = lab < 0
     ci, cj = cell // cols, cell % cols

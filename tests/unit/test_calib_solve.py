@@ -169,8 +169,10 @@ def test_radial_lens_model_and_aligned_table_boards() -> None:
     for sid in webcams:  # square pixels and no tangential terms, in both steps
         for cam in (sol.intrinsics[sid].camera, sol.bundle.cameras[sid]):
             assert cam.fx == pytest.approx(cam.fy) and cam.dist[2] == 0.0 and cam.dist[3] == 0.0
-    full = solve_rig(views, spec=SPEC, device_cameras=devices, webcam_sizes=webcams, lens_model="full")
-    assert full.bundle.cameras["face_left"].fx != full.bundle.cameras["face_left"].fy
+    own = [v for v in views if v.sensor_id == "face_left"]
+    full = calibrate_intrinsics(own, spec=SPEC, sensor_id="face_left", image_size=webcams["face_left"],
+                                lens_model="full")
+    assert full.camera.fx != full.camera.fy and full.camera.dist[2] != 0.0
     # The aligned table boards hold the table frame's yaw: without their prior the overhead
     # unit's rotation rests on the anchor's 24 corners alone.
     free = solve_rig(views, spec=SPEC, device_cameras=devices, webcam_sizes=webcams, aligned_views=set())
