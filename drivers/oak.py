@@ -33,7 +33,7 @@ _DEFAULT_SEARCH_TIMEOUT_MS = 3000
 
 def import_depthai() -> Any:
     """depthai, imported with telemetry off and USB-only discovery (never broadcast)."""
-    os.environ.setdefault("DEPTHAI_PROTOCOL", "usb")
+    os.environ["DEPTHAI_PROTOCOL"] = "usb"
     os.environ["DEPTHAI_TELEMETRY"] = "0"
     os.environ.setdefault("DEPTHAI_SEARCH_TIMEOUT", str(_DEFAULT_SEARCH_TIMEOUT_MS))
     import depthai  # noqa: PLC0415  (lazy: the environment above must come first)
