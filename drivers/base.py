@@ -49,6 +49,11 @@ class Device(abc.ABC):
     def read(self, timeout_s: float = 1.0) -> list[Frame]:
         """The next frame(s); ``[]`` when nothing arrived within ``timeout_s``."""
 
+    def source_drops(self) -> dict[str, int]:
+        """Frames the device itself dropped so far, per sensor (e.g. a replay skipping overdue
+        frames on a slow host); the capture thread adds them to the sensor's health drops."""
+        return {}
+
     @abc.abstractmethod
     def close(self) -> None:
         """Release the device; safe to call twice or after a failed open."""

@@ -260,6 +260,10 @@ class CaptureThread:
         now = time.monotonic()
         t_ns = time.monotonic_ns()
         out = {}
+        try:
+            source = self.device.source_drops()
+        except Exception:  # a device's bookkeeping must never break health reporting
+            source = {}
         with self._lock:
             stats = self._stats or {self.device.device_id: _SensorStats()}
             for sid, st in stats.items():
@@ -278,7 +282,7 @@ class CaptureThread:
                         state, msg = "degraded", "reconnected"
                     elif st.expected_fps and span >= 1.0 and fps < 0.5 * st.expected_fps:
                         state, msg = "degraded", f"{fps:.1f} fps of {st.expected_fps:.0f}"
-                out[sid] = SensorHealth(sid, state, round(fps, 2), st.drops, self._reconnects,
+                out[sid] = SensorHealth(sid, state, round(fps, 2), st.drops + source.get(sid, 0), self._reconnects,
                                         age if age != float("inf") else -1.0,  # -1: no frame yet
                                         st.bad_frames, msg, t_ns)
         return out

@@ -123,6 +123,7 @@ class ReplayDevice(Device):
         self._lap_ns = 0
         self._start_ns = 0
         self.skipped = 0
+        self.skipped_by_sensor: dict[str, int] = {}
         self.depth_cache = depth_cache
         self._depth_maps: list[tuple[Any, int] | None] = []
 
@@ -259,8 +260,13 @@ class ReplayDevice(Device):
             self._decoded[k] += 1
             self._pos += 1
             self.skipped += 1
+            sid = self._streams[k].info.sensor_id
+            self.skipped_by_sensor[sid] = self.skipped_by_sensor.get(sid, 0) + 1
             if self.skipped == 1 or self.skipped % 100 == 0:
                 logger.warning("%s: host too slow for realtime replay, %d frames skipped", self.device_id, self.skipped)
+
+    def source_drops(self) -> dict[str, int]:
+        return dict(self.skipped_by_sensor)
 
     def _decode(self, k: int, i: int) -> Frame:
         s, ix, cap = self._streams[k], self._indexes[k], self._caps[k]

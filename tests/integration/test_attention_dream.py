@@ -10,7 +10,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-DATA = ROOT.parent / "shared" / "datasets" / "dream" / "data_example.json"
+from tests.paths import DREAM_DIR  # noqa: E402
+
+DATA = DREAM_DIR / "data_example.json"
 
 
 @pytest.mark.skipif(not DATA.exists(), reason="DREAM sample not present")

@@ -14,11 +14,7 @@ from gazetable.core.types import AttentionEstimate, GazeRay
 from gazetable.drivers.dream import validate
 from gazetable.service.store import open_store
 
-DREAM = Path("/work/shared/datasets/dream")
-for _up in Path(__file__).resolve().parents:
-    if (_up / "shared" / "datasets" / "dream").is_dir():
-        DREAM = _up / "shared" / "datasets" / "dream"
-        break
+from tests.paths import DREAM_DIR as DREAM  # noqa: E402
 pytestmark = pytest.mark.skipif(not (DREAM / "data_example.json").is_file(),
                                 reason=f"DREAM sample not at {DREAM}")
 runner = CliRunner()

@@ -145,7 +145,9 @@ def test_session_lifecycle_markers_report_export(server):
         assert c.get(f"/sessions/{sid}/export?format=xml").status_code == 422
         dream = c.get(f"/sessions/{sid}/export?format=dream")
         assert dream.status_code == 200, dream.text
-        schema = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "dream" / "dream.1.1.json"
+        from tests.paths import DREAM_DIR
+
+        schema = DREAM_DIR / "dream.1.1.json"
         if schema.is_file():
             from gazetable.drivers.dream import validate
 

@@ -17,9 +17,7 @@ from gazetable.drivers.dream import DreamError, JOINTS, dream_transform, load_dr
 from gazetable.drivers.dream_session import (GazeSessionError, export_csv, export_dream,
                                              import_dream, load_gaze_session)
 
-DREAM = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "dream"
-if not DREAM.is_dir():
-    DREAM = Path("/work/shared/datasets/dream")
+from tests.paths import DREAM_DIR as DREAM  # noqa: E402
 SAMPLE, S10, S11 = DREAM / "data_example.json", DREAM / "dream.1.0.json", DREAM / "dream.1.1.json"
 pytestmark = pytest.mark.skipif(not SAMPLE.is_file(), reason=f"DREAM sample not at {DREAM}")
 

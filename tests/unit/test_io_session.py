@@ -160,6 +160,7 @@ def test_realtime_replay_skips_overdue_frames_instead_of_lagging(tmp_path):
     first = dev.read(1.0)[0]
     assert 0 <= time.monotonic_ns() - first.t_ns < 150_000_000
     assert 10 <= dev.skipped <= 14 and first.seq == dev.skipped
+    assert dev.source_drops() == {"cam_a": dev.skipped}  # reported as the sensor's drops
     rest, _ = _drain(dev)
     assert [f.seq for f in rest] == list(range(first.seq + 1, 30))
 
@@ -172,3 +173,23 @@ def test_reopened_looping_replay_resumes_in_current_lap(tmp_path):
     f = dev.read(1.0)[0]
     assert abs(time.monotonic_ns() - f.t_ns) < 150_000_000
     assert f.seq >= 2 * 9  # seq keeps counting over laps
+
+
+def test_frames_a_replay_skips_show_as_the_sensors_drops(tmp_path):
+    from gazetable.drivers.capture import CaptureThread
+
+    path = _session(tmp_path, duration_s=1.0, jitter_ns=0)
+    dev = ReplayDevice(path, realtime=True, sensors=["cam_a"], start_ns=time.monotonic_ns() - 500_000_000,
+                       max_lag_s=0.1)
+    got: list[Frame] = []
+    cap = CaptureThread(dev, got.append, stall_s=5.0)
+    try:
+        deadline = time.monotonic() + 5.0
+        while not got and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert got, "no frame arrived"
+        h = cap.health()["cam_a"]
+    finally:
+        cap.stop()
+    assert dev.skipped >= 10
+    assert h.drops >= dev.skipped  # skipped at the source counts as dropped, not silently lost
