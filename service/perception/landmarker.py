@@ -10,8 +10,10 @@ coordinates), and map landmarks back to full-resolution pixels.
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import mediapipe as mp
@@ -46,6 +48,12 @@ class CameraLandmarker:
             min_tracking_confidence=min_confidence,
             output_face_blendshapes=True, output_facial_transformation_matrixes=True)
         self._lm = vision.FaceLandmarker.create_from_options(self._opts)
+        # A fresh landmarker takes up to ~1 s to build: keep a spare built off the frame loop,
+        # so a restart (after the crop moved) never stalls every camera's pipeline.
+        self._spare: Any = None
+        self._spare_lock = threading.Lock()
+        self._spare_thread: threading.Thread | None = None
+        self._prepare_spare()
         self.restarts = 0
         self._last_ts_ms = -1
         self._default_centre = expected_centre_px
@@ -54,7 +62,41 @@ class CameraLandmarker:
         self._misses = 0
         self._crop_moved = False
 
+    def _prepare_spare(self, retire: Any = None) -> None:
+        def build() -> None:
+            if retire is not None:
+                retire.close()
+            lm = vision.FaceLandmarker.create_from_options(self._opts)
+            with self._spare_lock:
+                if self._spare is None:
+                    self._spare = lm
+                    return
+            lm.close()
+        self._spare_thread = threading.Thread(target=build, name=f"landmarker-spare:{self.sensor_id}", daemon=True)
+        self._spare_thread.start()
+
+    def _fresh_landmarker(self) -> None:
+        """Swap in the spare (or build one now if it is not ready) and prepare the next spare."""
+        old = self._lm
+        with self._spare_lock:
+            spare, self._spare = self._spare, None
+        if spare is None:  # the spare is still being built (restarts in quick succession): build now
+            old.close()
+            self._lm = vision.FaceLandmarker.create_from_options(self._opts)
+            if self._spare_thread is None or not self._spare_thread.is_alive():
+                self._prepare_spare()
+            return
+        self._lm = spare
+        self._prepare_spare(retire=old)
+
     def close(self) -> None:
+        if self._spare_thread is not None:
+            self._spare_thread.join()
+            self._spare_thread = None
+        with self._spare_lock:
+            spare, self._spare = self._spare, None
+        if spare is not None:
+            spare.close()
         if self._lm is not None:
             self._lm.close()
             self._lm = None  # type: ignore[assignment]
@@ -91,8 +133,7 @@ class CameraLandmarker:
             # VIDEO mode tracks in crop coordinates: after the crop moved, its last face is in
             # the wrong place (landmarks came out ~20 px off). A fresh landmarker detects anew;
             # the crop moves only when the face nears its edge, so this is rare.
-            self._lm.close()
-            self._lm = vision.FaceLandmarker.create_from_options(self._opts)
+            self._fresh_landmarker()
             self.restarts += 1
             self._crop_moved = False
         res = self._lm.detect_for_video(image, self._timestamp_ms(t_ns))

@@ -257,8 +257,10 @@ def test_trial_log_matches_the_scenarios_truth_within_one_frame(react_run, tmp_p
     span_s = (frames[-1] - frames[0]) / 1e9
     assert len(frames) >= 0.8 * span_s * FPS  # the twin kept (nearly) its frame rate (blinks have no gaze)
     joint = db["joint"]  # the store has the same joint-attention episodes
-    assert [(t, round(lat, 3), s) for t, _, lat, s in joint] == \
-        [(r["cue_target"], round(float(r["latency_s"]), 3), 1) for r in log]
+    # the CSV keeps 4 decimals: equal to the stored latency within its own rounding (no double rounding)
+    assert [(t, s) for t, _, _, s in joint] == [(r["cue_target"], 1) for r in log]
+    assert all(abs(lat - float(r["latency_s"])) <= 0.5e-4 + 1e-12 for (_, _, lat, _), r in zip(joint, log)), \
+        (joint, log)
 
 
 def test_markers_and_cues_arrive_in_the_store(react_run):
