@@ -14,8 +14,8 @@ EYE = np.array([-650.0, 0.0, 300.0])
 D = np.array([900.0, 0.0, -300.0]) / np.linalg.norm([900.0, 0.0, -300.0])
 
 
-def _cloud(rng: np.random.Generator, n: int, voxel_mm: float = 4.0) -> np.ndarray:
-    """A table top and boxes (occluders), sampled densely then voxelised like the map."""
+def _parts(rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    """Dense samples of a table top, then of six boxes (occluders) standing on it."""
     parts = [np.c_[rng.uniform(-600, 600, n // 2), rng.uniform(-400, 400, n // 2), np.zeros(n // 2)]]
     for _ in range(6):
         c = np.r_[rng.uniform(-300, 500), rng.uniform(-300, 300), 0.0]
@@ -25,7 +25,12 @@ def _cloud(rng: np.random.Generator, n: int, voxel_mm: float = 4.0) -> np.ndarra
         f = rng.integers(0, 3, m)
         p[np.arange(m), f] = np.sign(p[np.arange(m), f]) * s[f] / 2
         parts.append(p + c + [0, 0, s[2] / 2])
-    return np.unique(np.round(np.concatenate(parts) / voxel_mm), axis=0) * voxel_mm
+    return parts
+
+
+def _cloud(rng: np.random.Generator, n: int, voxel_mm: float = 4.0) -> np.ndarray:
+    """A table top and boxes (occluders), sampled densely then voxelised like the map."""
+    return np.unique(np.round(np.concatenate(_parts(rng, n)) / voxel_mm), axis=0) * voxel_mm
 
 
 def test_visible_mask_matches_the_definition():
@@ -60,15 +65,7 @@ def test_reference_does_not_depend_on_order():
 
 def _labelled_cloud(rng: np.random.Generator, n: int, voxel_mm: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
     """Like _cloud, voxelised per part, with labels: -1 for the table, 0..5 for the boxes."""
-    parts = [np.c_[rng.uniform(-600, 600, n // 2), rng.uniform(-400, 400, n // 2), np.zeros(n // 2)]]
-    for _ in range(6):
-        c = np.r_[rng.uniform(-300, 500), rng.uniform(-300, 300), 0.0]
-        s = rng.uniform(40, 120, 3)
-        m = n // 12
-        p = rng.uniform(-0.5, 0.5, (m, 3)) * s
-        f = rng.integers(0, 3, m)
-        p[np.arange(m), f] = np.sign(p[np.arange(m), f]) * s[f] / 2
-        parts.append(p + c + [0, 0, s[2] / 2])
+    parts = _parts(rng, n)
     vox = [np.unique(np.round(p / voxel_mm), axis=0) * voxel_mm for p in parts]
     labels = np.concatenate([np.full(len(v), k - 1) for k, v in enumerate(vox)])
     return np.concatenate(vox), labels
