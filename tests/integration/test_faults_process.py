@@ -28,6 +28,7 @@ from gazetable.service.config import Config
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.store import open_store
 
+ROOT = Path(__file__).resolve().parents[2]
 SITE = Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
 SYSTEM_PYTHON = Path(f"/usr/bin/python{sys.version_info.major}.{sys.version_info.minor}")
 
@@ -149,6 +150,11 @@ def test_read_only_data_dir_as_unprivileged_user(session, tmp_path):
         pytest.skip(f"{SYSTEM_PYTHON} missing: the venv's own python lives where 'nobody' cannot read")
     # The venv's interpreter sits under /root (unreadable to nobody); the system python of the same
     # minor version runs the venv's packages instead.
+    probe = subprocess.run(["runuser", "-u", "nobody", "--", str(SYSTEM_PYTHON), "-c",
+                            f"import site; site.addsitedir({str(SITE)!r}); import gazetable.service.store"],
+                           capture_output=True, text=True, timeout=60)
+    if probe.returncode != 0:  # e.g. the checkout sits in a 0700 folder (mktemp -d) nobody cannot enter
+        pytest.skip(f"'nobody' cannot import gazetable from {ROOT}: {probe.stderr.strip().splitlines()[-1:]}")
     data = Path(tempfile.mkdtemp(prefix="gazetable-ro-"))
     try:
         data.chmod(0o755)  # owned by root: read-only for nobody
