@@ -27,7 +27,6 @@ os.environ["DEPTHAI_TELEMETRY"] = "0"
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
-import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -44,6 +43,9 @@ from gazetable.drivers.capture import CaptureThread  # noqa: E402
 from gazetable.drivers.fault import Fault, FaultDevice, write_synthetic_session  # noqa: E402
 from gazetable.service.store import open_store  # noqa: E402
 from gazetable.service.store.store import Store  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from tests import procs  # noqa: E402
 
 logger = logging.getLogger(__name__)
 
@@ -150,19 +152,13 @@ def bench_kill(repeats: int, *, run_s: float, rig: Rig) -> list[float]:
         session = write_synthetic_session(Path(tmp) / "s", streams=streams, duration_s=2.0, rig=rig)
         for k in range(repeats):
             data = Path(tmp) / f"data{k}"
-            proc = subprocess.Popen([sys.executable, "-c", DAEMON, str(session), str(data)], stdout=subprocess.PIPE,
-                                    stderr=subprocess.DEVNULL, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
-            try:
+            with procs.python_script(DAEMON, str(session), str(data), stdout=subprocess.PIPE,
+                                     stderr=subprocess.DEVNULL, text=True, env=procs.child_env(),
+                                     reap_timeout_s=None) as proc:
                 if proc.stdout.readline().strip() != "running":
                     raise RuntimeError("the daemon process did not start")
                 time.sleep(run_s)
-                killed_ns = time.monotonic_ns()
-                proc.send_signal(signal.SIGKILL)
-                proc.wait(10)
-            finally:
-                if proc.poll() is None:
-                    proc.kill()
-                    proc.wait()
+                killed_ns = procs.sigkill(proc)
             with open_store(data) as store:  # recovery marks the session interrupted
                 (s,) = store.list_sessions()
                 if s["state"] != "interrupted":

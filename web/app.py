@@ -19,6 +19,7 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 from starlette.concurrency import run_in_threadpool
 
 from gazetable.core.rig import Rig
+from gazetable.web import apidocs
 from gazetable.web.auth import CSRF_COOKIE, SESSION_COOKIE, AuthGate, SessionManager
 from gazetable.web.models import Controls, HealthResponse, LoginRequest, LoginResponse, PasswordChange, StateOut
 from gazetable.web.storeview import StoreView
@@ -70,8 +71,11 @@ def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | N
     from gazetable.web import proxy, routes  # late: they import models from here
 
     sessions = sessions or SessionManager()
-    app = FastAPI(title=title, version="1", description="gazetable REST API. Log in with POST /login; send "
+    # docs_url/redoc_url off: FastAPI's pages load from a CDN; apidocs serves them locally.
+    app = FastAPI(title=title, version="1", docs_url=None, redoc_url=None,
+                  description="gazetable REST API. Log in with POST /login; send "
                   "the returned csrf_token as X-CSRF-Token on every change.")
+    apidocs.mount_api_docs(app, title=title)
     app.state.view = StoreView(store, recordings_dir=recordings_dir)
     app.state.state_provider = state_provider
     app.state.controls = controls or Controls()

@@ -28,7 +28,8 @@ logger = logging.getLogger(__name__)
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-def _dumps(data: Mapping[str, Any]) -> bytes:
+def encode_payload(data: Mapping[str, Any]) -> bytes:
+    """The bytes a message travels as: compact UTF-8 JSON, no NaN (the wire uses null)."""
     return json.dumps(data, separators=(",", ":"), allow_nan=False).encode("utf-8")
 
 
@@ -86,20 +87,25 @@ class TableBus:
             s.close()
             raise
         self._session = s
-        fast = dict(encoding=_JSON, express=True,
-                    congestion_control=zenoh.CongestionControl.DROP)
-        # Episodes, objects and markers are rare and matter: block rather than drop.
-        sure = dict(encoding=_JSON, congestion_control=zenoh.CongestionControl.BLOCK,
+        P = zenoh.Priority
+        # Per-frame streams: a late sample is worth less than the next one, so drop under
+        # congestion; express sends each at once instead of waiting to fill a batch.
+        fast = dict(encoding=_JSON, express=True, congestion_control=zenoh.CongestionControl.DROP)
+        # Episodes, objects and markers are rare and matter: block rather than drop, and
+        # express too (without it Zenoh may hold one up to its 1 ms batching time limit).
+        sure = dict(encoding=_JSON, express=True, congestion_control=zenoh.CongestionControl.BLOCK,
                     reliability=zenoh.Reliability.RELIABLE)
+        # Priorities only order the session's queues under congestion: what the robot acts on
+        # (attention, episodes, markers) before the raw gaze ray and the object list.
         self._pubs = {
-            "gaze": s.declare_publisher(k.gaze, **fast),
-            "attention": s.declare_publisher(k.attention, **fast),
-            "episodes": s.declare_publisher(k.episodes, **sure),
-            "objects": s.declare_publisher(k.objects, **sure),
-            "marker": s.declare_publisher(k.marker, **sure),
+            "gaze": s.declare_publisher(k.gaze, priority=P.DATA_HIGH, **fast),
+            "attention": s.declare_publisher(k.attention, priority=P.REAL_TIME, **fast),
+            "episodes": s.declare_publisher(k.episodes, priority=P.INTERACTIVE_HIGH, **sure),
+            "objects": s.declare_publisher(k.objects, priority=P.DATA, **sure),
+            "marker": s.declare_publisher(k.marker, priority=P.INTERACTIVE_HIGH, **sure),
         }
         remote = zenoh.Locality.REMOTE
-        owner = _dumps({"pid": os.getpid(), "host": socket.gethostname(), "table_id": self.config.table_id})
+        owner = encode_payload({"pid": os.getpid(), "host": socket.gethostname(), "table_id": self.config.table_id})
         self._decls = [
             s.liveliness().declare_token(k.alive),
             s.declare_queryable(self._owner_key, lambda q: q.reply(self._owner_key, owner, encoding=_JSON)),
@@ -162,10 +168,10 @@ class TableBus:
             if self._session is None:
                 raise BusClosedError(f"bus of table {self.config.table_id!r} is not open")
             pub = self._session.declare_publisher(
-                self.keys.health(name.split("/", 1)[1]), encoding=_JSON,
+                self.keys.health(name.split("/", 1)[1]), encoding=_JSON, express=True,
                 congestion_control=zenoh.CongestionControl.BLOCK)
             self._pubs[name] = pub
-        pub.put(_dumps(data))
+        pub.put(encode_payload(data))
         self._published[name] = self._published.get(name, 0) + 1
 
     def publish_gaze(self, ray: GazeRay) -> None:
@@ -228,12 +234,12 @@ class TableBus:
         return state_payload(table_id=self.config.table_id, session=sess, **st)
 
     def _answer_state(self, query: zenoh.Query) -> None:
-        query.reply(self.keys.state, _dumps(self.state_snapshot()), encoding=_JSON)
+        query.reply(self.keys.state, encode_payload(self.state_snapshot()), encoding=_JSON)
 
     def _answer_session(self, query: zenoh.Query) -> None:
         with self._lock:
             data = self._session_dict()
-        query.reply(self.keys.session, _dumps(data), encoding=_JSON)
+        query.reply(self.keys.session, encode_payload(data), encoding=_JSON)
 
     def wait_for_subscribers(self, name: str = "attention", *, timeout_s: float = 5.0) -> bool:
         """True once some subscriber matches publisher ``name`` (subscriptions take a moment

@@ -10,7 +10,6 @@ CSRF token, so its requests get past the login and exercise the handlers; ``/log
 from __future__ import annotations
 
 import json
-import socket
 from pathlib import Path
 
 import pytest
@@ -27,16 +26,11 @@ from gazetable.drivers.fault import write_synthetic_session
 from gazetable.service.config import Config, WebConfig
 from gazetable.service.store import open_store
 from gazetable.web.users import UserDB
+from tests.procs import free_port
 
 USER, PASSWORD = "fuzzer", "fuzz-password-123"
 EXAMPLES_PER_OPERATION = 60  # 17 operations x 60 examples: well under a minute on this machine
 SKIP = {("POST", "/logout"), ("POST", "/me/password")}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def small_session(path: Path, *, duration_s: float = 2.0) -> Path:

@@ -10,7 +10,6 @@ daemon process taking both floods: no crash, the valid inputs among them all sto
 from __future__ import annotations
 
 import json
-import os
 import random
 import shutil
 import signal
@@ -30,12 +29,11 @@ from gazetable.drivers.eventbox import EventBox, encode_line
 from gazetable.drivers.fault import write_synthetic_session
 from gazetable.service.bus.config import client_config
 from gazetable.service.store import open_store
+from tests import procs
 
 N = 10_000
 pytestmark = pytest.mark.skipif(shutil.which("socat") is None,
                                 reason="socat not installed (deploy/apt-packages.txt lists it)")
-sys.path.insert(0, str(Path(__file__).parent))
-from test_faults_lock import free_port, wait_for  # noqa: E402 - same process helpers
 
 
 def junk_line(rng: random.Random) -> bytes:
@@ -119,17 +117,16 @@ def test_running_daemon_survives_zenoh_and_serial_floods(tmp_path):
     session = write_synthetic_session(tmp_path / "s", streams=streams, duration_s=1.0, rig=rig)
     a, b = tmp_path / "host", tmp_path / "dev"
     tty = socat(a, b)
-    port, data = free_port(), tmp_path / "data"
+    port, data = procs.free_port(), tmp_path / "data"
     cfg = tmp_path / "g.toml"
-    cfg.write_text(f'table_id = "flood"\ndata_dir = "{data}"\n[web]\nport = {free_port()}\n'
+    cfg.write_text(f'table_id = "flood"\ndata_dir = "{data}"\n[web]\nport = {procs.free_port()}\n'
                    f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
                    f'[eventbox]\nurl = "{a}"\n[[devices]]\nkind = "replay"\nfile = "{session}"\nloop = true\n')
     proc = subprocess.Popen([sys.executable, "-m", "gazetable", "run", "--config", str(cfg), "--no-analysis"],
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"), stderr=subprocess.PIPE,
-                            stdout=subprocess.DEVNULL, text=True)
+                            env=procs.child_env(), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     rng = random.Random(3)
     try:
-        wait_for(proc, "daemon running")
+        procs.read_until(proc, "daemon running", timeout_s=40, keep_draining=True)
         with zenoh.open(client_config([f"tcp/127.0.0.1:{port}"], mode="peer")) as z, \
                 serial.Serial(str(b), 115200, timeout=1) as dev:
             pubs = [z.declare_publisher(f"gazetable/flood/{k}", congestion_control=zenoh.CongestionControl.BLOCK)
@@ -147,9 +144,7 @@ def test_running_daemon_survives_zenoh_and_serial_floods(tmp_path):
         proc.send_signal(signal.SIGTERM)
         proc.wait(30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        procs.kill_if_running(proc, timeout_s=None)
         tty.terminate()
         tty.wait(5)
     assert proc.returncode == 0

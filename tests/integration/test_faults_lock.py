@@ -8,12 +8,9 @@ tests/integration/test_daemon.py::test_signal_stops_within_two_seconds.
 
 from __future__ import annotations
 
-import os
-import signal
 import socket
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
@@ -21,12 +18,7 @@ import pytest
 from gazetable.core.rig import default_rig
 from gazetable.drivers.base import StreamInfo
 from gazetable.drivers.fault import write_synthetic_session
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from tests.procs import child_env, free_port, read_until, stop
 
 
 def write_config(path: Path, *, table: str, data: Path, session: Path, listen: int, connect: int | None) -> Path:
@@ -39,23 +31,7 @@ def write_config(path: Path, *, table: str, data: Path, session: Path, listen: i
 
 def run(cfg: Path, *extra: str) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "gazetable", "run", "--config", str(cfg), "--no-analysis", *extra],
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"), stderr=subprocess.PIPE,
-                            stdout=subprocess.DEVNULL, text=True)
-
-
-def wait_for(proc: subprocess.Popen, needle: str, timeout_s: float = 40.0) -> None:
-    lines: list[str] = []
-    found = threading.Event()
-
-    def pump() -> None:
-        for line in proc.stderr:
-            lines.append(line)
-            if needle in line:
-                found.set()
-        found.set()
-    threading.Thread(target=pump, daemon=True).start()
-    if not found.wait(timeout_s) or not any(needle in x for x in lines):
-        raise AssertionError(f"{needle!r} not seen: {''.join(lines)}")
+                            env=child_env(), stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
 
 
 @pytest.fixture(scope="module")
@@ -70,12 +46,11 @@ def test_second_daemon_on_same_table_id_is_refused(session, tmp_path):
     first = run(write_config(tmp_path / "a.toml", table="room7", data=tmp_path / "a", session=session,
                              listen=p1, connect=None))
     try:
-        wait_for(first, "daemon running")
+        read_until(first, "daemon running", timeout_s=40, keep_draining=True)
         second_cfg = write_config(tmp_path / "b.toml", table="room7", data=tmp_path / "b", session=session,
                                   listen=p2, connect=p1)
         r = subprocess.run([sys.executable, "-m", "gazetable", "run", "--config", str(second_cfg), "--no-analysis",
-                            "--seconds", "5"], env=dict(os.environ, PYTHONUNBUFFERED="1"), capture_output=True,
-                           text=True, timeout=60)
+                            "--seconds", "5"], env=child_env(), capture_output=True, text=True, timeout=60)
         assert r.returncode == 2, r.stderr
         assert f"table 'room7' is already served by process {first.pid} on host {socket.gethostname()}" in r.stderr
         assert "Traceback" not in r.stderr
@@ -83,16 +58,9 @@ def test_second_daemon_on_same_table_id_is_refused(session, tmp_path):
         other = write_config(tmp_path / "c.toml", table="room8", data=tmp_path / "c", session=session,
                              listen=free_port(), connect=p1)
         ok = subprocess.run([sys.executable, "-m", "gazetable", "run", "--config", str(other), "--no-analysis",
-                             "--seconds", "1"], env=dict(os.environ, PYTHONUNBUFFERED="1"), capture_output=True,
-                            text=True, timeout=60)
+                             "--seconds", "1"], env=child_env(), capture_output=True, text=True, timeout=60)
         assert ok.returncode == 0, ok.stderr
         assert first.poll() is None  # the first daemon was not disturbed
     finally:
-        if first.poll() is None:
-            first.send_signal(signal.SIGTERM)
-            try:
-                first.wait(20)
-            except subprocess.TimeoutExpired:
-                first.kill()
-                first.wait()
+        stop(first, timeout_s=20)
     assert first.returncode == 0

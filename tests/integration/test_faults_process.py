@@ -10,7 +10,6 @@ from __future__ import annotations
 import os
 import resource
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -27,6 +26,7 @@ from gazetable.drivers.fault import write_synthetic_session
 from gazetable.service.config import Config
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.store import open_store
+from tests import procs
 
 ROOT = Path(__file__).resolve().parents[2]
 SITE = Path(sys.prefix) / "lib" / f"python{sys.version_info.major}.{sys.version_info.minor}" / "site-packages"
@@ -68,51 +68,20 @@ def session() -> Path:
 
 
 def _env(data: Path, **extra: str) -> dict[str, str]:
-    return dict(os.environ, GAZETABLE_DATA_DIR=str(data), PYTHONUNBUFFERED="1", **extra)
-
-
-def _read_until(proc: subprocess.Popen, needle: str, timeout_s: float = 30.0) -> str:
-    """Stderr lines up to the one holding ``needle`` (a reader thread, so a silent child cannot hang us)."""
-    lines: list[str] = []
-    found = threading.Event()
-
-    def pump() -> None:
-        for line in proc.stderr:
-            lines.append(line)
-            if needle in line:
-                found.set()
-                return
-    threading.Thread(target=pump, daemon=True).start()
-    if not found.wait(timeout_s):
-        raise AssertionError(f"{needle!r} not seen in {timeout_s} s: {''.join(lines)}")
-    return "".join(lines)
-
-
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait(10)
+    return procs.child_env(GAZETABLE_DATA_DIR=str(data), **extra)
 
 
 def test_sigkill_mid_session_then_restart(session, tmp_path):
     data = tmp_path / "data"
-    proc = subprocess.Popen([sys.executable, "-c", DAEMON, str(session), str(data)], env=_env(data),
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        _read_until(proc, "daemon running")
+    with procs.python_script(DAEMON, str(session), str(data), env=_env(data), stderr=subprocess.PIPE,
+                             text=True) as proc:
+        procs.read_until(proc, "daemon running")
         time.sleep(3.0)
-        killed_ns = time.monotonic_ns()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        _kill(proc)
+        killed_ns = procs.sigkill(proc)
     # The restart: the real CLI on the same data directory (the kernel dropped the dead one's lock).
-    again = subprocess.Popen([sys.executable, "-m", "gazetable", "replay", str(session), "--loop", "--no-analysis",
-                              "--seconds", "1.5"], env=_env(data), stderr=subprocess.PIPE, text=True)
-    try:
+    with procs.running([sys.executable, "-m", "gazetable", "replay", str(session), "--loop", "--no-analysis",
+                        "--seconds", "1.5"], env=_env(data), stderr=subprocess.PIPE, text=True) as again:
         out = again.communicate(timeout=60)[1]
-    finally:
-        _kill(again)
     assert again.returncode == 0, out
     assert "left running by a crash; marked interrupted" in out
     with open_store(data, readonly=True) as store:
@@ -176,12 +145,9 @@ def test_full_disk_by_rlimit_fsize_stops_cleanly(session, tmp_path):
 
     def limit_files() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
-    proc = subprocess.Popen([sys.executable, "-c", DAEMON, str(session), str(data)], env=_env(data),
-                            stderr=subprocess.PIPE, text=True, preexec_fn=limit_files)
-    try:
+    with procs.python_script(DAEMON, str(session), str(data), env=_env(data), stderr=subprocess.PIPE,
+                             text=True, preexec_fn=limit_files) as proc:
         out = proc.communicate(timeout=90)[1]
-    finally:
-        _kill(proc)
     assert proc.returncode == 1, out  # stopped by itself, not killed by SIGXFSZ
     # EFBIG reaches SQLite as an I/O error; the message says what to check
     assert "stop requested" in out and "cannot write" in out and "disk may be full" in out, out

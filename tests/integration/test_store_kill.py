@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
 import time
 
 import pytest
 
 from gazetable.service.store import open_store
+from tests import procs
 
 WRITER = r"""
 import sys, time
@@ -33,19 +31,12 @@ while True:  # 30 Hz gaze samples stamped with the shared host-monotonic clock
 
 @pytest.mark.parametrize("run_s", [2.0, 4.5])
 def test_sigkill_loses_at_most_three_seconds(tmp_path, run_s):
-    proc = subprocess.Popen([sys.executable, "-c", WRITER, str(tmp_path)], stdout=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
-    try:
+    with procs.python_script(WRITER, str(tmp_path), stdout=subprocess.PIPE, text=True,
+                             env=procs.child_env(), reap_timeout_s=None) as proc:
         sid = int(proc.stdout.readline())
         assert proc.stdout.readline().strip() == "written"
         time.sleep(run_s)
-        killed_ns = time.monotonic_ns()
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        killed_ns = procs.sigkill(proc)
     with open_store(tmp_path) as store:  # a new writer: crash recovery runs here
         assert store.recovered_sessions == [sid]
         s = store.session(sid)

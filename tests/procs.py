@@ -1,0 +1,112 @@
+"""Child processes for the fault tests and bench/faults.py: start one, watch its output for a
+line, SIGKILL it at a known instant, and always reap it, whatever the test does in between.
+
+Benches import this too (``sys.path`` gets the checkout's root), so it depends on nothing but
+the standard library.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from typing import IO, Any, Iterator, Sequence
+
+logger = logging.getLogger(__name__)
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    """This environment, unbuffered (a child's lines arrive as written), plus ``extra``."""
+    return dict(os.environ, PYTHONUNBUFFERED="1", **extra)
+
+
+def kill_if_running(proc: subprocess.Popen[Any], *, timeout_s: float | None = 10.0) -> None:
+    """SIGKILL ``proc`` unless it has exited, and reap it."""
+    if proc.poll() is None:
+        proc.kill()
+        proc.wait(timeout_s)
+
+
+@contextlib.contextmanager
+def running(args: Sequence[str], *, reap_timeout_s: float | None = 10.0,
+            **popen: Any) -> Iterator[subprocess.Popen[Any]]:
+    """``subprocess.Popen(args, **popen)`` that is killed on the way out if still running (a
+    failed assertion must not leave a daemon holding a port, a lock or a data directory)."""
+    proc: subprocess.Popen[Any] = subprocess.Popen(list(args), **popen)
+    try:
+        yield proc
+    finally:
+        kill_if_running(proc, timeout_s=reap_timeout_s)
+
+
+def python_script(code: str, *args: str, **popen: Any) -> contextlib.AbstractContextManager[
+        subprocess.Popen[Any]]:
+    """:func:`running` for ``python -c code args...`` with this interpreter."""
+    return running([sys.executable, "-c", code, *args], **popen)
+
+
+def sigkill(proc: subprocess.Popen[Any], *, timeout_s: float = 10.0) -> int:
+    """SIGKILL ``proc`` now and reap it; returns ``time.monotonic_ns()`` at the kill."""
+    killed_ns = time.monotonic_ns()
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout_s)
+    return killed_ns
+
+
+def stop(proc: subprocess.Popen[Any], *, timeout_s: float) -> int:
+    """SIGTERM, then SIGKILL if it has not exited within ``timeout_s``; returns the exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            logger.warning("pid %d ignored SIGTERM for %.0f s: killed", proc.pid, timeout_s)
+            kill_if_running(proc)
+    return int(proc.returncode)
+
+
+def read_until(proc: subprocess.Popen[str], needle: str, *, timeout_s: float = 30.0,
+               stream: str = "stderr", keep_draining: bool = False) -> str:
+    """The lines of ``proc``'s ``stream`` up to the one holding ``needle``.
+
+    A reader thread does the reading, so a silent child cannot hang the caller; the child's
+    exit ends the wait early. ``keep_draining`` lets that thread go on reading (and dropping)
+    the stream afterwards, so a chatty daemon never blocks on a full pipe.
+    """
+    pipe: IO[str] | None = getattr(proc, stream)
+    if pipe is None:
+        raise ValueError(f"{stream} of pid {proc.pid} is not a pipe")
+    lines: list[str] = []
+    found, ended = threading.Event(), threading.Event()
+
+    def pump() -> None:
+        for line in pipe:
+            if not found.is_set():
+                lines.append(line)
+                if needle in line:
+                    found.set()
+                    if not keep_draining:
+                        return
+        ended.set()
+
+    threading.Thread(target=pump, name=f"read-{proc.pid}", daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not found.is_set() and not ended.is_set() and time.monotonic() < deadline:
+        found.wait(0.05)
+    if not found.is_set():
+        why = "before it exited" if ended.is_set() else f"in {timeout_s:.0f} s"
+        raise AssertionError(f"{needle!r} not seen {why}: {''.join(lines)}")
+    return "".join(lines)
