@@ -36,6 +36,8 @@ from typing import Any, Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import e2e_demand  # noqa: E402  (bench/ is on the path: run as a script, or by soak.py)
+
 logger = logging.getLogger("bench.end_to_end")
 FPS = 30.0
 
@@ -143,7 +145,7 @@ def _all_cameras_selector(sel: Any) -> Any:
     from gazetable.service.perception.selector import CameraSelector
 
     class AllCameras(CameraSelector):
-        def cameras_to_run(self, available: tuple[str, ...] | list[str]) -> list[str]:
+        def cameras_to_run(self, available: tuple[str, ...] | list[str], *, t_ns: int | None = None) -> list[str]:
             return [s for s in self.sensor_ids if s in available]
 
         def extra_cameras(self, faces: Any, predicted_deg: Any, available: Any) -> list[str]:
@@ -166,33 +168,6 @@ def sensor_devices(session: Path, *, lead_s: float = 2.0, depth_cache: bool = Tr
                             device_id=f"replay:{s.info.sensor_id}", depth_cache=depth_cache)
                for s in read_manifest(session).streams]
     return devices
-
-
-def thread_cpu_s() -> dict[str, float]:
-    """CPU seconds of every OS thread of this process, keyed by its Python thread name
-    (``native`` for MediaPipe/Zenoh/OpenCV worker threads that Python does not know)."""
-    names = {t.native_id: t.name for t in threading.enumerate()}
-    tick = os.sysconf("SC_CLK_TCK")
-    out: dict[str, float] = {}
-    for tid in os.listdir("/proc/self/task"):
-        try:
-            with open(f"/proc/self/task/{tid}/stat") as f:
-                fields = f.read().rpartition(")")[2].split()
-        except OSError:
-            continue  # the thread ended meanwhile
-        name = names.get(int(tid), "native")
-        out[f"{name}#{tid}" if name != "native" else f"native#{tid}"] = (int(fields[11]) + int(fields[12])) / tick
-    return out
-
-
-def _cpu_by_group(t0: dict[str, float], t1: dict[str, float]) -> dict[str, float]:
-    """CPU seconds per thread group between two :func:`thread_cpu_s` snapshots."""
-    out: dict[str, float] = {}
-    for key, v in t1.items():
-        group = key.split("#")[0]
-        group = "capture" if group.startswith("capture") else group
-        out[group] = out.get(group, 0.0) + v - t0.get(key, 0.0)
-    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
 def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s: float, selector: bool = True,
@@ -259,14 +234,17 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                 marks["n0"] = len(done_ns)
                 marks["stats0"] = {k: (v.calls, v.cpu_ns, v.wall_ns) for k, v in daemon.pipeline.stats.items()}
                 marks["sync0"] = daemon.synchronizer.stats()
-                marks["threads0"] = thread_cpu_s()
+                marks["handoff0"] = daemon.status()["handoff"]
+                marks["threads0"] = e2e_demand.thread_cpu_s()
                 marks["skipped0"] = sum(getattr(d, "skipped", 0) for d in daemon.devices)
             def at_end() -> None:  # before the stop joins the threads, so their CPU is still readable
                 marks["t1"], marks["cpu1"] = time.monotonic_ns(), time.process_time_ns()
                 marks["n1"] = len(done_ns)
-                marks["threads1"] = thread_cpu_s()
+                marks["threads1"] = e2e_demand.thread_cpu_s()
                 marks["skipped1"] = sum(getattr(d, "skipped", 0) for d in daemon.devices)
                 marks["n_devices"] = len(daemon.devices)
+                marks["handoff1"] = daemon.status()["handoff"]
+                marks["sync1"] = daemon.synchronizer.stats()
                 stop_sampling.set()  # the soak's last sample is of the running daemon, not its stop
             stop_sampling = threading.Event()
             timer = threading.Timer(warmup_s, at_warmup)
@@ -318,9 +296,12 @@ def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], 
         stages[name] = {"calls": st.calls - c0, "cpu_ms_mean": (st.cpu_ns - cpu0) / n / 1e6,
                         "wall_ms_mean": (st.wall_ns - w0) / n / 1e6,
                         "cpu_share": (st.cpu_ns - cpu0) / max(1, t1 - t0), "errors": st.errors}
-    sync1 = daemon.synchronizer.stats()
-    sync = {k: sync1[k] - marks["sync0"][k] for k in ("framesets", "complete", "dropped_framesets", "bad_frames")}
-    threads = {k: v / span_s for k, v in _cpu_by_group(marks["threads0"], marks["threads1"]).items()}
+    sync1 = marks["sync1"]
+    sync = {k: sync1[k] - marks["sync0"][k]
+            for k in ("framesets", "complete", "dropped_framesets", "superseded", "bad_frames")}
+    # contexts the analysis thread had no time for (replaced in the one-slot handoff)
+    sync["handoff_replaced"] = marks["handoff1"]["replaced"] - marks["handoff0"]["replaced"]
+    threads = {k: v / span_s for k, v in e2e_demand.cpu_by_group(marks["threads0"], marks["threads1"]).items()}
     decoded = max(1, marks["n_devices"] * expected - (marks["skipped1"] - marks["skipped0"]))
     pipeline_ms = sum(st["cpu_ms_mean"] for st in stages.values())
     # capture scales with frames decoded, the stage loop and its native helpers with framesets run
@@ -359,6 +340,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=None, help="measured seconds per run (default 600; quick 15)")
     ap.add_argument("--render-seconds", type=float, default=20.0, help="length of the pre-rendered loop")
     ap.add_argument("--no-baseline", action="store_true", help="skip the selector-off run")
+    ap.add_argument("--demand-framesets", type=int, default=None,
+                    help="FrameSets of the offline CPU-demand pass (default 300, selector on and off; "
+                         "quick 90, on only; 0 = skip)")
     ap.add_argument("--heavy-period-s", type=float, default=None,
                     help="objects/map update period (default: as gazetable wires it; 0 = every frameset)")
     ap.add_argument("--png-depth", action="store_true", help="decode depth PNGs every frame (no raw depth cache)")
@@ -376,6 +360,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"end-to-end: scenario {a.scenario} seed {a.seed}, {a.render_seconds:.0f} s render looped, "
           f"{seconds:.0f} s measured after {warmup_s:.0f} s warm-up; load average {load_average()}; "
           f"{os.cpu_count()} cores")
+    n_demand = a.demand_framesets if a.demand_framesets is not None else (90 if a.quick else 300)
+    if n_demand > 0:  # what the pipeline needs, whatever the load leaves it (bench/e2e_demand.py)
+        for label, sel_on in (("selector on", True), ("selector off", False))[:1 if a.no_baseline or a.quick else 2]:
+            e2e_demand.report(label, e2e_demand.measure(session, rig_path=a.rig, framesets=n_demand, selector=sel_on))
+        print(f"load average after the demand pass: {load_average()}")
     on = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
                     depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s)
     report("selector on", on)

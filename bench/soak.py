@@ -7,7 +7,9 @@ VmRSS), open file descriptors (``/proc/self/fd``) and OS threads (``/proc/self/t
 threads of MediaPipe/Zenoh count too). Growth is measured from the end of a warm-up (models
 loaded, caches and the store's pages filled) to the end: RSS as the median of the last quarter
 of samples over the median of the first post-warm-up quarter (one GC pause or allocator spike
-does not decide it). Baseline: the same figures of the warm-up itself, for the ratio.
+does not decide it). Baseline: the same figures of the warm-up itself, for the ratio. Then the
+daemon is started and stopped ``--restarts`` more times in this process (short runs): fds and
+OS threads after each stop show whether a start leaks (the first start loads runtimes that stay).
 
 Last line: JSON with ``rss_growth_share``, ``fd_growth``, ``thread_growth``.
 """
@@ -65,6 +67,17 @@ def growth(samples: np.ndarray, warmup_s: float) -> dict[str, float]:
             "thread_growth": int(last[-1, 3] - first[0, 3]), "rss_max_mib": float(post[:, 1].max()) / 1024}
 
 
+def restarts(session: Path, *, rig_path: str | None, n: int, first: tuple[int, int, int]) -> list[tuple[int, int]]:
+    """Start and stop the daemon ``n`` more times; (fds, threads) after each stop, printed."""
+    out = [(first[1], first[2])]
+    for i in range(n):
+        e2e.run_daemon(session, rig_path=rig_path, seconds=3.0, warmup_s=3.0)
+        out.append((fd_count(), thread_count()))
+        print(f"restart {i + 1}: after stop fds {out[-1][0]} ({out[-1][0] - out[-2][0]:+d}), "
+              f"threads {out[-1][1]} ({out[-1][1] - out[-2][1]:+d})")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a < 60 s soak (shows the method, not a leak rate)")
@@ -73,9 +86,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rig", default=None)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--render-seconds", type=float, default=20.0, help="pre-rendered loop length (looped)")
+    ap.add_argument("--restarts", type=int, default=2, help="short daemon runs after the soak (leak per start)")
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    total_s = 40.0 if a.quick else a.minutes * 60.0
+    total_s = 30.0 if a.quick else a.minutes * 60.0
     warmup_s = 10.0 if a.quick else min(120.0, total_s / 4)
     period_s = 1.0 if a.quick else 5.0
     rig = e2e.load_bench_rig(a.rig)
@@ -104,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{g['rss_growth_share'] / warm_growth if warm_growth else float('nan'):.3f}")
     print(f"after the daemon stopped: RSS {after[0] / 1024:.0f} MiB, fds {after[1]} "
           f"(start {rows[0][2]}), threads {after[2]} (start {rows[0][3]})")
+    per_start = restarts(session, rig_path=a.rig, n=a.restarts, first=after)
     print(json.dumps({"rss_growth_share": round(g["rss_growth_share"], 5), "fd_growth": g["fd_growth"],
                       "thread_growth": g["thread_growth"]}))
     return 0

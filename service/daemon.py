@@ -1,12 +1,18 @@
 """The daemon: capture threads -> synchronizer -> ordered stages -> store, started and stopped in order.
 
 The composition root (``gazetable.cli``) builds the devices, the stages and the store and hands
-them over; the daemon owns their life. Start order: session in the store, stage loop, capture
-threads (producers last so nothing piles up before the consumer runs). Stop order is the
-reverse: capture threads, stage loop, stages, session end, store; every thread is joined
+them over; the daemon owns their life. Start order: session in the store, the two stage threads,
+capture threads (producers last so nothing piles up before the consumer runs). Stop order is
+the reverse: capture threads, stage threads, stages, session end, store; every thread is joined
 within ``stop_timeout_s`` (2 s). SIGTERM/SIGINT request that stop; so do a full or read-only
 disk (the session is then marked ``interrupted`` with the store's message) and the end of every
 device (a replay without looping).
+
+The frame loop is two threads so two cores overlap its halves: ``stage-perception`` takes the
+newest FrameSets from the synchronizer (older ones counted as superseded) and runs the stages up
+to ``split_after`` (face -> selector); ``stage-analysis`` runs the rest (gaze, objects ... bus)
+on the newest contexts handed over in a :class:`~gazetable.service.handoff.LatestSlot` (replaced
+ones counted). Both keep order. WATCHDOG is sent only while both threads come round their loops.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from gazetable.core.types import SensorHealth
 from gazetable.drivers.base import Device
 from gazetable.drivers.capture import CaptureThread
 from gazetable.service.config import Config
+from gazetable.service.handoff import Heartbeats, LatestSlot
 from gazetable.service.pipeline import Pipeline
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext, Stage
@@ -33,6 +40,16 @@ from gazetable.service.synchronizer import Synchronizer
 logger = logging.getLogger(__name__)
 
 _HEALTH_PERIOD_S = 0.5
+# The perception thread runs the stages up to and including this one. Measured offline
+# (bench/e2e_demand.py) face + MediaPipe ~27 ms, gaze ~2.4, the analysis stages ~11-21 ms per
+# FrameSet: the gaze stage goes with the analysis half, which has the time.
+PERCEPTION_LAST_STAGE = "selector"
+_THREADS = ("perception", "analysis")
+# One FrameSet of slack on each side of the perception thread: strictly-newest would drop a
+# FrameSet at every jitter past the period and at every 5 Hz burst of the analysis stages
+# (objects + map ~40 ms); one place more absorbs those for at most a period of latency each.
+SYNC_BACKLOG = 1
+HANDOFF_DEPTH = 2
 
 
 class Daemon:
@@ -50,12 +67,19 @@ class Daemon:
         notifier: systemd notify (READY once running, WATCHDOG from the frame loop).
         on_frameset: called after the stages with each context (benchmarks, tests, dashboard).
         close_store: close the store on stop (False when the web layer keeps reading it).
+        split_after: the last stage of the perception thread; the analysis thread runs the rest
+            (every stage, when no stage has that name).
+        sync_backlog: FrameSets the perception thread may lag behind the newest before older
+            ones are superseded (0: always the newest).
+        handoff_depth: contexts kept between the threads (1: only the newest).
     """
 
     def __init__(self, config: Config, *, devices: Sequence[Device], stages: Sequence[Stage], store: Store | None,
                  rig: Rig | None = None, sensor_ids: Sequence[str] | None = None, period_ns: int | None = None,
                  stall_s: float = 1.0, stop_timeout_s: float = 2.0, notifier: Notifier | None = None,
-                 on_frameset: Callable[[FrameContext], None] | None = None, close_store: bool = True) -> None:
+                 on_frameset: Callable[[FrameContext], None] | None = None, close_store: bool = True,
+                 split_after: str | None = PERCEPTION_LAST_STAGE, sync_backlog: int = SYNC_BACKLOG,
+                 handoff_depth: int = HANDOFF_DEPTH) -> None:
         if not devices:
             raise ValueError("the daemon needs at least one device")
         self.config = config
@@ -67,6 +91,11 @@ class Daemon:
         fps = max((s.fps for d in config.devices for s in d.streams), default=30.0)
         self.synchronizer = Synchronizer(ids, period_ns=int(period_ns or 1e9 / fps))
         self.pipeline = Pipeline(stages, rig=self.rig)
+        self._perception_stages, self._analysis_stages = self.pipeline.split(split_after)
+        self._handoff: LatestSlot[FrameContext] = LatestSlot(depth=handoff_depth)
+        self.sync_backlog = int(sync_backlog)
+        self._beats = Heartbeats(_THREADS, stale_s=1.0)
+        self._idle_wait_s = 0.1
         self.stall_s = stall_s
         self.stop_timeout_s = stop_timeout_s
         self.notifier = notifier or Notifier()
@@ -74,14 +103,15 @@ class Daemon:
         self.close_store = close_store
         self.session_id: int | None = None
         self.child_code: str | None = config.session.child_code
-        self.framesets = 0
+        self.framesets = 0  # through every stage
         self.complete_framesets = 0
+        self.perceived = 0  # through the perception stages (some then replaced in the handoff)
         self.stop_reason = ""
         self._stop_state: Literal["finished", "interrupted"] = "finished"
         self._stop_requested = threading.Event()
         self._loop_stop = threading.Event()
         self._captures: list[CaptureThread] = []
-        self._loop: threading.Thread | None = None
+        self._loops: list[threading.Thread] = []
         self._health: dict[str, SensorHealth] = {}
         self._health_at = 0.0
         self._started = False
@@ -100,8 +130,15 @@ class Daemon:
             self.session_id = self.store.start_session(
                 table_id=self.config.table_id, child_code=self.config.session.child_code,
                 config=self.config.model_dump(mode="json"), rig=rig_to_dict(self.rig))
-        self._loop = threading.Thread(target=self._run_loop, name="stage-loop", daemon=True)
-        self._loop.start()
+        # A thread is hung once it misses its loop for half the watchdog period (systemd's limit
+        # is the whole period); idle waits are a third of that so an idle thread never looks hung.
+        stale_s = self.notifier.watchdog_interval_s or 1.0
+        self._beats = Heartbeats(_THREADS, stale_s=stale_s)
+        self._idle_wait_s = min(0.1, stale_s / 3.0)
+        self._loops = [threading.Thread(target=self._run_loop, args=(body,), name=f"stage-{name}", daemon=True)
+                       for name, body in zip(_THREADS, (self._perception_body, self._analysis_body))]
+        for t in self._loops:
+            t.start()
         for dev in self.devices:
             self._captures.append(CaptureThread(dev, self.synchronizer.push, stall_s=self.stall_s))
         logger.info("daemon running: table %s, %d device(s), sensors %s, stages %s, session %s",
@@ -132,8 +169,8 @@ class Daemon:
         for cap in reversed(self._captures):
             cap.stop(timeout_s=max(0.05, deadline - time.monotonic()))
         self._loop_stop.set()
-        if self._loop is not None:
-            self._loop.join(max(0.05, deadline - time.monotonic()))
+        for t in self._loops:
+            t.join(max(0.05, deadline - time.monotonic()))
         self.pipeline.close()
         alive = [t.name for t in self.threads() if t.is_alive()]
         if alive:
@@ -174,9 +211,9 @@ class Daemon:
         self.request_stop(message, state="interrupted")
 
     # -- frame loop ----------------------------------------------------------------------------
-    def _run_loop(self) -> None:
+    def _run_loop(self, body: Callable[[], None]) -> None:
         try:
-            self._loop_body()
+            body()
         except Exception as exc:  # noqa: BLE001 - stages are isolated; this is the loop itself failing
             logger.exception("frame loop failed")
             self.request_stop(f"frame loop failed: {type(exc).__name__}: {exc}", state="interrupted")
@@ -198,21 +235,44 @@ class Daemon:
             self.session_id = None
             logger.info("session %s stopped; measuring without storing until a new session starts", session_id)
 
-    def _loop_body(self) -> None:
-        while not self._loop_stop.is_set():
-            fs = self.synchronizer.next(timeout_s=0.1)
+    def _beat(self, name: str) -> None:
+        self._beats.beat(name)
+        if self._beats.fresh():  # a stage hung in the other thread silences systemd's watchdog
             self.notifier.watchdog()
-            if fs is None or not fs.frames:
-                # Ticks keep coming at the nominal rate with every sensor missing once the
-                # sources are done; a finished replay ends the session rather than idling.
-                if self._captures and all(c.ended for c in self._captures):
-                    self.request_stop("every device reached its end")
+
+    def _perception_body(self) -> None:
+        try:
+            while not self._loop_stop.is_set():
+                fs = self.synchronizer.next_latest(timeout_s=self._idle_wait_s, backlog=self.sync_backlog)
+                self._beat("perception")
+                if fs is None or not fs.frames:
+                    # Ticks keep coming at the nominal rate with every sensor missing once the
+                    # sources are done; a finished replay ends the session rather than idling.
+                    if self._captures and all(c.ended for c in self._captures):
+                        self.request_stop("every device reached its end")
+                        break
+                    if fs is None:
+                        continue
+                ctx = self.pipeline.begin(fs, session_id=self.session_id, child_code=self.child_code,
+                                          health=self.health())
+                self.pipeline.run_stages(ctx, self._perception_stages)
+                self.perceived += 1
+                self._handoff.put(ctx)
+        finally:
+            self._handoff.close()
+
+    def _analysis_body(self) -> None:
+        while True:
+            ctx = self._handoff.take(self._idle_wait_s)
+            self._beat("analysis")
+            if ctx is None:
+                if self._handoff.closed or self._loop_stop.is_set():
                     break
-                if fs is None:
-                    continue
-            ctx = self.pipeline.run(fs, session_id=self.session_id, child_code=self.child_code, health=self.health())
+                continue
+            ctx.session_id, ctx.child_code = self.session_id, self.child_code  # a session may have switched
+            self.pipeline.run_stages(ctx, self._analysis_stages)
             self.framesets += 1
-            self.complete_framesets += not fs.missing
+            self.complete_framesets += not ctx.frameset.missing
             if self.on_frameset is not None:
                 try:
                     self.on_frameset(ctx)
@@ -231,16 +291,14 @@ class Daemon:
         return dict(self._health)
 
     def threads(self) -> list[Any]:
-        """The daemon's threads (capture threads and the stage loop), for join checks."""
-        out: list[Any] = list(self._captures)
-        if self._loop is not None:
-            out.append(self._loop)
-        return out
+        """The daemon's threads (capture threads and the two stage threads), for join checks."""
+        return [*self._captures, *self._loops]
 
     def status(self) -> dict[str, Any]:
         """A snapshot for the state queryable, the dashboard and benchmarks."""
         return {"table_id": self.config.table_id, "session_id": self.session_id, "framesets": self.framesets,
-                "complete_framesets": self.complete_framesets, "sync": self.synchronizer.stats(),
+                "complete_framesets": self.complete_framesets, "perceived": self.perceived,
+                "handoff": self._handoff.stats(), "loop_age_s": self._beats.ages_s(), "sync": self.synchronizer.stats(),
                 "stages": self.pipeline.stage_stats(), "health": {k: v.to_dict() for k, v in self.health().items()},
                 "store": None if self.store is None else self.store.writer_stats(),
                 "stopping": self._stop_requested.is_set(), "stop_reason": self.stop_reason}

@@ -4,7 +4,8 @@ The runner strips ``Frame.truth`` from every FrameSet before the first stage (gr
 for benchmarks only), runs the stages in order on one :class:`FrameContext`, and isolates a
 stage's exception: it is counted, logged once per stage and exception type (then every
 ``log_every``-th time), and the remaining stages still run. Each stage is timed in thread CPU
-and wall time, for the CPU-per-stage figures of the benchmarks and the health panel.
+and wall time, for the CPU-per-stage figures of the benchmarks and the health panel. The daemon
+runs two slices of one pipeline on two threads (:meth:`Pipeline.split`, :meth:`run_stages`).
 """
 
 from __future__ import annotations
@@ -61,12 +62,11 @@ class Pipeline:
         self.log_every = max(1, log_every)
         self.stats: dict[str, StageStats] = {s.name: StageStats() for s in stages}
         self.framesets = 0
-        self.total_cpu_ns = 0
         self._closed = False
 
-    def run(self, frameset: FrameSet, *, session_id: int | None = None, child_code: str | None = None,
-            health: dict[str, Any] | None = None, extras: dict[str, Any] | None = None) -> FrameContext:
-        """One FrameSet through every stage; returns the filled context."""
+    def begin(self, frameset: FrameSet, *, session_id: int | None = None, child_code: str | None = None,
+              health: dict[str, Any] | None = None, extras: dict[str, Any] | None = None) -> FrameContext:
+        """The context of one FrameSet, truth stripped, before any stage ran."""
         clean = frameset.without_truth()
         ctx = FrameContext(frameset=clean, rig=self.rig, session_id=session_id, child_code=child_code)
         if health:
@@ -74,11 +74,24 @@ class Pipeline:
         if extras:
             ctx.extras.update(extras)
         self.framesets += 1
-        for stage in self.stages:
+        return ctx
+
+    def split(self, after: str | None) -> tuple[list[Stage], list[Stage]]:
+        """The stages up to and including ``after``, and the rest (all in the rest if it is absent)."""
+        names = [s.name for s in self.stages]
+        i = names.index(after) + 1 if after in names else 0
+        return self.stages[:i], self.stages[i:]
+
+    def run_stages(self, ctx: FrameContext, stages: Sequence[Stage]) -> FrameContext:
+        """``stages`` (a slice of this pipeline, in order) on ``ctx``; each timed, errors isolated.
+
+        Different threads may run disjoint slices: each stage's counters have one writer.
+        """
+        for stage in stages:
             st = self.stats[stage.name]
             c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
             try:
-                stage.process(clean, ctx)
+                stage.process(ctx.frameset, ctx)
             except Exception as exc:  # noqa: BLE001 - one stage's bad frame must not stop the loop
                 self._stage_error(stage.name, st, exc)
             dc, dw = time.thread_time_ns() - c0, time.perf_counter_ns() - w0
@@ -86,8 +99,18 @@ class Pipeline:
             st.cpu_ns += dc
             st.wall_ns += dw
             st.max_wall_ns = max(st.max_wall_ns, dw)
-            self.total_cpu_ns += dc
         return ctx
+
+    def run(self, frameset: FrameSet, *, session_id: int | None = None, child_code: str | None = None,
+            health: dict[str, Any] | None = None, extras: dict[str, Any] | None = None) -> FrameContext:
+        """One FrameSet through every stage; returns the filled context."""
+        ctx = self.begin(frameset, session_id=session_id, child_code=child_code, health=health, extras=extras)
+        return self.run_stages(ctx, self.stages)
+
+    @property
+    def total_cpu_ns(self) -> int:
+        """Thread CPU of every stage so far."""
+        return sum(st.cpu_ns for st in self.stats.values())
 
     def _stage_error(self, name: str, st: StageStats, exc: Exception) -> None:
         st.errors += 1

@@ -12,8 +12,9 @@ sensor is past ``t_ref + tolerance + grace`` (the data clock: a host running uni
 still gets complete sets), or, when nothing arrives at all, once the host clock is
 ``host_slack`` past that. Ticks that can no longer
 be served (every buffered frame is past them: a consumer that fell behind or a total outage)
-are skipped and counted as dropped. ``push`` only appends under a short lock: it never blocks
-a capture thread.
+are skipped and counted as dropped; :meth:`Synchronizer.next_latest` hands a consumer that fell
+behind the newest FrameSets and counts the older ones as superseded. ``push`` only appends under
+a short lock: it never blocks a capture thread.
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ class Synchronizer:
         self._emitted = 0
         self._complete = 0
         self._skipped = 0
+        self._superseded = 0
+        self._pending: collections.deque[FrameSet] = collections.deque()  # decided, not yet handed out
         self._unknown = 0
 
     # -- producer side -------------------------------------------------------------------
@@ -157,15 +160,26 @@ class Synchronizer:
         assert self._t_ref is not None
         # a sensor is settled when its newest frame is at/after t_ref, or so close before it that
         # its next frame (about one own period later) would be farther away
-        t = self._t_ref
-        ready = all(s.buf and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
-                    for s in self._s.values())
+        ready = self._ready()
         # the data clock (newest frame seen) decides first, so a host that runs uniformly late
         # still gets complete sets; the host clock only breaks a total stall, after host_slack
         deadline = self._t_ref + self.tolerance_ns + self.grace_ns
         now = time.monotonic_ns()
         decide = ready or self._newest_ns >= deadline or now >= deadline + self.host_slack_ns
         return decide, deadline + self.host_slack_ns - now
+
+    def _ready(self) -> bool:
+        assert self._t_ref is not None
+        t = self._t_ref
+        return all(s.buf and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
+                   for s in self._s.values())
+
+    def _decided_by_data(self) -> bool:
+        """Whether the frames already buffered decide the current tick (not the host clock)."""
+        assert self._t_ref is not None
+        if not any(s.buf for s in self._s.values()):
+            return False
+        return self._ready() or self._newest_ns >= self._t_ref + self.tolerance_ns + self.grace_ns
 
     def _emit(self) -> FrameSet:
         assert self._t_ref is not None
@@ -229,6 +243,35 @@ class Synchronizer:
                     return None
                 self._cv.wait(min(left, max(wait_ns, 1_000_000) / 1e9))
 
+    def next_latest(self, timeout_s: float = 1.0, *, backlog: int = 0) -> FrameSet | None:
+        """The next of the newest FrameSets that can be decided now (waiting up to ``timeout_s``).
+
+        A consumer that fell behind gets the present, not the backlog: every tick already
+        decidable is built and all but the newest ``1 + backlog`` are counted as ``superseded``
+        (dropped for the consumer, never silently); the oldest kept is returned, the others on
+        the next calls, in order. ``backlog=0`` always hands out the newest; 1 lets a consumer
+        with jitter around the period catch up instead of dropping, for at most one period of
+        extra latency. Each frame still serves at most one FrameSet. A consumer uses either
+        this or :meth:`next`, not both.
+        """
+        with self._cv:
+            if not self._pending:
+                first = self.next(timeout_s)  # the condition's lock is re-entrant; its wait releases it
+                if first is None:
+                    return None
+                self._pending.append(first)
+            while True:
+                self._skip_stale()
+                # only ticks the buffered frames decide: in an outage the host clock would
+                # otherwise drain empty ticks up to now in one call
+                if not self._decided_by_data():
+                    break
+                self._pending.append(self._emit())
+            while len(self._pending) > 1 + max(0, backlog):
+                self._pending.popleft()
+                self._superseded += 1
+            return self._pending.popleft()
+
     # -- statistics ----------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:
         """Counts and per-sensor skew percentiles (ms, of |frame time - reference time|)."""
@@ -241,5 +284,6 @@ class Synchronizer:
                             "skew_p95_ms": float(np.percentile(sk, 95)) if len(sk) else None}
             return {"framesets": self._emitted, "complete": self._complete,
                     "incomplete": self._emitted - self._complete, "dropped_framesets": self._skipped,
+                    "superseded": self._superseded, "pending": len(self._pending),
                     "bad_frames": sum(s.bad for s in self._s.values()), "unknown_sensor_frames": self._unknown,
                     "sensors": per}

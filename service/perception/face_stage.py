@@ -44,6 +44,27 @@ def eye_openness(landmarks_px: np.ndarray) -> np.ndarray:
     return np.clip((ratio - 0.08) / 0.14, 0.0, 1.0)
 
 
+def eye_region_gray(image_bgr: np.ndarray, landmarks_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grey of the eyes' region only (and its top-left offset): a full 720p conversion cost ~0.4 ms.
+
+    The region pads the corners and lids by 1.5 eye widths, more than the eye patch reaches (0.65
+    widths along the eye, 0.4 across), so the patch never meets its border and the result equals
+    that on the whole image.
+    """
+    pts = landmarks_px[np.concatenate([np.ravel(EYE_CORNERS), np.ravel(EYE_LIDS)])]
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    h, w = image_bgr.shape[:2]
+    if len(pts) == 0:
+        return cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY), np.zeros(2)
+    c = landmarks_px[EYE_CORNERS]
+    pad = 4.0 + 1.5 * float(np.nanmax(np.linalg.norm(c[:, 1] - c[:, 0], axis=1), initial=0.0))
+    lo = np.clip(np.floor(pts.min(axis=0) - pad), 0, [w, h]).astype(int)
+    hi = np.clip(np.ceil(pts.max(axis=0) + pad), 0, [w, h]).astype(int)
+    if np.any(hi - lo < 2):
+        return cv2.cvtColor(image_bgr, cv2.COLOR_BGR2GRAY), np.zeros(2)
+    return cv2.cvtColor(image_bgr[lo[1]:hi[1], lo[0]:hi[0]], cv2.COLOR_BGR2GRAY), lo.astype(np.float64)
+
+
 class FaceStage:
     """Pipeline stage ``face``: one landmarker per face camera."""
 
@@ -65,6 +86,11 @@ class FaceStage:
         self._landmarkers: dict[str, CameraLandmarker] = {}
         self._last_pose: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._warned: set[str] = set()
+
+    @property
+    def model_mm(self) -> np.ndarray:
+        """The head model (468 x 3, mm) the head pose is fitted against; the gaze stage uses it too."""
+        return self._model_mm
 
     def _camera(self, sensor_id: str, frame: Frame) -> CameraModel | None:
         spec = self.rig.sensors.get(sensor_id)
@@ -100,7 +126,7 @@ class FaceStage:
             if s not in frameset.frames:
                 notes[s] = "no frame in this FrameSet"
         ran: list[str] = []
-        first = self.selector.cameras_to_run(available)
+        first = self.selector.cameras_to_run(available, t_ns=frameset.t_ref_ns)
         self._run(first, frameset, ctx, notes, ran)
         chosen = ctx.faces.get(self.selector.chosen) if self.selector.chosen else None
         predicted = self.predicted_frontalness(chosen) if chosen is not None else {}
@@ -186,7 +212,7 @@ class FaceStage:
             bs = np.array([raw.blendshapes.get("eyeBlinkLeft", 0.0), raw.blendshapes.get("eyeBlinkRight", 0.0)])
             openness = np.minimum(openness, np.clip(1.4 * (1.0 - bs), 0.0, 1.0))
         iris = lm[IRIS_CENTRE]
-        gray = cv2.cvtColor(frame.image, cv2.COLOR_BGR2GRAY)
+        gray, off = eye_region_gray(frame.image, lm)  # eye centres are searched in shifted coordinates
         centres = np.full((2, 2), np.nan)
         for e, side in enumerate(("left", "right")):
             ce = corners[e]
@@ -200,7 +226,8 @@ class FaceStage:
                 continue
             if openness[e] < 0.2:
                 obs_notes.append(f"{side} eye closed")
-            centres[e] = self._eye_centre(gray, ce, lm[EYE_LIDS[e]], iris[e], lm[IRIS_RING[e]])
+            centres[e] = self._eye_centre(gray, ce - off, lm[EYE_LIDS[e]] - off, iris[e] - off,
+                                          lm[IRIS_RING[e]] - off) + off
         frontal = frontalness_deg(R, t)
         quality = float(np.clip(inside.mean(), 0, 1) * np.clip(face_px / 120.0, 0, 1) * np.exp(-rms / 6.0))
         obs = FaceObservation(sensor_id=sensor_id, t_ns=frame.t_ns,

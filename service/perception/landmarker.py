@@ -4,7 +4,10 @@ A face 600 mm from a 1280x720, 70 deg webcam is about 150 px wide; MediaPipe's f
 sees the whole frame at 128x128 and misses it. So we feed a square crop around where the face
 is expected (the rig's nominal eye point projected into the camera, then the last face box),
 keep that crop fixed while the face stays well inside it (VIDEO mode tracks in crop
-coordinates), and map landmarks back to full-resolution pixels.
+coordinates), and map landmarks back to full-resolution pixels. Only the crop is converted to
+RGB. Blendshapes are off by default: eye closure comes from the lid landmarks (the face stage's
+eye aspect ratio), which on the twin's blinks flagged exactly the frames the blendshapes did,
+and the blendshape graph cost ~1 ms of CPU per call (README Performance).
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ class CameraLandmarker:
     """The landmarker of one camera with its crop state and strictly increasing timestamps."""
 
     def __init__(self, sensor_id: str, model_path: Path, *, expected_centre_px: tuple[float, float] | None = None,
-                 crop_size_px: int = 480, min_confidence: float = 0.5) -> None:
+                 crop_size_px: int = 480, min_confidence: float = 0.5, blendshapes: bool = False) -> None:
         self.sensor_id = sensor_id
         self._log = logger.getChild(sensor_id)
         self._opts = vision.FaceLandmarkerOptions(
@@ -46,7 +49,7 @@ class CameraLandmarker:
             running_mode=vision.RunningMode.VIDEO, num_faces=1,
             min_face_detection_confidence=min_confidence, min_face_presence_confidence=min_confidence,
             min_tracking_confidence=min_confidence,
-            output_face_blendshapes=True, output_facial_transformation_matrixes=True)
+            output_face_blendshapes=blendshapes, output_facial_transformation_matrixes=True)
         self._lm = vision.FaceLandmarker.create_from_options(self._opts)
         # A fresh landmarker takes up to ~1 s to build: keep a spare built off the frame loop,
         # so a restart (after the crop moved) never stalls every camera's pipeline.

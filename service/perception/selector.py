@@ -4,7 +4,10 @@ Detection stage: the face stage runs on every face camera and the best view wins
 stage: only the chosen camera runs, until its face is lost (then the others run in the same
 FrameSet, so no frame is lost to the switch) or turns past that camera's limit, or a periodic
 check finds another camera clearly better (by ``switch_margin_deg``, so no flapping); for those
-two, only the cameras the current head pose predicts to be better are run.
+two, only the cameras the current head pose predicts to be better are run. When the tracked
+camera's frame is merely late or missing from a FrameSet, tracking holds (no camera runs, the
+gaze is held) for up to ``hold_s`` of FrameSet time; only a longer gap runs the other cameras,
+since running all three on a loaded host makes every following frame later still.
 
 Views are scored in degrees of "badness": the head's frontalness to the camera plus penalties
 for a missing eye, a small face and low landmark quality; lower is better.
@@ -46,10 +49,14 @@ class CameraSelector:
     switch_margin_deg: float = 5.0
     frontal_limit_deg: Mapping[str, float] = field(default_factory=dict)
     default_limit_deg: float = 25.0
+    hold_s: float = 0.1  # a late frame or two, not a lost camera; also the most the held gaze lags
     phase: Phase = "detection"
     chosen: str | None = None
+    held: int = 0  # consecutive FrameSets held so far
     _since_check: int = 0
     _checked: bool = False
+    _holding: bool = False
+    _missing_since_ns: int | None = None
 
     def __post_init__(self) -> None:
         if not self.sensor_ids:
@@ -61,11 +68,20 @@ class CameraSelector:
     def limit_deg(self, sensor_id: str) -> float:
         return float(self.frontal_limit_deg.get(sensor_id, self.default_limit_deg))
 
-    def cameras_to_run(self, available: tuple[str, ...] | list[str]) -> list[str]:
-        """The cameras the face stage should run first this FrameSet."""
+    def cameras_to_run(self, available: tuple[str, ...] | list[str], *, t_ns: int | None = None) -> list[str]:
+        """The cameras the face stage should run first this FrameSet (``t_ns``: its time; without
+        it a missing tracked camera is not held)."""
         avail = [s for s in self.sensor_ids if s in available]
+        self._holding = False
         if self.phase == "tracking" and self.chosen in avail:
+            self._missing_since_ns = None
             return [self.chosen]  # type: ignore[list-item]
+        if self.phase == "tracking" and t_ns is not None:
+            if self._missing_since_ns is None or t_ns < self._missing_since_ns:
+                self._missing_since_ns = t_ns
+            if t_ns - self._missing_since_ns < self.hold_s * 1e9:
+                self._holding = True  # its frame is late: hold rather than run every camera
+                return []
         return avail
 
     def extra_cameras(self, faces: Mapping[str, FaceObservation], predicted_deg: Mapping[str, float],
@@ -78,7 +94,7 @@ class CameraSelector:
         rig) -- by the switch margin for a periodic check -- so a check costs at most the
         camera(s) the head turns toward, not all of them.
         """
-        if self.phase != "tracking" or self.chosen is None:
+        if self.phase != "tracking" or self.chosen is None or self._holding:
             return []
         others = [s for s in self.sensor_ids if s in available and s != self.chosen and s not in faces]
         obs = faces.get(self.chosen)
@@ -95,11 +111,18 @@ class CameraSelector:
     def update(self, faces: Mapping[str, FaceObservation], *, ran: tuple[str, ...] | list[str] = ()
                ) -> tuple[str | None, str]:
         """Choose the camera for this FrameSet from the faces found (``ran``: cameras that ran)."""
+        if self._holding and not faces:
+            self._holding = False
+            self.held += 1
+            return self.chosen, f"holding {self.chosen}: no frame from it ({self.held} FrameSet(s))"
+        self._holding = False
+        self.held = 0
         checked = self._checked or len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
         self._since_check = 0 if checked else self._since_check + 1
         self._checked = False
         costs = {sid: view_cost_deg(obs) for sid, obs in faces.items()}
         if not costs:
+            self._missing_since_ns = None
             prev, self.phase, self.chosen = self.chosen, "detection", None
             return None, "no face in any camera" + (f" (lost on {prev})" if prev else "")
         best = min(costs, key=costs.__getitem__)
@@ -108,7 +131,7 @@ class CameraSelector:
             self.phase, self.chosen = "tracking", best
             return best, f"detection: best view on {best} (frontal {faces[best].frontalness_deg:.0f} deg)"
         if cur not in costs:
-            self.chosen = best
+            self.chosen, self._missing_since_ns = best, None
             return best, f"lost face on {cur}; switched to {best}"
         if faces[cur].frontalness_deg > self.limit_deg(cur) and costs[best] < costs[cur]:
             self.chosen = best
@@ -121,6 +144,7 @@ class CameraSelector:
 
     def reset(self) -> None:
         self.phase, self.chosen, self._since_check, self._checked = "detection", None, 0, False
+        self.held, self._holding, self._missing_since_ns = 0, False, None
 
 
 class SelectorStage:

@@ -100,4 +100,9 @@ def test_full_pipeline_wiring_runs_without_stage_errors(five_sensor_session, tmp
     assert list(st)[-1] == "store" and len(st) == 8, list(st)
     assert {k: v["errors"] for k, v in st.items()} == {k: 0 for k in st}, {k: v["last_error"] for k, v in st.items()}
     # As-fast-as-possible replay outruns the face model, so the synchronizer skips ticks (counted).
-    assert all(v["calls"] == daemon.framesets for v in st.values()) and daemon.framesets >= 10
+    # The perception thread's stages ran on every FrameSet it took, the analysis thread's on every
+    # context not replaced in the handoff between them (counted too).
+    perception = ("face", "selector")
+    assert all(v["calls"] == daemon.perceived for k, v in st.items() if k in perception)
+    assert all(v["calls"] == daemon.framesets for k, v in st.items() if k not in perception)
+    assert daemon.perceived == daemon.framesets + daemon.status()["handoff"]["replaced"] and daemon.framesets >= 10
