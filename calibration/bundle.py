@@ -75,7 +75,8 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
                   table_points_mm: dict[str, np.ndarray] | None = None, loss: str = "soft_l1",
                   f_scale_px: float = 2.0, max_nfev: int = 200, lens_model: str = "full",
                   aligned_views: set[str] | frozenset[str] = frozenset(), align_sigma_deg: float = 0.15,
-                  flat_sigma_mm: float = 0.5) -> BundleResult:
+                  flat_sigma_mm: float = 0.5,
+                  table_edges: dict[str, np.ndarray] | None = None) -> BundleResult:
     """Refine every pose (and the named sensors' lenses) against every detected corner.
 
     ``table_points_mm`` are depth points (sensor frame, mm) of the table top seen by a depth
@@ -88,6 +89,11 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
     table's, only shifted): a prior ties their rotation to the anchor's (``align_sigma_deg``) and
     their surface to z = 0 (``flat_sigma_mm``). The table frame's yaw then rests on several
     boards spread over the table instead of one board's 24 corners (~0.15 deg at 1 px noise).
+
+    ``table_edges`` maps a depth unit to the direction (its frame) of the table top's edges; the
+    anchor is laid parallel to them like the aligned views (``align_sigma_deg``), so the edge must
+    run along the table frame's x or y axis. The 1.2 m edges measure that yaw far better than
+    the anchor's 24 corners do at 1.3 m.
     """
     if lens_model not in LENS_MODELS:
         raise ValueError(f"bundle_adjust: lens_model {lens_model!r} not one of {sorted(LENS_MODELS)}")
@@ -148,6 +154,16 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
         # z of R^T (p - t), the point's height in the table frame
         return np.einsum("ni,ni->n", Rs[pp][:, :, 2], P - sp[pp, 3:])
 
+    ed = {s: np.asarray(d, dtype=np.float64) / np.linalg.norm(d) for s, d in (table_edges or {}).items() if s in s_idx}
+    es = np.array([s_idx[s] for s in ed], dtype=int)
+    E = np.array(list(ed.values())).reshape(-1, 3)
+
+    def edge_prior(x: np.ndarray) -> np.ndarray:
+        Rs = rodrigues_batch(x[:6 * nS].reshape(nS, 6)[es, :3])
+        dt = np.einsum("nji,nj->ni", Rs, E)  # the edge in the table frame (R^T d)
+        # a*b/(a^2+b^2) = sin(2 theta)/2: the (signed) angle to the nearest of the x and y axes.
+        return dt[:, 0] * dt[:, 1] / (dt[:, 0] ** 2 + dt[:, 1] ** 2) / np.radians(align_sigma_deg)
+
     al = np.array([v_idx[v] for v in sorted(aligned_views) if v in v_idx], dtype=int)
     sigma_rad = np.radians(align_sigma_deg)
 
@@ -165,6 +181,8 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
 
         if al.size:
             parts.append(align_prior(x))
+        if es.size:
+            parts.append(edge_prior(x))
         return np.concatenate(parts)
 
     x0 = np.concatenate([
@@ -182,8 +200,10 @@ def bundle_adjust(views: list[BoardView], cameras: dict[str, CameraModel], spec:
             mads.append(1.4826 * np.median(np.abs((p - c) @ normal)))
         sigma_mm = max(float(np.max(mads)), 0.5)
     n_par = x0.size
-    n_res = 2 * X.shape[0] + P.shape[0] + 4 * al.size
+    n_res = 2 * X.shape[0] + P.shape[0] + 4 * al.size + es.size
     pattern = lil_matrix((n_res, n_par), dtype=np.int8)
+    for k in range(3):
+        pattern[n_res - es.size + np.arange(es.size), 6 * es + k] = 1
     prior_rows = 2 * X.shape[0] + P.shape[0] + np.arange(4 * al.size)
     for k in range(6):
         pattern[prior_rows, 6 * nS + 6 * np.repeat(al, 4) + k] = 1

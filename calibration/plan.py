@@ -92,16 +92,39 @@ def aim_from_rig(rig: Rig) -> dict[str, tuple[CameraModel, Pose]]:
     return {sid: (s.camera, s.T_table_sensor) for sid, s in rig.sensors.items() if s.role == "face_cam"}
 
 
+# Heights (mm, from the child's eye) of the link views, cycled: the spread of the link corners'
+# heights is what fixes the seat group's tilt to the overhead unit (which looks down on them),
+# so they alternate low and high within the face cameras' and depth unit 1's view (z ~ 150-350 mm).
+LINK_HEIGHTS_MM = (-120.0, 20.0, -60.0, -170.0, 50.0)
+
+
+def link_pose(spec: BoardSpec, *, eye_mm: np.ndarray, k: int, rng: np.random.Generator) -> Pose:
+    """The ``k``-th link view: held at the seat tilted back 35-55 deg (face up), turned to a face camera.
+
+    Tilted back, the board faces the overhead unit enough for all its corners while the face
+    cameras and depth unit 1 still see it; consecutive link views change height and turn.
+    """
+    dz = LINK_HEIGHTS_MM[k % len(LINK_HEIGHTS_MM)] + float(rng.uniform(-25, 25))
+    c = eye_mm + np.array([rng.uniform(160, 280), rng.uniform(-130, 130), dz])
+    yaw = (-25.0, 0.0, 25.0)[k % 3] + float(rng.uniform(-8, 8))
+    return seat_pose(spec, centre_mm=c, tilt_back_deg=float(rng.uniform(35, 55)), yaw_deg=yaw,
+                     roll_deg=float(rng.uniform(-15, 15)))
+
+
 def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14, n_table: int = 5,
-                 seed: int = 0, aim: dict[str, tuple[CameraModel, Pose]] | None = None) -> list[Placement]:
+                 seed: int = 0, aim: dict[str, tuple[CameraModel, Pose]] | None = None,
+                 link_every: int = 2) -> list[Placement]:
     """The default plan: the anchor, ``n_table`` table placements and ``n_seat`` seat placements.
 
-    Seat placements alternate between upright (face cameras) and tilted back 28-42 deg (also seen
-    by the overhead unit); tilts and turns vary so intrinsics are observable. With ``aim`` (face
-    camera id -> nominal lens and ``T_table_sensor``, e.g. the rig template's) two seat views in
-    three are instead aimed at each camera in turn, centred on a different image cell each time,
-    so every lens gets corners over its whole image.
+    Every ``link_every``-th seat placement is a link view (``link_pose``: tilted back so the
+    overhead unit sees it too, at alternating heights); it ties the seat group (face cameras,
+    depth unit 1) to the table frame. The others face the cameras at varied tilts and turns so
+    the lenses are observable. With ``aim`` (face camera id -> nominal lens and ``T_table_sensor``,
+    e.g. the rig template's) those are instead aimed at each camera in turn, centred on a
+    different image cell each time, so every lens gets corners over its whole image.
     """
+    if link_every < 2:
+        raise ValueError(f"capture_plan: link_every {link_every} must be >= 2 (some views must face the cameras)")
     aimed = sorted(aim or {})
     rng = np.random.default_rng(seed)
     eye = np.asarray(child_eye_mm, dtype=float)
@@ -117,18 +140,22 @@ def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14,
                               f"lay the board flat on the table near ({c[0]:.0f}, {c[1]:.0f}) mm, its edges "
                               "parallel to the table's edges like the first one (push it along a ruler)",
                               table_pose(spec, centre_mm=c, yaw_deg=yaw)))
+    n_link = n_aimed = 0
     for k in range(n_seat):
-        back = float(rng.uniform(28, 42)) if k % 2 else float(rng.uniform(-10, 20))
-        # Turn the board toward each face camera in turn (azimuths -40, 0, +40) so every lens
-        # gets tilted, well-spread views; the jitter keeps views distinct.
-        yaw = (-32.0, 0.0, 32.0)[k % 3] + float(rng.uniform(-10, 10))
-        c = eye + np.array([rng.uniform(150, 260), rng.uniform(-120, 120), rng.uniform(-170, -60)])
+        if k % link_every == link_every - 1:
+            height = "low" if LINK_HEIGHTS_MM[n_link % len(LINK_HEIGHTS_MM)] < -90 else "high"
+            plan.append(Placement(f"seat_{k:02d}", "seat",
+                                  f"hold the board at the child's seat, {height}, tilted back (face up) about "
+                                  "45 deg so the overhead unit sees it too",
+                                  link_pose(spec, eye_mm=eye, k=n_link, rng=rng)))
+            n_link += 1
+            continue
         roll = float(rng.uniform(-15, 15))
-        if aimed and k % 3 != 2:  # every third stays tilted back: it links the overhead unit
-            n_aimed = k - k // 3
+        if aimed:
             cam_id = aimed[n_aimed % len(aimed)]
             cell = AIM_CELLS[(n_aimed // len(aimed)) % len(AIM_CELLS)]
             cam, T_tc = aim[cam_id]  # type: ignore[index]
+            n_aimed += 1
             plan.append(Placement(f"seat_{k:02d}", "seat",
                                   f"hold the board near the child's seat so it covers {_cell_words(cell)} of "
                                   f"{cam_id}'s image, tilted about 30 deg",
@@ -137,10 +164,14 @@ def capture_plan(spec: BoardSpec, *, child_eye_mm: np.ndarray, n_seat: int = 14,
                                              tilt_deg=float(rng.uniform(20, 40)),
                                              tilt_axis_deg=float(rng.uniform(0, 360)), roll_deg=roll)))
             continue
-        what = "tilted back (face up) so the overhead unit sees it too" if k % 2 else "facing the cameras"
+        # Turn the board toward each face camera in turn (azimuths -32, 0, +32) so every lens
+        # gets tilted, well-spread views; the jitter keeps views distinct.
+        yaw = (-32.0, 0.0, 32.0)[k % 3] + float(rng.uniform(-10, 10))
+        c = eye + np.array([rng.uniform(150, 260), rng.uniform(-120, 120), rng.uniform(-170, -60)])
         plan.append(Placement(f"seat_{k:02d}", "seat",
-                              f"hold the board at the child's seat, {what}, turned {yaw:+.0f} deg",
-                              seat_pose(spec, centre_mm=c, tilt_back_deg=back, yaw_deg=yaw, roll_deg=roll)))
+                              f"hold the board at the child's seat facing the cameras, turned {yaw:+.0f} deg",
+                              seat_pose(spec, centre_mm=c, tilt_back_deg=float(rng.uniform(-10, 20)), yaw_deg=yaw,
+                                        roll_deg=roll)))
     return plan
 
 

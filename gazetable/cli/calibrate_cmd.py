@@ -169,7 +169,7 @@ def step_extrinsics(state: WizardState, rig: Rig, src: Optional[Path]) -> dict[s
     for sid, s in sorted(out.sensors.items()):
         table.add_row(sid, "(" + ", ".join(f"{x:.0f}" for x in s.T_table_sensor.t) + ")",
                       f"{sol.bundle.rms_before_px[sid]:.2f}", f"{sol.bundle.rms_after_px[sid]:.2f}")
-    console.print(table)
+    console.print(table, *(f"[yellow]{n}[/]" for n in sol.notes), sep="\n")  # e.g. table edges not used
     console.print(f"rig written to [bold]{path}[/]")
     return {"rig": str(path), "rms_px": sol.bundle.rms_after_px}
 
