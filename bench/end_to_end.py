@@ -19,6 +19,7 @@ import os
 
 os.environ["DEPTHAI_PROTOCOL"] = "usb"
 os.environ["DEPTHAI_TELEMETRY"] = "0"
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the service's entry point (gazetable.cli)
 
 import argparse  # noqa: E402
 import json  # noqa: E402

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -83,8 +84,10 @@ class CameraModel:
         d = depth_mm[::stride, ::stride]
         vs, us = np.nonzero(d)
         z = d[vs, us].astype(np.float64)
-        uv = np.stack([us * stride, vs * stride], axis=1).astype(np.float64)
-        xy = self.undistort_px(uv) if np.any(self.D) else (uv - [self.cx, self.cy]) / [self.fx, self.fy]
+        # Undistorting every pixel (iterative) cost ~4 ms per depth frame: the normalised grid of a
+        # (camera, shape, stride) never changes, so it is computed once and indexed.
+        grid = _normalised_grid(self, d.shape, stride)
+        xy = grid[vs, us]
         pts = np.concatenate([xy * z[:, None], z[:, None]], axis=1)
         return pts, np.stack([vs * stride, us * stride], axis=1)
 
@@ -93,3 +96,14 @@ class CameraModel:
         sx, sy = width / self.width, height / self.height
         return CameraModel(width, height, self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5,
                            (self.cy + 0.5) * sy - 0.5, self.dist)
+
+
+@lru_cache(maxsize=16)
+def _normalised_grid(camera: CameraModel, shape: tuple[int, int], stride: int) -> np.ndarray:
+    """(H, W, 2) normalised coordinates (x/z, y/z) of the pixels (v*stride, u*stride); read-only."""
+    vs, us = np.mgrid[0:shape[0], 0:shape[1]]
+    uv = np.stack([us.ravel() * stride, vs.ravel() * stride], axis=1).astype(np.float64)
+    xy = camera.undistort_px(uv) if np.any(camera.D) else (uv - [camera.cx, camera.cy]) / [camera.fx, camera.fy]
+    grid = np.ascontiguousarray(xy.reshape(shape[0], shape[1], 2))
+    grid.flags.writeable = False
+    return grid

@@ -76,6 +76,23 @@ def test_backproject_depth_recovers_points():
     assert pts[0, 2] == 1000
 
 
+def test_backproject_depth_with_distortion_and_stride_reprojects_to_its_pixels():
+    # the normalised grid is cached per (camera, shape, stride): two strides and two cameras in a
+    # row must each land on their own pixels, distortion undone
+    rng = np.random.default_rng(3)
+    for dist in ((0.0,) * 5, (-0.08, 0.03, 0.001, -0.0005, 0.0)):
+        cam = CameraModel.from_fov(160, 100, 72, dist=dist)
+        depth = rng.integers(400, 1500, (100, 160)).astype(np.uint16)
+        depth[rng.random((100, 160)) < 0.3] = 0
+        for stride in (1, 3):
+            pts, idx = cam.backproject_depth(depth, stride=stride)
+            assert len(pts) == np.count_nonzero(depth[::stride, ::stride])
+            uv, ok = cam.project(pts)
+            assert ok.all()
+            np.testing.assert_allclose(uv, idx[:, ::-1], atol=1e-6)
+            np.testing.assert_array_equal(pts[:, 2], depth[idx[:, 0], idx[:, 1]])
+
+
 def test_behind_camera_is_flagged():
     cam = CameraModel.from_fov(640, 400, 72)
     _, ok = cam.project(np.array([[0.0, 0.0, -100.0], [0.0, 0.0, 100.0]]))
