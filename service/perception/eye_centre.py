@@ -20,6 +20,7 @@ from functools import lru_cache
 
 import cv2
 import numpy as np
+import scipy.fft as sfft
 
 logger = logging.getLogger(__name__)
 
@@ -96,8 +97,51 @@ def convolve_kernel(img: np.ndarray, radius: int, *, centre_weight: float) -> np
     return acc
 
 
+@lru_cache(maxsize=32)
+def _kernel_spectra(shape: tuple[int, int], radii: tuple[int, ...], centre_weight: float
+                    ) -> tuple[tuple[int, int], np.ndarray, np.ndarray]:
+    """FFT size, rfft2 of (K_r, K'_{r+1}) per radius stacked (2R, N, M/2+1), valid-centre mask (R, H, W).
+
+    Each kernel is flipped (filter2D correlates) and placed with its centre at (0, 0), wrapping
+    round, so a circular convolution of the unpadded patch is centred like filter2D.
+    """
+    h, w = shape
+    size = (sfft.next_fast_len(h, real=True), sfft.next_fast_len(w, real=True))
+    stack = np.zeros((2 * len(radii), *size), dtype=np.float64)
+    valid = np.zeros((len(radii), h, w), dtype=bool)
+    for i, r in enumerate(radii):
+        for j, (rr, cw) in enumerate(((r, centre_weight), (r + 1, 0.0))):
+            # The float32 kernel itself (as filter2D got it), so the weights are the same numbers.
+            k = circle_kernel(rr, centre_weight=cw).astype(np.float64)[::-1, ::-1]
+            offs = np.arange(-rr, rr + 1)
+            np.add.at(stack[2 * i + j], np.ix_(offs % size[0], offs % size[1]), k)
+        m = r + 1
+        valid[i, m:h - m, m:w - m] = True
+    spectra = sfft.rfft2(stack, axes=(-2, -1))
+    spectra.setflags(write=False)  # shared by every caller through the cache
+    valid.setflags(write=False)
+    return size, spectra, valid
+
+
 def _stack_responses(gray: np.ndarray, radii: np.ndarray, centre_weight: float) -> np.ndarray:
-    """D_r for every radius, (R, H, W) float32; border positions where the ring leaves the patch are 0."""
+    """D_r for every radius, (R, H, W) float32; border positions where the ring leaves the patch are 0.
+
+    One rfft2 of the patch times the cached kernel spectra and one batched irfft2 (float64) replace
+    ~120 small filter2D calls (~8x less CPU). The circular wrap-around never reaches a valid
+    position (its ring lies inside the patch), so no border padding is needed there; equality with
+    ``_responses_reference`` (same argmax, D within 1e-6) is in tests/unit/test_eye_centre_fast.py.
+    """
+    img = gray.astype(np.float64) + 1.0  # keeps I_r > 0 on black pixels
+    h, w = img.shape
+    size, spectra, valid = _kernel_spectra((h, w), tuple(int(r) for r in radii), float(centre_weight))
+    conv = sfft.irfft2(sfft.rfft2(img, s=size) * spectra, s=size, axes=(-2, -1))[:, :h, :w]
+    out = np.zeros(valid.shape, dtype=np.float64)
+    np.divide(conv[1::2], conv[0::2], out=out, where=valid)  # I'_{r+1} / I_r
+    return out.astype(np.float32)
+
+
+def _responses_reference(gray: np.ndarray, radii: np.ndarray, centre_weight: float) -> np.ndarray:
+    """The former filter2D loop of ``_stack_responses``: only the reference of its test and speed bench."""
     img = gray.astype(np.float32) + 1.0  # keeps I_r > 0 on black pixels
     h, w = img.shape
     out = np.zeros((radii.size, h, w), dtype=np.float32)
