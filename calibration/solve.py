@@ -19,6 +19,7 @@ from gazetable.calibration.errors import CalibrationError
 from gazetable.calibration.intrinsics import IntrinsicsResult, calibrate_intrinsics
 from gazetable.calibration.plan import ALIGN_SIGMA_DEG, TABLE_VIEW_PREFIX
 from gazetable.calibration.posegraph import ANCHOR_VIEW, initial_poses
+from gazetable.calibration.stills import camera_at_size
 from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
 from gazetable.core.rig import Rig, SensorSpec, Target
@@ -56,10 +57,11 @@ def solve_rig(views: list[BoardView], *, spec: BoardSpec, device_cameras: dict[s
 
     Args:
         device_cameras: lenses read from depth units' stored calibration (fixed unless
-            ``refine_device_intrinsics``).
+            ``refine_device_intrinsics``), at the size of their views (stills: ``camera_at_size``).
         webcam_sizes: (width, height) of each webcam whose lens is fitted from its views.
         table_depth_mm: per depth unit, an aligned depth image (uint16 mm) of the bare table top
-            (the anchor view's), which fixes the table plane in the joint refinement.
+            (the anchor view's, at the stream's size or any size of the same aspect), which fixes
+            the table plane in the joint refinement.
         lens_model: what a fitted lens may vary ("radial" or "full", see bundle.LENS_MODELS).
         aligned_views: table placements laid parallel to the anchor (default: the plan's
             ``table_NN`` views), tied to it by a prior in the joint refinement.
@@ -87,10 +89,13 @@ def solve_rig(views: list[BoardView], *, spec: BoardSpec, device_cameras: dict[s
     refine = set(webcam_sizes) | (set(device_cameras) if refine_device_intrinsics else set())
     rng = np.random.default_rng(seed)
     plane: dict[str, np.ndarray] = {}
+    depth_cam: dict[str, CameraModel] = {}
     for sid, depth in (table_depth_mm or {}).items():
         if sid not in cameras:
             continue
-        pts, _ = cameras[sid].backproject_depth(depth)
+        # Depth comes at the stream's size, the colour views may be stills: the lens at the depth's size.
+        depth_cam[sid] = camera_at_size(cameras[sid], (depth.shape[1], depth.shape[0]), sensor_id=sid)
+        pts, _ = depth_cam[sid].backproject_depth(depth)
         if pts.shape[0] < 100:
             raise CalibrationError(f"only {pts.shape[0]} valid depth pixels on the table", sensor=sid,
                                    todo="clear the table, light it, and check the depth stream is enabled")
@@ -98,7 +103,7 @@ def solve_rig(views: list[BoardView], *, spec: BoardSpec, device_cameras: dict[s
     edges: dict[str, np.ndarray] = {}
     notes: list[str] = []
     for sid, depth in (table_depth_mm or {}).items() if use_table_edges else ():
-        d = table_edge_direction(depth, cameras[sid]) if sid in cameras else None
+        d = table_edge_direction(depth, depth_cam[sid]) if sid in depth_cam else None
         if d is None:
             continue
         off = _axis_offset_deg(T_s0[sid].R @ d)
@@ -179,6 +184,8 @@ def rig_from_solution(base: Rig, sol: RigSolution, *, targets: dict[str, Target]
                       date: str | None = None) -> Rig:
     """A new rig: ``base``'s sensors (ids, models, roles) with the solved lenses and poses.
 
+    Lenses solved at another size (the depth units' stills) are scaled to ``base``'s stream size.
+
     Raises:
         CalibrationError: a sensor of ``base`` has no solution (the daemon would refuse the rig).
     """
@@ -189,8 +196,13 @@ def rig_from_solution(base: Rig, sol: RigSolution, *, targets: dict[str, Target]
                                todo="run the extrinsics step with views from those sensors")
     sensors = {}
     for sid, spec in base.sensors.items():
-        sensors[sid] = replace(spec, camera=sol.bundle.cameras[sid], T_table_sensor=sol.bundle.T_table_sensor[sid],
-                               rms_px=round(float(sol.bundle.rms_after_px[sid]), 4), date=day)
+        # Solved at the views' size (stills for the depth units); the rig keeps the stream's lens and
+        # its RMS in the stream's pixels.
+        cam = sol.bundle.cameras[sid]
+        stream = camera_at_size(cam, (spec.camera.width, spec.camera.height), sensor_id=sid)
+        rms = float(sol.bundle.rms_after_px[sid]) * stream.width / cam.width
+        sensors[sid] = replace(spec, camera=stream, T_table_sensor=sol.bundle.T_table_sensor[sid],
+                               rms_px=round(rms, 4), date=day)
     return replace(base, sensors=sensors, targets=dict(targets if targets is not None else base.targets),
                    date=day, software=software_version())
 

@@ -22,6 +22,7 @@ from gazetable.calibration.bundle import BundleResult
 from gazetable.calibration.detect import BoardView
 from gazetable.calibration.errors import CalibrationError
 from gazetable.calibration.posegraph import board_pose_pnp
+from gazetable.calibration.stills import camera_at_size, rescale_view
 from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
 from gazetable.core.rig import Rig
@@ -211,6 +212,10 @@ def depth_checks(views: list[BoardView], rig: Rig, spec: BoardSpec, *,
             continue
         d = depth_for(v.sensor_id, v.view_id)
         if d is not None:
-            T_sb, _ = board_pose_pnp(v, s.camera, spec)
-            out.append(depth_plane_error(d, v, s.camera, T_sb))
+            # The colour view may be a still; depth comes at the stream's size: pose from the view's
+            # pixels, the board's hull in the depth's.
+            T_sb, _ = board_pose_pnp(v, camera_at_size(s.camera, v.image_size, sensor_id=v.sensor_id), spec)
+            size = (d.shape[1], d.shape[0]) if d.ndim == 2 else v.image_size
+            out.append(depth_plane_error(d, rescale_view(v, size),
+                                         camera_at_size(s.camera, size, sensor_id=v.sensor_id), T_sb))
     return out

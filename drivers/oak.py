@@ -29,6 +29,7 @@ from gazetable.drivers.base import Device, DeviceError, StreamInfo, StreamRole
 logger = logging.getLogger(__name__)
 
 _DEFAULT_SEARCH_TIMEOUT_MS = 3000
+STILL_FPS = 2.0  # calibration stills: a slow second colour output, newest kept
 
 
 def import_depthai() -> Any:
@@ -153,6 +154,9 @@ class OakDevice(Device):
         self._clock = DeviceClockMap()
         self._seq = 0
         self.camera: CameraModel | None = None
+        self._still_size: tuple[int, int] | None = None
+        self._still_queue: Any = None
+        self.still_camera: CameraModel | None = None
 
     def _name(self) -> str:
         return f"OAK {self.mxid or '(first found)'} for {self.sensor_id}"
@@ -175,6 +179,10 @@ class OakDevice(Device):
             cam = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A, sensorFps=self.fps)
             rgb = cam.requestOutput((w, h), dai.ImgFrame.Type.BGR888i, fps=self.fps,
                                     enableUndistortion=self.undistort)
+            if self._still_size is not None:  # calibration stills: the same sensor crop, less downscaling
+                still = cam.requestOutput(self._still_size, dai.ImgFrame.Type.BGR888i, fps=STILL_FPS,
+                                          enableUndistortion=self.undistort)
+                self._still_queue = still.createOutputQueue(maxSize=1, blocking=False)
             left = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_B, sensorFps=self.fps)
             right = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_C, sensorFps=self.fps)
             stereo = p.create(dai.node.StereoDepth).build(left.requestOutput((w, h), fps=self.fps),
@@ -190,16 +198,52 @@ class OakDevice(Device):
             self._queue = sync.out.createOutputQueue(maxSize=4, blocking=False)
             self.camera = camera_model_from_calibration(device.readCalibration(), socket="CAM_A", width=w,
                                                         height=h, undistorted=self.undistort)
+            if self._still_size is not None:
+                self.still_camera = camera_model_from_calibration(device.readCalibration(), socket="CAM_A",
+                                                                  width=self._still_size[0],
+                                                                  height=self._still_size[1],
+                                                                  undistorted=self.undistort)
             p.start()
         except RuntimeError as e:
             device.close()
             raise DeviceError(f"{self._name()}: pipeline failed to start: {e}") from None
         self._device, self._pipeline = device, p
         self._clock = DeviceClockMap()
-        logger.info("%s: open (%s), %dx%d @ %.0f fps", self._name(), device.getDeviceId(), w, h, self.fps)
+        logger.info("%s: open (%s), %dx%d @ %.0f fps%s", self._name(), device.getDeviceId(), w, h, self.fps,
+                    f", stills {self._still_size[0]}x{self._still_size[1]}" if self._still_size else "")
 
     def streams(self) -> list[StreamInfo]:
         return [StreamInfo(self.sensor_id, self.role, self.size[0], self.size[1], self.fps, True)]
+
+    def enable_stills(self, width: int, height: int) -> None:
+        """Before ``open``: also stream colour at ``width`` x ``height`` (a few fps) for calibration stills.
+
+        The still must have the stream's aspect, so both are the same crop of the sensor (the same
+        field of view) and the stream's intrinsics follow from the still's by scaling K.
+        """
+        w, h = self.size
+        if abs((width / height) / (w / h) - 1.0) > 2e-3:
+            raise ValueError(f"{self._name()}: still {width}x{height} does not have the stream's aspect ({w}x{h})")
+        self._still_size = (int(width), int(height))
+
+    def capture_still(self, timeout_s: float = 2.0) -> np.ndarray:
+        """One colour still (BGR, the ``enable_stills`` size) exposed after this call."""
+        if self._still_queue is None:
+            raise DeviceError(f"{self._name()}: no still output (enable_stills before open)")
+        try:
+            self._still_queue.tryGetAll()  # drop stills exposed before the board was held still
+            msg = self._still_queue.get(timedelta(seconds=timeout_s))
+        except RuntimeError as e:
+            raise DeviceError(f"{self._name()}: {e}") from None
+        if isinstance(msg, tuple):
+            msg = msg[0]
+        if msg is None:
+            raise DeviceError(f"{self._name()}: no still within {timeout_s:.1f} s")
+        img = np.ascontiguousarray(msg.getCvFrame())
+        if (img.shape[1], img.shape[0]) != self._still_size:
+            raise DeviceError(f"{self._name()}: still came at {img.shape[1]}x{img.shape[0]}, "
+                              f"asked for {self._still_size[0]}x{self._still_size[1]}")
+        return img
 
     def read(self, timeout_s: float = 1.0) -> list[Frame]:
         if self._queue is None:
@@ -234,4 +278,4 @@ class OakDevice(Device):
                     getattr(obj, name)()
                 except RuntimeError as e:  # already gone after an unplug
                     logger.debug("%s: %s failed: %s", self._name(), name, e)
-        self._pipeline = self._device = self._queue = None
+        self._pipeline = self._device = self._queue = self._still_queue = None

@@ -22,7 +22,7 @@ from rich.console import Console
 from rich.panel import Panel
 from rich.table import Table
 
-from gazetable.calibration.board import BoardSpec, corner_points_mm, write_board_pdf
+from gazetable.calibration.board import BoardSpec, write_board_pdf
 from gazetable.calibration.detect import BoardDetector
 from gazetable.calibration.errors import CalibrationError
 from gazetable.calibration.gaze_model import GazeModelParams
@@ -31,11 +31,13 @@ from gazetable.calibration.gaze_procedure import (calibrate_gaze, compare_fits, 
 from gazetable.calibration.images import (detect_folder, load_depth, load_gaze_recordings, save_gaze_recording,
                                           save_view_images)
 from gazetable.calibration.intrinsics import calibrate_intrinsics, coverage_advice, coverage_grid
-from gazetable.calibration.plan import TARGET_INSTRUCTIONS, aim_from_rig, capture_plan, locate_targets, seat_pose
+from gazetable.calibration.plan import TARGET_INSTRUCTIONS, aim_from_rig, capture_plan, locate_targets
 from gazetable.calibration.posegraph import connectivity
 from gazetable.calibration.solve import RigSolution, rig_from_solution, solve_rig
 from gazetable.calibration.state import WizardState
+from gazetable.calibration.stills import STILL_SCALE, cameras_for_views
 from gazetable.calibration.verify import bundle_from_rig, checks_summary, depth_checks, plot_top_view, verify
+from gazetable.cli.calibrate_capture import StillGrabber, capture_view, render_stills, twin_plan
 from gazetable.core.rig import Rig, RigError, default_rig, load_rig, save_rig
 
 logger = logging.getLogger(__name__)
@@ -83,23 +85,13 @@ def _rig(path: Optional[Path]) -> Rig:
     return load_rig(path) if path else default_rig()
 
 
-def twin_capture(rig: Rig, spec: BoardSpec, dst: Path, *, seed: int, kinds: tuple[str, ...]) -> Path:
-    """Render the capture plan (and the robot target view) through the twin rig into ``dst``."""
-    from gazetable.core.geometry import Pose
-    from gazetable.drivers.twin.board import BoardTexture, render_placements
-
-    tex = BoardTexture.charuco(squares_x=spec.squares_x, squares_y=spec.squares_y, square_mm=spec.square_mm,
-                               marker_mm=spec.marker_mm, dictionary=spec.dictionary)
-    plan = [(p.view_id, p.T_table_board)
-            for p in capture_plan(spec, child_eye_mm=rig.child_eye_mm, seed=seed, aim=aim_from_rig(rig))]
-    if "robot" in kinds and "robot" in rig.targets:  # board against the robot's face, face tilted up 40 deg
-        R = seat_pose(spec, centre_mm=np.zeros(3), tilt_back_deg=40.0, yaw_deg=180.0).R
-        centre = rig.targets["robot"].position_mm - 90.0 * R[:, 2]
-        plan.append(("robot", Pose(R, centre - R @ [spec.width_mm / 2, spec.height_mm / 2, 0.0])))
-    todo = [(vid, T) for vid, T in plan if any(vid == k or vid.startswith(k + "_") for k in kinds)]
+def twin_capture(rig: Rig, spec: BoardSpec, dst: Path, *, seed: int, kinds: tuple[str, ...],
+                 still_scale: float = STILL_SCALE) -> Path:
+    """Render the capture plan (and the robot target view) through the twin rig into ``dst``;
+    the depth units' colour as stills at ``still_scale`` x the stream."""
+    todo = twin_plan(rig, spec, seed=seed, kinds=kinds)
     with console.status(f"rendering {len(todo)} placements on the twin..."):
-        render_placements(rig, tex, todo, dst, board_size_mm=(spec.width_mm, spec.height_mm),
-                          corners_mm=corner_points_mm(spec), seed=seed)
+        render_stills(rig, spec, todo, dst, seed=seed, still_scale=still_scale)
     return dst
 
 
@@ -141,7 +133,9 @@ def step_intrinsics(state: WizardState, rig: Rig) -> dict[str, object]:
 
 
 def _solve(state: WizardState, rig: Rig, src: Optional[Path]) -> RigSolution:
-    devices = {sid: s.camera for sid, s in rig.sensors.items() if s.role != "face_cam"}
+    # The depth units' stored lens at the size of their views (stills or stream; another aspect is refused).
+    devices = cameras_for_views({sid: s.camera for sid, s in rig.sensors.items() if s.role != "face_cam"},
+                                state.views)
     webcams = {sid: (s.camera.width, s.camera.height) for sid, s in rig.sensors.items() if s.role == "face_cam"}
     conn = connectivity(state.views, sorted(rig.sensors))
     if not conn.ok:
@@ -177,6 +171,7 @@ def step_extrinsics(state: WizardState, rig: Rig, src: Optional[Path]) -> dict[s
 def step_verify(state: WizardState, src: Optional[Path]) -> dict[str, object]:
     rig = load_rig(state.work_dir / "rig.toml")
     bundle = bundle_from_rig(rig)
+    bundle.cameras = cameras_for_views(bundle.cameras, state.views)  # the rig keeps the stream's lens
     depth_res = depth_checks(state.views, rig, state.board,
                              depth_for=lambda sid, vid: load_depth(src, sid, vid)) if src is not None else []
     checks = verify(state.views, bundle, state.board, depth=depth_res)
@@ -193,7 +188,9 @@ def step_verify(state: WizardState, src: Optional[Path]) -> dict[str, object]:
 
 def step_targets(state: WizardState) -> dict[str, object]:
     rig = load_rig(path := state.work_dir / "rig.toml")
-    targets = locate_targets(state.views, bundle_from_rig(rig), state.board, rig=rig)
+    bundle = bundle_from_rig(rig)
+    bundle.cameras = cameras_for_views(bundle.cameras, state.views)
+    targets = locate_targets(state.views, bundle, state.board, rig=rig)
     found = {v.view_id for v in state.views} & {"robot", "therapist"}
     for tid, t in targets.items():
         how = "measured" if tid in found else "kept from the rig (no view: hold the board there to measure it)"
@@ -341,14 +338,15 @@ def capture_cmd(config: Optional[Path] = typer.Option(None, "--config", help="Se
                 views: str = typer.Option("plan", "--views", help="'plan' (the guided default plan) or view ids, "
                                                                   "comma-separated (table, seat_00, robot, ...)."),
                 settle_s: float = typer.Option(1.0, "--settle-s", help="Frames read per view before keeping the last."),
+                still_scale: float = typer.Option(STILL_SCALE, "--still-scale",
+                                                  help="Depth units' colour stills over the stream size (1: stream)."),
                 yes: bool = typer.Option(False, "--yes", help="Do not wait for Enter between views.")) -> None:
     """Capture board views live from the configured devices into OUT (then run the steps --from OUT).
 
     For each placement the wizard says where to hold the board, waits for Enter, keeps each
     sensor's newest frame, and reports the corners found and which sensors are still unlinked.
+    The depth units' colour comes as a still at ``--still-scale`` x the stream (depth at the stream size).
     """
-    import time
-
     from gazetable.cli.compose import build_devices
     from gazetable.drivers.base import DeviceError
     from gazetable.service.config import ConfigError, load_config
@@ -366,7 +364,10 @@ def capture_cmd(config: Optional[Path] = typer.Option(None, "--config", help="Se
     det = BoardDetector(spec)
     found = []
     opened = []
+    stills = StillGrabber(rig, scale=still_scale)
     try:
+        if still_scale != 1.0:
+            stills.prepare(devices)
         for d in devices:
             d.open()
             opened.append(d)
@@ -375,15 +376,10 @@ def capture_cmd(config: Optional[Path] = typer.Option(None, "--config", help="Se
             console.print(plan.get(vid, "hold the board where the sensors you want to link can see it"))
             if not yes:
                 typer.prompt("press Enter to capture", default="", show_default=False)
-            latest = {}
-            t_end = time.monotonic() + settle_s
-            while time.monotonic() < t_end:
-                for d in opened:
-                    for f in d.read(0.1):
-                        latest[f.sensor_id] = f
-            for sid, f in sorted(latest.items()):
-                v = det.detect(f.image, sensor_id=sid, view_id=vid)
-                save_view_images(out, sid, vid, f.image, f.depth_mm)
+            for sid, (image, depth) in sorted(capture_view(opened, settle_s=settle_s,
+                                                           stills=stills if still_scale != 1.0 else None).items()):
+                v = det.detect(image, sensor_id=sid, view_id=vid)
+                save_view_images(out, sid, vid, image, depth)
                 if v is None:
                     console.print(f"  {sid}: [yellow]no board[/]")
                 else:
@@ -395,6 +391,7 @@ def capture_cmd(config: Optional[Path] = typer.Option(None, "--config", help="Se
     except DeviceError as exc:
         _fail(exc)
     finally:
+        stills.close()
         for d in opened:
             d.close()
     console.print(f"{len(found)} detections saved under [bold]{out}[/]; next: gazetable calibrate run --from {out}")

@@ -6,6 +6,7 @@ import json
 import shutil
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from typer.testing import CliRunner
@@ -121,3 +122,33 @@ def test_live_capture_from_the_twin_device(tmp_path) -> None:
     assert saved == set(rig.sensors), saved
     assert "no board" in out and "still unlinked" in out and "next: gazetable calibrate run --from" in out
     assert any(out_dir.glob("*/table.depth.png"))  # the depth units' depth is kept for the plane check
+    # The depth units' colour is a still at 2x the stream (rendered through the scaled lens), their
+    # depth stays at the stream size; the webcams keep their own size.
+    for sid, s in rig.sensors.items():
+        img = cv2.imread(str(out_dir / sid / "table.png"))
+        scale = 2 if s.has_depth else 1
+        assert img.shape[:2] == (scale * s.camera.height, scale * s.camera.width), (sid, img.shape)
+        if s.has_depth:
+            assert cv2.imread(str(out_dir / sid / "table.depth.png"), cv2.IMREAD_UNCHANGED).shape == \
+                (s.camera.height, s.camera.width)
+
+
+def test_from_dir_takes_stills_or_stream_size_and_refuses_another_aspect(tmp_path, twin_images) -> None:
+    rig = default_rig()
+    assert cv2.imread(str(twin_images / "oak_table" / "table.png")).shape[:2] == (800, 1280)  # stills
+    src = tmp_path / "mixed"
+    shutil.copytree(twin_images, src)
+    for f in (src / "oak_child").glob("*.png"):  # oak_child at the stream's size, as a plain recording
+        if not f.name.endswith(".depth.png"):
+            cv2.imwrite(str(f), cv2.resize(cv2.imread(str(f)), (640, 400), interpolation=cv2.INTER_AREA))
+    work = tmp_path / "work"
+    _ok(runner.invoke(app, ["calibrate", "extrinsics", "--work", str(work), "--from", str(src)]))
+    out = load_rig(work / "rig.toml")
+    for sid in ("oak_child", "oak_table"):  # both stored at the stream's size, whatever the views' size
+        assert (out.sensors[sid].camera.width, out.sensors[sid].camera.height) == (640, 400)
+        assert np.linalg.norm(out.sensors[sid].T_table_sensor.t - rig.sensors[sid].T_table_sensor.t) < 20.0
+    for f in (src / "oak_table").glob("*.png"):  # 4:3 is another crop of the sensor: refused, named
+        if not f.name.endswith(".depth.png"):
+            cv2.imwrite(str(f), cv2.resize(cv2.imread(str(f)), (1280, 960)))
+    _refused(runner.invoke(app, ["calibrate", "extrinsics", "--work", str(tmp_path / "w2"), "--from", str(src)]),
+             "oak_table", "aspect", "1280x960")
