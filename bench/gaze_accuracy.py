@@ -77,7 +77,8 @@ def run_pass(rig, session: Path, params: GazeModelParams, *, fps: float, collect
             target = np.asarray(pt.common(truth)["gaze"]["fixation_point_mm"], dtype=float)
             spec = rig.sensor(obs.sensor_id)
             out["samples"] += calibration_samples(obs, spec.T_table_sensor, np.array(ctx.gaze.origin_mm), target,
-                                                  camera=spec.camera if stages[2].frontalise else None)
+                                                  camera=spec.camera if stages[2].frontalise else None,
+                                                  mesh_mm=stages[2].mesh_mm)
     return out
 
 

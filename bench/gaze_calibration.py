@@ -5,7 +5,8 @@ The twin's ``gaze_eval`` session (a child fixating 26 targets, saccades between)
 through the perception stages with the anatomical default parameters. For 9 of its fixations
 (every third) the wizard's recording is rebuilt as the wizard would see it: the frames from the
 end of the previous fixation to the end of this one (saccade included), with the observed eye
-features, head pose and gaze origin, and the target's position. ``calibrate_gaze`` (fixation
+features exactly as the gaze stage computes them (frontalised, rigid eye placement, 3D eye-model
+inputs), head pose and gaze origin, and the target's position. ``calibrate_gaze`` (fixation
 detection >= 0.5 s, then the Eq. (2) fit) gives the child's parameters; the session is replayed
 again with them. Error = angle between the gaze stage's ray and the true visual axis on the
 other fixations' frames; the uncalibrated pass is the in-process baseline.
@@ -32,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from bench import perception_twin as pt  # noqa: E402
 from gazetable.calibration.gaze_model import DEFAULT_PARAMS, GazeModelParams  # noqa: E402
 from gazetable.calibration.gaze_procedure import TargetRecording, calibrate_gaze  # noqa: E402
+from gazetable.core.camera import CameraModel  # noqa: E402
 from gazetable.core.geometry import angle_between_deg  # noqa: E402
 from gazetable.core.rig import Rig, default_rig, load_rig  # noqa: E402
 from gazetable.service.perception import build_perception_stages  # noqa: E402
@@ -39,6 +41,15 @@ from gazetable.service.perception.features import eye_feature_list, head_pose_ta
 from gazetable.service.stage import FrameContext  # noqa: E402
 
 logger = logging.getLogger(__name__)
+
+
+def stage_camera(rig: Rig, obs, fs) -> CameraModel:
+    """The camera model the gaze stage uses for this observation (scaled to the frame's size)."""
+    cam = rig.sensor(obs.sensor_id).camera
+    frame = fs.frames.get(obs.sensor_id)
+    if frame is not None and frame.image is not None and frame.image.shape[1::-1] != (cam.width, cam.height):
+        cam = cam.scaled(frame.image.shape[1], frame.image.shape[0])
+    return cam
 
 
 def replay(rig: Rig, session: Path, params: GazeModelParams) -> tuple[list[dict], list[dict]]:
@@ -52,11 +63,17 @@ def replay(rig: Rig, session: Path, params: GazeModelParams) -> tuple[list[dict]
                 st.process(fs, ctx)
             obs = ctx.faces.get(ctx.selected_sensor) if ctx.selected_sensor else None
             row = {"t_ns": fs.t_ref_ns, "h": np.full(2, np.nan), "v": np.full(2, np.nan), "R": np.eye(3),
-                   "origin": np.full(3, np.nan), "dir": None}
+                   "origin": np.full(3, np.nan), "dir": None, "anchor": np.full((2, 3), np.nan),
+                   "ray": np.full((2, 3), np.nan)}
             if obs is not None and ctx.gaze is not None and ctx.gaze.source == "face":
-                for f in eye_feature_list(obs):
+                # The features exactly as the gaze stage computes them (frontalised with the frame's
+                # camera, 3D eye inputs), so the wizard fits the model the stage runs.
+                for f in eye_feature_list(obs, camera=stage_camera(rig, obs, fs) if stages[2].frontalise else None,
+                                          mesh_mm=stages[2].mesh_mm):
                     k = 0 if f.eye == "left" else 1
                     row["h"][k], row["v"][k] = f.h, f.v
+                    if f.anchor_head_mm is not None and f.ray_head is not None:
+                        row["anchor"][k], row["ray"][k] = f.anchor_head_mm, f.ray_head
                 row["R"] = head_pose_table(obs, rig.sensor(obs.sensor_id).T_table_sensor).R
                 row["origin"] = np.asarray(ctx.gaze.origin_mm, dtype=float)
                 row["dir"] = np.asarray(ctx.gaze.direction, dtype=float)
@@ -79,7 +96,8 @@ def recordings(rows: list[dict], truths: list[dict], fix: np.ndarray, calib_ids:
         target = np.asarray(pt.common(truths[idx[0]])["gaze"]["fixation_point_mm"], dtype=float)
         out.append(TargetRecording(f"fix{f:02d}", target, np.array([rows[i]["t_ns"] for i in sel], dtype=np.int64),
                                    np.array([rows[i]["h"] for i in sel]), np.array([rows[i]["v"] for i in sel]),
-                                   np.array([rows[i]["origin"] for i in sel]), np.array([rows[i]["R"] for i in sel])))
+                                   np.array([rows[i]["origin"] for i in sel]), np.array([rows[i]["R"] for i in sel]),
+                                   np.array([rows[i]["anchor"] for i in sel]), np.array([rows[i]["ray"] for i in sel])))
     return out
 
 

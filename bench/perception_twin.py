@@ -112,24 +112,31 @@ def head_yaw_deg(truth: dict[str, Any]) -> float | None:
     return float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
 
 
-def fixation_ids(truths: list[dict[str, Any]], *, fps: float, min_ms: float = 200.0) -> np.ndarray:
-    """A fixation number per frame (-1 in saccades/blinks/away), runs of one fixation point
-    lasting at least ``min_ms``."""
-    keys = []
+def fixation_ids(truths: list[dict[str, Any]], *, fps: float, min_ms: float = 200.0,
+                 same_deg: float = 1.0) -> np.ndarray:
+    """A fixation number per frame (-1 in saccades/blinks/away): runs where the direction from the
+    eye to the fixation point stays within ``same_deg`` of the run's first frame, lasting at least
+    ``min_ms``. (A tolerance, not equal points: with head sway the point moves by a fraction of a
+    millimetre every frame, which at 10 fps left the yaw sweep without any fixation.)"""
+    dirs: list[np.ndarray | None] = []
     for t in truths:
         c = common(t)
         g = c.get("gaze")
         if not g or c.get("in_saccade") or g.get("fixation_point_mm") is None or float(c.get("blink") or 0) > 0.2:
-            keys.append(None)
-        else:
-            keys.append(tuple(np.round(g["fixation_point_mm"], 1)))
-    ids = np.full(len(keys), -1)
-    k, start, n = 0, 0, len(keys)
+            dirs.append(None)
+            continue
+        d = np.asarray(g["fixation_point_mm"], dtype=float) - np.asarray(g["origin_mm"], dtype=float)
+        n = float(np.linalg.norm(d))
+        dirs.append(d / n if n > 0 else None)
+    cos_same = float(np.cos(np.radians(same_deg)))
+    ids = np.full(len(dirs), -1)
+    k, start, n = 0, 0, len(dirs)
     while start < n:
         end = start
-        while end + 1 < n and keys[end + 1] == keys[start]:
-            end += 1
-        if keys[start] is not None and (end - start + 1) * 1000.0 / fps >= min_ms:
+        if dirs[start] is not None:
+            while end + 1 < n and dirs[end + 1] is not None and float(dirs[end + 1] @ dirs[start]) >= cos_same:
+                end += 1
+        if dirs[start] is not None and (end - start + 1) * 1000.0 / fps >= min_ms:
             ids[start:end + 1] = k
             k += 1
         start = end + 1

@@ -4,7 +4,8 @@ For each target (9 by default) the wizard records the child's eye features while
 shown. A fixation is a run of at least ``min_fixation_s`` (0.5 s) where the (median-smoothed,
 uncalibrated) gaze angle stays within ``max_dispersion_deg``; only those samples are labelled
 with the true direction from the eye to the target, in the head frame, and go to the
-perception part's :func:`gazetable.calibration.gaze_model.fit_gaze_model`.
+perception part's :func:`gazetable.calibration.gaze_model.fit_gaze_model` (Eq. 2, plus the 3D eye
+model when the recording carries its inputs, as the gaze stage's features do).
 
 :func:`simulate_recording` makes recordings of a known child (Eq. (2) inverted, with feature
 noise, outliers, or a child who never fixates) for the twin, tests and benchmarks.
@@ -35,7 +36,9 @@ class TargetRecording:
     """What was recorded while one target was shown (N frames; eyes ordered left, right).
 
     ``R_table_head`` maps head-frame directions (x forward, y child's left, z up) into the table
-    frame; ``eye_mm`` is the gaze origin in the table frame (from the head pose).
+    frame; ``eye_mm`` is the gaze origin in the table frame (from the head pose). ``anchor_head_mm``
+    and ``ray_head`` are the 3D eye model's inputs per eye (``EyeFeature`` of the perception
+    part; NaN when not seen): without them the fit is Eq. (2) alone.
     """
 
     target_id: str
@@ -45,6 +48,8 @@ class TargetRecording:
     v: np.ndarray                # (N, 2)
     eye_mm: np.ndarray           # (N, 3)
     R_table_head: np.ndarray     # (N, 3, 3)
+    anchor_head_mm: np.ndarray | None = None  # (N, 2, 3)
+    ray_head: np.ndarray | None = None        # (N, 2, 3)
 
 
 @dataclass(slots=True)
@@ -111,6 +116,9 @@ def samples_for_target(rec: TargetRecording, *, min_fixation_s: float = 0.5,
     n = rec.t_ns.shape[0]
     if rec.h.shape != (n, 2) or rec.v.shape != (n, 2) or rec.eye_mm.shape != (n, 3) or rec.R_table_head.shape != (n, 3, 3):
         raise CalibrationError(f"target {rec.target_id}: recording arrays disagree in shape", todo="record again")
+    geo = rec.anchor_head_mm is not None and rec.ray_head is not None
+    if geo and (np.shape(rec.anchor_head_mm) != (n, 2, 3) or np.shape(rec.ray_head) != (n, 2, 3)):
+        raise CalibrationError(f"target {rec.target_id}: 3D eye arrays are not (N, 2, 3)", todo="record again")
     # Fixation test on the mean of the eyes' uncalibrated angles (one eye may be lost for a while).
     angs = [predict_angles_deg(DEFAULT_PARAMS, rec.h[:, k], rec.v[:, k], eye) for k, eye in enumerate(EYES)]
     with np.errstate(all="ignore"):
@@ -130,10 +138,25 @@ def samples_for_target(rec: TargetRecording, *, min_fixation_s: float = 0.5,
         good = np.isfinite(rec.h[mask, k]) & np.isfinite(rec.v[mask, k])
         if good.sum() < 3:
             continue
+        extra = _eye_geometry(rec, mask, good, k) if geo else {}
         out.append(GazeSample(float(np.median(rec.h[mask, k][good])), float(np.median(rec.v[mask, k][good])),
                               float(np.median(t_true[good])), float(np.median(d_true[good])), eye,  # type: ignore[arg-type]
-                              float(good.sum())))
+                              float(good.sum()), **extra))
     return out
+
+
+def _eye_geometry(rec: TargetRecording, mask: np.ndarray, good: np.ndarray, k: int) -> dict[str, tuple]:
+    """The fixation's median 3D eye inputs of eye ``k`` (empty when a frame lacks them: the fit
+    then falls back to Eq. (2) alone rather than mixing models)."""
+    a = np.asarray(rec.anchor_head_mm, dtype=float)[mask, k][good]
+    r = np.asarray(rec.ray_head, dtype=float)[mask, k][good]
+    ok = np.all(np.isfinite(a), axis=1) & np.all(np.isfinite(r), axis=1)
+    if ok.sum() < 3:
+        return {}
+    ray = np.median(r[ok], axis=0)
+    ray = ray / max(float(np.linalg.norm(ray)), 1e-12)
+    return {"anchor_head_mm": tuple(float(c) for c in np.median(a[ok], axis=0)),
+            "ray_head": tuple(float(c) for c in ray)}
 
 
 def calibrate_gaze(recordings: list[TargetRecording], *, child: str, min_targets: int = MIN_TARGETS,

@@ -85,8 +85,10 @@ def save_gaze_recording(dst: Path, rec: TargetRecording) -> Path:
     folder = dst / "gaze"
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / f"{rec.target_id}.npz"
+    geo = {} if rec.anchor_head_mm is None or rec.ray_head is None else {"anchor_head_mm": rec.anchor_head_mm,
+                                                                         "ray_head": rec.ray_head}
     np.savez(out, target_mm=rec.target_mm, t_ns=rec.t_ns, h=rec.h, v=rec.v, eye_mm=rec.eye_mm,
-             R_table_head=rec.R_table_head)
+             R_table_head=rec.R_table_head, **geo)
     return out
 
 
@@ -102,7 +104,9 @@ def load_gaze_recordings(src: Path) -> list[TargetRecording]:
             with np.load(f) as z:
                 out.append(TargetRecording(f.stem, z["target_mm"].astype(float).reshape(3), z["t_ns"].astype(np.int64),
                                            z["h"].astype(float), z["v"].astype(float), z["eye_mm"].astype(float),
-                                           z["R_table_head"].astype(float)))
+                                           z["R_table_head"].astype(float),
+                                           z["anchor_head_mm"].astype(float) if "anchor_head_mm" in z else None,
+                                           z["ray_head"].astype(float) if "ray_head" in z else None))
         except (OSError, KeyError, ValueError) as exc:
             raise CalibrationError(f"{f}: unreadable gaze recording ({exc})", todo="record this target again") from None
     return out

@@ -42,4 +42,5 @@ def build_perception_stages(rig: Rig, *, face_sensors: list[str] | None = None, 
                               frontal_limit_deg=dict(frontal_limit_deg or {}))
     face = FaceStage(rig, selector, model_path=model_path, head_pose_method=head_pose_method,
                      eye_method=eye_method, corner_source=corner_source)
-    return face, SelectorStage(selector), GazeStage(rig, params=params, child_params=child_params)
+    return face, SelectorStage(selector), GazeStage(rig, params=params, child_params=child_params,
+                                                    mesh_mm=face.model_mm)

@@ -39,6 +39,42 @@ class EyeFeature:
 
 PUPIL_PLANE_MM = 4.0  # the iris plane lies ~4 mm in front of the canthi (head-frame x)
 
+# MediaPipe landmarks that move with neither the lids nor the iris: the nose bridge and, per eye
+# (0 = the child's left), the cheek below and the brow above. The corner landmarks slide with
+# the lids (on the twin by ~85 % of the pupil's vertical movement), which flattens the vertical
+# feature and the 3D anchor; these neighbours place the eye vertically instead.
+RIGID_BRIDGE = (168, 6, 197, 195, 9, 8)
+RIGID_CHEEK = ((346, 347, 348, 349, 350, 357, 453), (117, 118, 119, 120, 121, 128, 233))
+RIGID_BROW = ((300, 293, 334, 296, 336, 285, 295, 282, 283, 276), (70, 63, 105, 66, 107, 55, 65, 52, 53, 46))
+MAX_RIGID_SPREAD = 0.2  # median disagreement among the neighbours (of L) above which they are not used
+
+
+def rigid_corners_px(obs: FaceObservation, camera: CameraModel, mesh_mm: np.ndarray, *, eye_index: int) -> np.ndarray:
+    """The eye's corner landmarks (2, 2) moved across the corner line to where the rigid neighbours
+    put them: the mesh's corner midpoint placed by the head pose, shifted by the neighbours' median
+    landmark-minus-mesh residual (which cancels the pose's translation error near the eye).
+    Along the line the landmarks stay (they are the steadier there). Unchanged when the neighbours
+    disagree (a partial face, synthetic landmarks) or do not project.
+    """
+    e = eye_index
+    c = np.asarray(obs.landmarks_px[EYE_CORNERS[e]], dtype=np.float64)
+    L = float(np.linalg.norm(c[1] - c[0]))
+    if not (np.isfinite(L) and L > 1e-6):
+        return c
+    idx = np.array(RIGID_BRIDGE + RIGID_CHEEK[e] + RIGID_BROW[e])
+    R = np.asarray(obs.head_R_cam, dtype=np.float64)
+    t = np.asarray(obs.head_t_cam_mm, dtype=np.float64)
+    uv, ok = camera.project(mesh_mm[np.r_[EYE_CORNERS[e], idx]] @ R.T + t)
+    if not np.all(ok) or not np.all(np.isfinite(uv)):
+        return c
+    res = np.asarray(obs.landmarks_px[idx], dtype=np.float64) - uv[2:]
+    med = np.median(res, axis=0)
+    if not np.all(np.isfinite(med)) or float(np.median(np.linalg.norm(res - med, axis=1))) > MAX_RIGID_SPREAD * L:
+        return c
+    u = (c[1] - c[0]) / L
+    up = np.array([-u[1], u[0]])
+    return c + float((uv[:2].mean(axis=0) + med - c.mean(axis=0)) @ up) * up
+
 
 def frontalise(obs: FaceObservation, camera: CameraModel, pts_px: np.ndarray, *, plane_x_mm: float) -> np.ndarray:
     """Pixels (N, 2) back-projected onto the head-frame plane x = ``plane_x_mm``: head (N, 3) mm.
@@ -76,11 +112,14 @@ def eye_geometry_head(obs: FaceObservation, camera: CameraModel, corners_px: np.
 
 
 def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_width_px: float = 24.0,
-                     closed_below: float = 0.2, camera: CameraModel | None = None) -> list[EyeFeature]:
+                     closed_below: float = 0.2, camera: CameraModel | None = None,
+                     mesh_mm: np.ndarray | None = None) -> list[EyeFeature]:
     """The usable eyes of ``obs``: pupil from ``eye_centres`` (Eq. 1 / mix) or ``iris`` landmarks.
 
     With ``camera`` the horizontal feature is measured frontalised into the head frame (see
-    :func:`frontalise`); without it Eq. (2) runs on the image pixels as in the paper.
+    :func:`frontalise`); without it Eq. (2) runs on the image pixels as in the paper. With
+    ``mesh_mm`` too (the head model, 468 x 3) the vertical feature and the 3D anchor use the
+    corners placed by the rigid neighbours (:func:`rigid_corners_px`).
     Confidence grows with openness and apparent eye width (a foreshortened far eye counts less);
     eyes that are missing, closed or not finite are left out.
     """
@@ -111,7 +150,10 @@ def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_wid
             # Vertical stays in the image as in the paper, against the corner landmarks: on the twin
             # its correlation with the true eye pitch was 0.80 so, 0.68 against the model's corners
             # and ~0 frontalised (a millimetre of head-pose translation is ~0.05 L of v).
-            lm_corners = obs.landmarks_px[EYE_CORNERS[e]] if obs.landmarks_px.shape[0] >= 468 else corners
+            full = obs.landmarks_px.shape[0] >= 468
+            lm_corners = obs.landmarks_px[EYE_CORNERS[e]] if full else corners
+            if full and mesh_mm is not None:
+                lm_corners = rigid_corners_px(obs, camera, mesh_mm, eye_index=e)
             _, v, _ = eye_features(lm_corners[0], lm_corners[1], p, eye=side)
             anchor, ray = eye_geometry_head(obs, camera, lm_corners, p, eye_index=e)
         else:
@@ -143,13 +185,13 @@ def target_angles_head_deg(obs: FaceObservation, T_table_cam: Pose, origin_table
 
 def calibration_samples(obs: FaceObservation, T_table_cam: Pose, origin_table_mm: np.ndarray,
                         target_table_mm: np.ndarray, *, use: str = "eye_centres",
-                        camera: CameraModel | None = None) -> list[GazeSample]:
+                        camera: CameraModel | None = None, mesh_mm: np.ndarray | None = None) -> list[GazeSample]:
     """Gaze-model samples (one per usable eye) for a frame where the child looks at a known target.
 
-    Pass the same ``camera`` the gaze stage uses (it frontalises with the rig's intrinsics) so the
-    fitted parameters match the features at run time.
+    Pass the same ``camera`` and ``mesh_mm`` the gaze stage uses (it frontalises with the rig's
+    intrinsics) so the fitted parameters match the features at run time.
     """
     th, de = target_angles_head_deg(obs, T_table_cam, origin_table_mm, target_table_mm)
     return [GazeSample(f.h, f.v, th, de, f.eye, weight=max(f.confidence, 1e-3), anchor_head_mm=f.anchor_head_mm,
                        ray_head=f.ray_head)
-            for f in eye_feature_list(obs, use=use, camera=camera)]
+            for f in eye_feature_list(obs, use=use, camera=camera, mesh_mm=mesh_mm)]

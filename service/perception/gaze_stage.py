@@ -35,7 +35,8 @@ class GazeStage:
     def __init__(self, rig: Rig, *, params: GazeModelParams = DEFAULT_PARAMS,
                  child_params: Mapping[str, GazeModelParams] | None = None, head_weight: float = 1.0,
                  depth_sensor: str | None = None, use_pupil: str = "eye_centres", filter_on: bool = True,
-                 gaze_filter: GazeFilter | None = None, frontalise: bool = True) -> None:
+                 gaze_filter: GazeFilter | None = None, frontalise: bool = True,
+                 mesh_mm: np.ndarray | None = None) -> None:
         self.rig = rig
         self.default_params = params
         self._child_params = dict(child_params or {})
@@ -48,6 +49,9 @@ class GazeStage:
         self.filter_on = filter_on
         self.frontalise = frontalise
         self.filter = gaze_filter or GazeFilter()
+        # The head model (the face stage's mesh): it places each eye vertically from rigid
+        # landmarks (features.rigid_corners_px); None keeps the corner landmarks.
+        self.mesh_mm = None if mesh_mm is None else np.asarray(mesh_mm, dtype=np.float64)
 
     def set_child_params(self, child_code: str, params: GazeModelParams) -> None:
         """Use freshly calibrated parameters for a child (e.g. after the wizard's 9 points)."""
@@ -83,7 +87,7 @@ class GazeStage:
         params = self.params_for(ctx.child_code)
         T_table_head = head_pose_table(obs, T_table_cam)
         head_dir = T_table_head.R[:, 0]
-        eyes = eye_feature_list(obs, use=self.use_pupil, camera=cam if self.frontalise else None)
+        eyes = eye_feature_list(obs, use=self.use_pupil, camera=cam if self.frontalise else None, mesh_mm=self.mesh_mm)
         per_eye: dict[str, np.ndarray] = {}
         weights: dict[str, float] = {}
         for f in eyes:

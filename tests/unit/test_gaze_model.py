@@ -124,3 +124,25 @@ def test_fit_keeps_gains_and_offsets_anatomical_when_a_feature_does_not_follow_t
     params, _ = fit_gaze_model(s)
     assert abs(params.a0 - 3.1) < 0.05  # the horizontal still fits
     assert params.b0 >= 1.0 and abs(params.b1) <= 0.5 and abs(params.offsets("right")[1]) <= 0.5
+
+
+def test_gain_prior_holds_an_axis_the_targets_barely_span():
+    """Targets spread 40 deg horizontally but only 6 deg vertically (noisy features): the vertical
+    gain is not identifiable, and without the prior it runs to a bound; with it, it stays near the
+    anatomical default, while the well-spread horizontal gain is fitted as before."""
+    from gazetable.calibration.gaze_model import DEFAULT_B0, GAIN_RANGE
+
+    rng = np.random.default_rng(5)
+    true = GazeModelParams(a0=3.1, a1=0.045, b0=3.0, b1=0.10)
+    out = []
+    for theta in np.linspace(-20, 20, 5):
+        for delta in (-23.0, -20.0, -17.0):
+            for eye, sign in (("left", 1.0), ("right", -1.0)):
+                h = math.tan(math.radians(sign * theta)) / true.a0 + true.a1 + rng.normal(0, 0.01)
+                v = math.tan(math.radians(delta)) / true.b0 + true.b1 + rng.normal(0, 0.04)
+                out.append(GazeSample(h, v, theta, delta, eye))
+    free, _ = fit_gaze_model(out, gain_prior_deg=0.0)
+    held, _ = fit_gaze_model(out)
+    assert free.b0 < GAIN_RANGE[0] + 0.3  # noise in v, no spread in delta: the gain collapses
+    assert held.b0 > 2.0 and abs(held.b0 - DEFAULT_B0) < 0.8  # the noise still pulls it down a little
+    assert abs(held.a0 - free.a0) < 0.05 and abs(held.a0 - 3.1) < 0.3
