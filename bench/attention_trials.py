@@ -9,9 +9,13 @@ thing the learned prior learns from. Methods: random, gaze only, gaze + learned 
 Bayes ceiling (true preference and true noise model). Paper: about 4 attempts with gaze only vs
 about 2 after 20 trials with the learned prior.
 
-Noise levels: seed 002's Table II, and the project's own measured error when a measured table
-is given with --own-noise (JSON of drivers.twin.observation.NoiseModel.from_json); without
-one the "own" level is seed 002 x 0.6 and says so (no measured gaze error exists yet).
+Noise levels: seed 002's Table II, and the project's own measured error: ``OWN_MEASURED`` below,
+the calibrated per-fixation mean |horizontal| / |vertical| errors per head yaw that
+``bench/gaze_accuracy.py --seed 0,1,2,3,4 --fps 2`` measured on 2026-12-14 (the README's
+"Perception" figures, 4.62 deg at yaw 0-30); ``--own-noise FILE`` (JSON of NoiseModel.from_json) replaces it with a newer
+measurement. Both arms that use gaze take their likelihood from the system's error model for the
+level being run (seed 002's table, or the measured one); the ceiling uses the twin's true noise,
+which is the same table here.
 """
 
 from __future__ import annotations
@@ -30,12 +34,17 @@ import numpy as np  # noqa: E402
 from gazetable.core.rig import default_rig, load_rig  # noqa: E402
 from gazetable.drivers.twin.observation import NoiseModel, ObservationTwin  # noqa: E402
 from gazetable.service.attention.posterior import GazeErrorModel, gaze_likelihood  # noqa: E402
-from gazetable.service.attention.prior import ObjectPrior, features  # noqa: E402
+from gazetable.service.attention.prior import PRIOR_EXPONENT, ObjectPrior, features  # noqa: E402
 
 # the hidden preference: (U, V, log size) means and sds of three components, with weights
 PREF_W = np.array([0.5, 0.3, 0.2])
 PREF_MU = np.array([[-0.10, 0.25, np.log(70.0)], [0.25, -0.10, np.log(200.0)], [-0.15, -0.15, np.log(120.0)]])
 PREF_SD = np.array([[0.05, 0.05, 0.2], [0.05, 0.05, 0.2], [0.05, 0.05, 0.2]])
+# bench/gaze_accuracy.py --seed 0,1,2,3,4 --fps 2 of 2026-12-14 (third wave, README "Perception": calibrated,
+# per fixation, mean |h| / |v| per yaw; 3D mean 3.18 / 5.23 / 5.55 / 5.08 deg at yaw 0 / 15 / 30 / 45, 4.62 at
+# yaw 0-30). The second wave's run (2026-12-13, 5.78 deg): h 1.92 / 3.89 / 3.74 / 3.24, v 3.56 / 3.33 / 4.84 / 6.45.
+OWN_MEASURED = NoiseModel(yaw_deg=(0.0, 15.0, 30.0, 45.0), mae_h_deg=(1.94, 3.84, 3.36, 3.06),
+                          mae_v_deg=(2.35, 2.55, 2.88, 3.44), name="own-measured(gaze_accuracy 2026-12-14)")
 PALETTE_UV = np.array([[-0.10, 0.25], [0.25, -0.10], [-0.15, -0.15], [0.0, 0.0], [0.15, 0.15],
                        [-0.25, 0.05], [0.05, -0.25], [0.2, 0.25]])
 
@@ -44,6 +53,9 @@ def pref_density(uv: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
     x = np.c_[uv, np.log(size_mm)]
     z = (x[:, None, :] - PREF_MU[None]) / PREF_SD[None]
     return (PREF_W * np.exp(-0.5 * (z ** 2).sum(-1)) / PREF_SD.prod(axis=1)).sum(axis=1) + 1e-12
+
+
+ARMS = ("random", "gaze", "prior", "prior_plain", "ceiling")  # prior_plain: exponent 1, the baseline
 
 
 def draw_layout(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -62,15 +74,18 @@ def rank_of(scores: np.ndarray, truth: int, rng: np.random.Generator) -> int:
     return int(1 + np.sum(s > s[truth]))
 
 
-def run_level(noise: NoiseModel, *, rig_path: str | None, sequences: int, trials: int, seed: int
-              ) -> dict[str, np.ndarray]:
+def run_level(noise: NoiseModel, *, system_model: GazeErrorModel, rig_path: str | None, sequences: int,
+              trials: int, seed: int, prior_exponent: float = PRIOR_EXPONENT) -> dict[str, np.ndarray]:
+    """Attempts per (sequence, trial) for each arm. ``system_model`` is the system's gaze error model
+    (the gaze and prior arms' likelihood); the ceiling uses the twin's true ``noise``."""
     rig = load_rig(rig_path) if rig_path else default_rig()
     twin = ObservationTwin(rig, seed=seed, noise=noise)
     rng = np.random.default_rng(seed + 1000)
+    ties = np.random.default_rng(seed + 2000)  # tie-breaks apart, so the layouts do not depend on the arms
     truth_model = GazeErrorModel(noise.yaw_deg, noise.mae_h_deg, noise.mae_v_deg, noise.sigma_per_mae)
-    att = {k: np.zeros((sequences, trials), dtype=np.int32) for k in ("random", "gaze", "prior", "ceiling")}
+    att = {k: np.zeros((sequences, trials), dtype=np.int32) for k in ARMS}
     for s in range(sequences):
-        prior = ObjectPrior(components=3)
+        prior = ObjectPrior(components=3, exponent=prior_exponent)
         for t in range(trials):
             uv, size, p = draw_layout(rng, 10)
             objs = twin.layout(10, sizes_mm=size, uvs=uv)
@@ -78,14 +93,15 @@ def run_level(noise: NoiseModel, *, rig_path: str | None, sequences: int, trials
             radii = size * 0.5
             truth = int(rng.choice(10, p=p))
             ray = twin.gaze_at(centres[truth], 0)
-            sh, sv = (float(v) for v in truth_model.sigma_deg(ray.head_yaw_deg))
-            lik = gaze_likelihood(np.array(ray.origin_mm), np.array(ray.direction), centres, radii,
-                                  sigma_h_deg=sh, sigma_v_deg=sv)
+            o, d = np.array(ray.origin_mm), np.array(ray.direction)
+            lik_true, lik_sys = (gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv))
+                                 for sh, sv in (m.sigma_deg(ray.head_yaw_deg) for m in (truth_model, system_model)))
             feats = np.array([features(tuple(uv[i]), float(size[i] * np.sqrt(3))) for i in range(10)])
-            att["random"][s, t] = rank_of(rng.uniform(size=10), truth, rng)
-            att["gaze"][s, t] = rank_of(lik, truth, rng)
-            att["prior"][s, t] = rank_of(lik * prior.probabilities(feats), truth, rng)
-            att["ceiling"][s, t] = rank_of(lik * p, truth, rng)
+            att["random"][s, t] = rank_of(rng.uniform(size=10), truth, ties)
+            att["gaze"][s, t] = rank_of(lik_sys, truth, ties)
+            att["prior"][s, t] = rank_of(lik_sys * prior.probabilities(feats), truth, ties)
+            att["prior_plain"][s, t] = rank_of(lik_sys * prior.probabilities(feats, exponent=1.0), truth, ties)
+            att["ceiling"][s, t] = rank_of(lik_true * p, truth, ties)
             prior.learn(tuple(uv[truth]), float(size[truth] * np.sqrt(3)))  # the found object, confirmed
     return att
 
@@ -104,38 +120,44 @@ def main() -> None:
     ap.add_argument("--scenario", default="seed001_trials", help="only seed001_trials exists")
     ap.add_argument("--rig", default=None)
     ap.add_argument("--seed", type=int, default=None, help="one seed; default seeds 0-4 share the sequences")
-    ap.add_argument("--own-noise", default=None, help="measured gaze error JSON for the '_own' level")
+    ap.add_argument("--own-noise", default=None, help="a newer measured gaze error JSON for the '_own' level")
+    ap.add_argument("--prior-exponent", type=float, default=PRIOR_EXPONENT,
+                    help="power of the learned density in the posterior (1 = the plain mixture, the baseline)")
     a = ap.parse_args()
     if a.scenario != "seed001_trials":
         raise SystemExit(f"--scenario {a.scenario!r}: only 'seed001_trials' is defined")
     seqs = 200 if a.quick else a.sequences
     seed002 = NoiseModel()
-    if a.own_noise:
-        own = NoiseModel.from_json(a.own_noise)
-    else:
-        own = NoiseModel(mae_h_deg=tuple(0.6 * v for v in seed002.mae_h_deg),
-                         mae_v_deg=tuple(0.6 * v for v in seed002.mae_v_deg), name="own-assumed(0.6 x seed002)")
-        print("note: no measured gaze error given (--own-noise); '_own' uses seed002 x 0.6")
+    own = NoiseModel.from_json(a.own_noise) if a.own_noise else OWN_MEASURED
+    print(f"'_own' level: {own.name}: yaw {own.yaw_deg}, MAE h {own.mae_h_deg}, v {own.mae_v_deg} deg")
     out: dict[str, float] = {}
     ratios = []
+    # the system's error model per level: seed 002's table (the service default) or the measured one
+    systems = {"seed002": GazeErrorModel(),
+               "own": GazeErrorModel(own.yaw_deg, own.mae_h_deg, own.mae_v_deg, own.sigma_per_mae)}
     for suffix, noise in (("seed002", seed002), ("own", own)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         seeds = [a.seed] if a.seed is not None else [0, 1, 2, 3, 4]
-        parts = [run_level(noise, rig_path=a.rig, sequences=seqs // len(seeds), trials=a.trials, seed=sd)
-                 for sd in seeds]
+        parts = [run_level(noise, system_model=systems[suffix], rig_path=a.rig, sequences=seqs // len(seeds),
+                           trials=a.trials, seed=sd, prior_exponent=a.prior_exponent) for sd in seeds]
         att = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-        dt = time.perf_counter() - t0
-        print(f"== noise {noise.name}: {len(att['gaze'])} sequences x {a.trials} trials (seeds {seeds}) in {dt:.1f} s")
-        for k in ("random", "gaze", "prior", "ceiling"):
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        print(f"== noise {noise.name}: {len(att['gaze'])} sequences x {a.trials} trials (seeds {seeds}) in"
+              f" {dt:.1f} s wall, {dc:.1f} s CPU (load {os.getloadavg()[0]:.1f})")
+        for k in ARMS:
             m1, h1 = ci95(att[k][:, 0].astype(float))
             m20, h20 = ci95(att[k][:, -1].astype(float))
             ft, fth = ci95((att[k][:, -1] == 1).astype(float))
-            print(f"  {k:8s} attempts trial1 {m1:.2f}+-{h1:.2f}  trial{a.trials} {m20:.2f}+-{h20:.2f}"
+            print(f"  {k:11s} attempts trial1 {m1:.2f}+-{h1:.2f}  trial{a.trials} {m20:.2f}+-{h20:.2f}"
                   f"  first-try@{a.trials} {ft:.3f}+-{fth:.3f}")
         ft_prior = float((att["prior"][:, -1] == 1).mean())
         ft_ceil = float((att["ceiling"][:, -1] == 1).mean())
         ratio = ft_prior / max(ft_ceil, 1e-9)
         ratios.append(ratio)
+        ft_plain = float((att["prior_plain"][:, -1] == 1).mean())
+        print(f"  learned prior exponent {a.prior_exponent:g}: first try {ft_prior:.3f} vs the plain mixture"
+              f" (exponent 1, same trials) {ft_plain:.3f}: ratio to the baseline {ft_prior / max(ft_plain, 1e-9):.3f};"
+              f" to the ceiling {ratio:.3f} vs {ft_plain / max(ft_ceil, 1e-9):.3f}")
         print(f"  paper (seed 001 Fig. 5): ~4 attempts gaze only, ~2 after 20 trials with the prior;"
               f" ratio prior/ceiling first-try = {ratio:.3f} (baseline random first-try"
               f" {(att['random'][:, -1] == 1).mean():.3f})")

@@ -4,7 +4,10 @@ Clouds: a table top and boxes (occluders) seen from the child's eye, the visible
 1k, 5k, 20k and 200k points, snapped to voxel centres as the map stores them (4 mm, finer when
 needed for N); ``--raw`` uses the raw random points instead. The reference is O(N^2); its rows (one per tested point) are
 independent, so beyond ``--ref-full`` points it is run on a random subset of rows against the
-whole S and its time scaled by N / rows (said in the output). Agreement is on those rows.
+whole S and its time scaled by N / rows (said in the output). Agreement is on those rows, at
+200k too (rows only, not timed). ``path`` says which method ``occluded_fast`` took: the exact
+candidate-pair version (few pairs) or the envelope buffer. Times are this thread's CPU (OpenCV on
+one thread), best of the repeats, with the wall time and the load average beside them.
 Goal: 200k points <= 5 ms; >= 100x the reference at 20k; agreement >= 99%.
 """
 
@@ -22,8 +25,8 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gazetable.service.attention.visibility import (occluded_fast, occluded_reference,  # noqa: E402
-                                                    visible_mask)
+from gazetable.service.attention.visibility import (_EXACT_MAX_PAIRS, occluded_exact,  # noqa: E402
+                                                    occluded_fast, occluded_reference, visible_mask)
 
 EYE = np.array([-650.0, 0.0, 300.0])
 D = np.array([900.0, 0.0, -300.0]) / np.linalg.norm([900.0, 0.0, -300.0])
@@ -92,13 +95,16 @@ def main() -> None:
     rng = np.random.default_rng(a.seed)
     ref_full = 5000 if a.quick else 20000
     rows = 1000 if a.quick else 4000
+    rows_200k = 300 if a.quick else 1000
     out: dict[str, float] = {}
     agreements = []
     for n in (1000, 5000, 20000, 200000):
         S = cloud(rng, n, voxel_mm=0.0 if a.raw else 4.0)
         tf, fast = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
         tw = time_wall(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
-        line = f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU ({tw * 1e3:.2f} wall)  hidden {np.mean(fast):.3f}"
+        exact = n <= 6000 and occluded_exact(S, EYE, D, theta_deg=a.theta_deg, max_pairs=_EXACT_MAX_PAIRS) is not None
+        line = (f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU ({tw * 1e3:.2f} wall, load {os.getloadavg()[0]:.1f}, "
+                f"{'exact' if exact else 'buffer'})  hidden {np.mean(fast):.3f}")
         if n <= ref_full:
             tr, ref = time_best(lambda: occluded_reference(S, EYE, D, theta_deg=a.theta_deg), 1)
             agree = float(np.mean(ref == fast))
@@ -112,10 +118,12 @@ def main() -> None:
             agree = float(np.mean(sub == fast[idx]))
             line += f"  reference ~{tr * 1e3:9.1f} ms (from {rows} rows, scaled)"
         else:
-            tr, agree = float("nan"), float("nan")
-            line += "  reference: not run (O(N^2))"
-        if np.isfinite(agree):
-            agreements.append(agree)
+            idx = rng.choice(n, rows_200k, replace=False)
+            tr = float("nan")
+            agree = float(np.mean(_rows_reference(S, idx, a.theta_deg) == fast[idx]))
+            line += f"  reference: {rows_200k} rows only (not timed, O(N^2))  agreement {agree:.4f}"
+        agreements.append(agree)
+        if np.isfinite(tr):
             line += f"  speedup {tr / tf:7.1f}x  agreement {agree:.4f}"
         print(line)
         if n == 20000:
@@ -135,11 +143,12 @@ def _rows_reference(S: np.ndarray, idx: np.ndarray, theta_deg: float) -> np.ndar
     c = sightline_coords(S, EYE, D).astype(np.float64)
     tan_t = np.tan(np.radians(theta_deg))
     out = np.zeros(idx.size, dtype=bool)
-    for i0 in range(0, idx.size, 256):
-        q = c[idx[i0:i0 + 256]]
+    blk = max(1, min(256, (1 << 22) // len(S)))  # (blk, N) float64 temporaries of <= 32 MB
+    for i0 in range(0, idx.size, blk):
+        q = c[idx[i0:i0 + blk]]
         da = q[:, None, 0] - c[None, :, 0]
         dw2 = (q[:, None, 1] - c[None, :, 1]) ** 2 + (q[:, None, 2] - c[None, :, 2]) ** 2
-        out[i0:i0 + 256] = ((da > 0) & (dw2 < (tan_t * da) ** 2)).any(axis=1)
+        out[i0:i0 + blk] = ((da > 0) & (dw2 < (tan_t * da) ** 2)).any(axis=1)
     return out
 
 

@@ -4,6 +4,14 @@ Weighted map points are projected into any camera of the rig (z-buffered so a fa
 paints over a near one), turned into a continuous map by dilation and Gaussian blur, and
 multiplied with bottom-up saliency of that camera's image (OpenCV's spectral-residual static
 saliency from opencv-contrib).
+
+Two choices measured on the rendered twin (bench/attention_auc.py, tuning frames of seed 1,
+reported on seed 0; 2026-12-13): the dilation only closes the holes between splatted voxels
+(radius = half a voxel's footprint at the points' median depth, 1 px for the table camera; the
+old fixed 5 px bled the looked-at object's heat onto the table around it: PR-AUC 0.41 -> 0.69),
+and with per-point object labels each point of an object moves half way to the object's highest
+weight (an object is looked at as a whole, as seed 001 decides per object: 0.69 -> 0.76; all the
+way 0.78, but on box scenes of seeds 8-9 half way scored best: table camera 0.41 -> 0.45).
 """
 
 from __future__ import annotations
@@ -22,11 +30,43 @@ logger = logging.getLogger(__name__)
 def project_weights(points_mm: np.ndarray, weights: np.ndarray, camera: CameraModel, T_table_cam: Pose, *,
                     zbuffer_tol_mm: float = 30.0) -> np.ndarray:
     """Sparse float32 image (H, W): each pixel the max weight of the nearest surface projecting there."""
+    return _project(points_mm, weights, camera, T_table_cam, zbuffer_tol_mm=zbuffer_tol_mm)[0]
+
+
+def object_max_weights(weights: np.ndarray, labels: np.ndarray | None, *, share: float = 1.0) -> np.ndarray:
+    """Each labelled point (label >= 0) moves ``share`` of the way from its own weight to the highest
+    weight of its object (1: the object's maximum everywhere); unlabelled points keep theirs."""
+    w = np.asarray(weights, dtype=np.float32).reshape(-1)
+    if labels is None:
+        return w
+    lab = np.asarray(labels, dtype=np.int64).reshape(-1)
+    if lab.shape != w.shape:
+        raise ValueError(f"labels: expected {w.shape[0]} entries, got {lab.shape[0]}")
+    ok = lab >= 0
+    if not ok.any():
+        return w
+    top = np.zeros(int(lab[ok].max()) + 1, dtype=np.float32)
+    np.maximum.at(top, lab[ok], np.nan_to_num(w[ok], nan=0.0))
+    out = w.copy()
+    out[ok] = (1.0 - share) * w[ok] + share * top[lab[ok]]
+    return out
+
+
+def splat_radius_px(camera: CameraModel, depth_mm: float, splat_mm: float) -> int:
+    """Dilation radius that closes the gaps between voxels of ``splat_mm`` seen at ``depth_mm``."""
+    if not np.isfinite(depth_mm) or depth_mm <= 0:
+        return 1
+    return int(max(1, round(0.5 * max(camera.fx, camera.fy) * splat_mm / depth_mm)))
+
+
+def _project(points_mm: np.ndarray, weights: np.ndarray, camera: CameraModel, T_table_cam: Pose, *,
+             zbuffer_tol_mm: float = 30.0) -> tuple[np.ndarray, float]:
+    """(sparse weight image, median camera depth of the drawn points in mm, NaN if none)."""
     img = np.zeros((camera.height, camera.width), dtype=np.float32)
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     w = np.asarray(weights, dtype=np.float32).reshape(-1)
     if pts.shape[0] == 0:
-        return img
+        return img, float("nan")
     p_cam = T_table_cam.inverse().apply(pts)
     uv, front = camera.project(p_cam)
     u = np.round(uv[:, 0]).astype(np.int64)
@@ -38,7 +78,7 @@ def project_weights(points_mm: np.ndarray, weights: np.ndarray, camera: CameraMo
     np.minimum.at(zb, flat, z)
     near = z <= zb[flat] + zbuffer_tol_mm  # weights of points behind the visible surface are dropped
     np.maximum.at(img.reshape(-1), flat[near], w[near])
-    return img
+    return img, float(np.median(z[near])) if near.any() else float("nan")
 
 
 def densify(sparse: np.ndarray, *, dilate_px: int = 5, blur_sigma_px: float = 6.0) -> np.ndarray:
@@ -65,14 +105,20 @@ def saliency_map(image_bgr: np.ndarray) -> np.ndarray:
 
 
 def attention_heatmap(points_mm: np.ndarray, weights: np.ndarray, camera: CameraModel, T_table_cam: Pose, *,
-                      image_bgr: np.ndarray | None = None, dilate_px: int = 5, blur_sigma_px: float = 6.0,
-                      saliency_floor: float = 0.3) -> np.ndarray:
+                      image_bgr: np.ndarray | None = None, dilate_px: int | None = None, splat_mm: float = 5.0,
+                      blur_sigma_px: float = 6.0, saliency_floor: float = 0.3,
+                      labels: np.ndarray | None = None, object_share: float = 0.5) -> np.ndarray:
     """The full heatmap for one camera: projected, densified, times saliency when an image is given.
 
+    ``dilate_px`` None: from the map's voxel size ``splat_mm`` (:func:`splat_radius_px`).
+    ``labels`` (per point, -1 = none): each object's points move ``object_share`` of the way to the
+    object's highest weight (:func:`object_max_weights`).
     ``saliency_floor`` keeps a low-saliency but looked-at region from vanishing (saliency modulates).
     """
-    dense = densify(project_weights(points_mm, weights, camera, T_table_cam), dilate_px=dilate_px,
-                    blur_sigma_px=blur_sigma_px)
+    sparse, depth_mm = _project(points_mm, object_max_weights(weights, labels, share=object_share), camera,
+                                T_table_cam)
+    radius = dilate_px if dilate_px is not None else splat_radius_px(camera, depth_mm, splat_mm)
+    dense = densify(sparse, dilate_px=radius, blur_sigma_px=blur_sigma_px)
     if image_bgr is None:
         return dense
     sal = saliency_map(image_bgr)

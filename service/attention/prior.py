@@ -18,10 +18,17 @@ logger = logging.getLogger(__name__)
 
 PRIOR_KEY = "object_prior"
 _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-size (~28 %)
-# covariance floor in scaled units, keeps EM stable on few samples. Checked 2026-12-13 on tuning
-# seed 101 (the bench evaluates seeds 0-4): first try over trials 16-20 / ceiling 0.90 at 3,
-# 0.87 at 1 and 5, 0.72 at 8; 6-10 components or a kernel density (bandwidth 1-2) are no better.
-_REG = 3.0
+# covariance floor in scaled units, keeps EM stable on few samples, and the power the fitted density
+# enters the posterior with (with <= 20 confirmed samples the mixture's ratios between objects are
+# over-confident). Tuned on seeds 101-104 only (bench/attention_trials.py reports seeds 0-4), at seed
+# 002 noise, first try over trials 16-20 / ceiling on 101 / 102 / 103 / 104: floor 3 and exponent 1
+# (the first waves) 0.858 / 0.894 / 0.884 / 0.881; floor 3, exponent 0.6: 0.866 / 0.913 / 0.907 / 0.883;
+# floor 2, exponent 0.5 (shipped) 0.885 / 0.925 / 0.917 / 0.891; 5 components instead of 3 the same.
+# Earlier (101 only): floor 1 0.87, 5 0.87, 8 0.72. Not better on 101-102: Normal-inverse-Wishart
+# MAP-EM with Student-t predictives (scale 0.5-8), kernel densities of the chosen objects or of
+# the ratio chosen / seen, and an exponent chosen per child from its own past choices (prequential).
+_REG = 2.0
+PRIOR_EXPONENT = 0.5
 
 
 class PriorStore(Protocol):
@@ -84,8 +91,10 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: i
 class ObjectPrior:
     """The learned prior of one child: samples, the fitted mixture, shrinkage to uniform."""
 
-    def __init__(self, *, components: int = 3, shrink_samples: float = 0.5, max_samples: int = 500) -> None:
+    def __init__(self, *, components: int = 3, shrink_samples: float = 0.5, max_samples: int = 500,
+                 exponent: float = PRIOR_EXPONENT) -> None:
         self.components = components
+        self.exponent = exponent
         self.shrink_samples = shrink_samples
         self.max_samples = max_samples
         self.samples: list[list[float]] = []
@@ -101,8 +110,10 @@ class ObjectPrior:
         self.samples = self.samples[-self.max_samples:]
         self._model = fit_gmm(np.array(self.samples), components=self.components, seed=len(self.samples))
 
-    def probabilities(self, feats: np.ndarray) -> np.ndarray:
-        """P(target = j | S) over the given objects' scaled features (N, 3); sums to 1."""
+    def probabilities(self, feats: np.ndarray, *, exponent: float | None = None) -> np.ndarray:
+        """P(target = j | S) over the given objects' scaled features (N, 3); sums to 1.
+
+        ``exponent`` overrides the instance's power of the density (1 = the plain mixture)."""
         feats = np.asarray(feats, dtype=np.float64).reshape(-1, 3)
         n = feats.shape[0]
         if n == 0:
@@ -112,8 +123,10 @@ class ObjectPrior:
             return uniform
         w, mu, cov = self._model
         lp = _logpdf(np.nan_to_num(feats, nan=1e3), mu, cov) + np.log(w)
-        m = lp.max()
-        dens = np.exp(lp - m).sum(axis=1)
+        m = lp.max(axis=1, keepdims=True)
+        power = self.exponent if exponent is None else exponent
+        log_dens = (m[:, 0] + np.log(np.exp(lp - m).sum(axis=1))) * power
+        dens = np.exp(log_dens - log_dens.max())
         dens = dens / dens.sum() if dens.sum() > 0 else uniform
         lam = len(self.samples) / (len(self.samples) + self.shrink_samples)
         return lam * dens + (1 - lam) * uniform

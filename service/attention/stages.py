@@ -52,6 +52,11 @@ def object_mass(points_mm: np.ndarray, weights: np.ndarray, objs: list[TableObje
     return out
 
 
+def _boxes_key(objs: list[TableObject]) -> tuple:
+    """What point labels and target saliency depend on: each target's box, kind and order."""
+    return tuple((o.centroid_mm, o.extent_mm, o.kind) for o in objs)
+
+
 def point_labels(points_mm: np.ndarray, objs: list[TableObject], *, margin_mm: float = 10.0) -> np.ndarray:
     """Per map point: the index of the movable object whose extent box holds it, else -1.
 
@@ -101,8 +106,10 @@ class ObjectsStage:
             self._last_update_ns = t
             pts, rc = table_points(frame.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride)
             img = frame.image
-            if img is not None and img.shape[:2] == frame.depth_mm.shape:
-                cols = img[rc[:, 0], rc[:, 1]].astype(np.float64)
+            if img is not None and img.shape[:2] == frame.depth_mm.shape and img.ndim == 3:
+                # one flat gather: ~5x cheaper than indexing (rows, cols) of the image
+                flat = img.reshape(-1, img.shape[2])
+                cols = flat[rc[:, 0] * img.shape[1] + rc[:, 1]].astype(np.float64)
             else:
                 cols = np.full((pts.shape[0], 3), 128.0)
             self.plane.update(pts)
@@ -173,10 +180,20 @@ class AttentionStage:
         self.table_margin_mm = table_margin_mm
         self.heatmap_sensor = heatmap_sensor  # e.g. "oak_table": a per-frame heatmap for the dashboard
         # The table's saliency (~4.5 ms a 640x400 frame) changes as slowly as the objects: with
-        # saliency_period_s=0.2 it is recomputed at 5 Hz and the per-target means every frame.
+        # saliency_period_s=0.2 it is recomputed at 5 Hz, the per-target means when it or a box changes.
         self.saliency_period_ns = int(saliency_period_s * 1e9)
         self._sal: np.ndarray | None = None
         self._sal_t_ns = 0
+        # Per-frame work that only changes when the map (5 Hz), the objects or the saliency do is
+        # cached on the identity of its inputs (MapStage hands out the same array between updates).
+        self._sal_version = 0  # counters, not id(): a freed array's id can come back
+        self._map_version = 0
+        self._sal_key: tuple | None = None
+        self._sal_targets = np.ones(0)
+        self._map_src: np.ndarray | None = None
+        self._map_above = np.zeros((0, 3))
+        self._labels_key: tuple | None = None
+        self._labels = np.zeros(0, np.int64)
 
     def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject]) -> np.ndarray:
         spec = _depth_sensor(rig, "table_depth", self.saliency_sensor)
@@ -187,7 +204,11 @@ class AttentionStage:
         if (self._sal is None or self._sal.shape != f.image.shape[:2]
                 or not 0 <= t - self._sal_t_ns < self.saliency_period_ns):
             self._sal, self._sal_t_ns = saliency_map(f.image), t
+            self._sal_version += 1
         sal = self._sal
+        key = (self._sal_version, spec.sensor_id, _boxes_key(objs))
+        if key == self._sal_key:
+            return self._sal_targets.copy()
         cam = spec.camera.scaled(f.image.shape[1], f.image.shape[0])
         c = np.array([o.centroid_mm for o in objs])
         p_cam = spec.T_table_sensor.inverse().apply(c)
@@ -196,14 +217,32 @@ class AttentionStage:
         boxes = np.c_[uv - half[:, None], uv + half[:, None]]
         s = mean_in_boxes(sal, boxes)
         s[~front | (s <= 0)] = float(sal.mean())  # out of the top view (robot, therapist): neutral
+        self._sal_key, self._sal_targets = key, s.copy()
         return s
 
-    def _heatmap(self, frameset: FrameSet, rig: Rig, pts: np.ndarray, w: np.ndarray) -> np.ndarray:
+    def _above_table(self, pts: np.ndarray, rig: Rig) -> np.ndarray:
+        """The map points above the table top (the top is background), once per map update."""
+        if pts is not self._map_src:
+            n_, d_ = np.asarray(rig.table_plane[:3]), float(rig.table_plane[3])
+            self._map_above = pts[pts @ n_ + d_ > self.table_margin_mm]
+            self._map_src = pts  # held, so no other array can take its identity
+            self._map_version += 1
+        return self._map_above
+
+    def _point_labels(self, pts: np.ndarray, objs: list[TableObject]) -> np.ndarray:
+        key = (self._map_version, _boxes_key(objs))
+        if key != self._labels_key:
+            self._labels_key, self._labels = key, point_labels(pts, objs)
+        return self._labels
+
+    def _heatmap(self, frameset: FrameSet, rig: Rig, pts: np.ndarray, w: np.ndarray,
+                 labels: np.ndarray | None = None) -> np.ndarray:
         spec = rig.sensor(self.heatmap_sensor)
         f = frameset.frames.get(spec.sensor_id)
         img = f.image if f is not None and f.image is not None and f.image.ndim == 3 else None
         cam = spec.camera if img is None else spec.camera.scaled(img.shape[1], img.shape[0])
-        return attention_heatmap(pts, w, cam, spec.T_table_sensor, image_bgr=img)
+        return attention_heatmap(pts, w, cam, spec.T_table_sensor, image_bgr=img, splat_mm=self.map_voxel_mm,
+                                 labels=labels)
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         t_ns = frameset.t_ref_ns
@@ -225,20 +264,20 @@ class AttentionStage:
             ctx.extras["attention_reason"] = "ok" if est.map_target != ELSEWHERE else "elsewhere"
             pts = ctx.extras.get("map_points_mm")
             if isinstance(pts, np.ndarray) and pts.size:
-                # the table top is background: only points above it carry attention
-                n_, d_ = np.asarray(ctx.rig.table_plane[:3]), float(ctx.rig.table_plane[3])
-                pts = pts[pts @ n_ + d_ > self.table_margin_mm]
+                pts = self._above_table(pts, ctx.rig)
             if isinstance(pts, np.ndarray) and pts.size and ctx.gaze is not None and est.map_target != ELSEWHERE:
                 sh, _ = self.model.sigma_deg(ctx.gaze.head_yaw_deg)
                 w = attended_points(
                     pts, np.asarray(ctx.gaze.origin_mm), np.asarray(ctx.gaze.direction),
                     epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
-                    gap_mm=2.0 * self.map_voxel_mm, labels=point_labels(pts, objs))
+                    gap_mm=2.0 * self.map_voxel_mm, labels=self._point_labels(pts, objs))
                 ctx.extras["attention_points_mm"] = pts  # the points ``map_weights`` belong to
                 ctx.extras["map_weights"] = w
-                ctx.extras["attention_mass"] = object_mass(pts, w, objs)
+                hit = np.flatnonzero(w)  # points outside the cone or hidden add nothing to any mass
+                ctx.extras["attention_mass"] = object_mass(pts[hit], w[hit], objs)
                 if self.heatmap_sensor is not None:
-                    ctx.extras["attention_heatmap"] = self._heatmap(frameset, ctx.rig, pts, w)
+                    ctx.extras["attention_heatmap"] = self._heatmap(frameset, ctx.rig, pts, w,
+                                                                    self._point_labels(pts, objs))
         except Exception as exc:  # noqa: BLE001 - the issue: bad input gives "elsewhere", never an exception
             self.errors += 1
             if self.errors == 1 or self.errors % 100 == 0:

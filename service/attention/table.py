@@ -37,7 +37,8 @@ def fit_plane_ransac(points_mm: np.ndarray, *, iterations: int = 64, tol_mm: flo
                      seed: int = 0) -> tuple[np.ndarray, float] | None:
     """Plane (n, d) with n.x + d = 0, n up (+z), from RANSAC + least squares on inliers, or None."""
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if not np.isfinite(pts.sum()):  # one pass in the usual all-finite case
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
     if pts.shape[0] < 50:
         return None
     rng = np.random.default_rng(seed)
@@ -50,14 +51,19 @@ def fit_plane_ransac(points_mm: np.ndarray, *, iterations: int = 64, tol_mm: flo
     n = n[ok] / norm[ok, None]
     d = -np.sum(n * tri[ok, 0], axis=1)
     sample = pts[rng.integers(0, pts.shape[0], size=min(4000, pts.shape[0]))]
-    counts = (np.abs(sample @ n.T + d) < tol_mm).sum(axis=0)  # all hypotheses at once
+    # all hypotheses at once; cv2.gemm: the same product as ``sample @ n.T`` without OpenBLAS's
+    # threads (~2 ms CPU and ~14 ms wall on the shared 2 cores against 0.1 ms)
+    counts = (np.abs(cv2.gemm(sample, n, 1.0, None, 0.0, flags=cv2.GEMM_2_T) + d) < tol_mm).sum(axis=0)
     best = int(np.argmax(counts))
     inl = pts[np.abs(pts @ n[best] + d[best]) < tol_mm]
     if inl.shape[0] < 30:
         return None
-    c = inl.mean(axis=0)
-    _, _, vt = np.linalg.svd(inl - c, full_matrices=False)
-    normal = vt[2] if vt[2][2] >= 0 else -vt[2]
+    c = np.array([inl[:, k].mean() for k in range(3)])  # per column: axis-0 mean is ~10x slower
+    # the least-squares normal: the scatter matrix's smallest eigenvector (the last right-singular
+    # vector of inl - c, from a 3x3 problem instead of an SVD of ~50k rows)
+    x = inl - c
+    _, vecs = np.linalg.eigh(x.T @ x)
+    normal = vecs[:, 0] if vecs[2, 0] >= 0 else -vecs[:, 0]
     return normal, float(-normal @ c)
 
 
@@ -65,7 +71,8 @@ class TablePlane:
     """The table plane, refit slowly (exponential blend) and locked once stable."""
 
     def __init__(self, *, prior: tuple[float, float, float, float] = (0.0, 0.0, 1.0, 0.0),
-                 blend: float = 0.2, lock_after: int = 10, stable_deg: float = 0.5, stable_mm: float = 2.0) -> None:
+                 blend: float = 0.2, lock_after: int = 10, stable_deg: float = 0.5, stable_mm: float = 2.0,
+                 max_jump_mm: float = 60.0) -> None:
         self.normal = np.asarray(prior[:3], dtype=np.float64)
         self.normal = self.normal / np.linalg.norm(self.normal)
         self.offset_mm = float(prior[3])
@@ -73,6 +80,10 @@ class TablePlane:
         self.lock_after = lock_after
         self.stable_deg = stable_deg
         self.stable_mm = stable_mm
+        # a parallel plane this far off is not the table either (a lid, an arm over the table: on
+        # the twin's demo one fit at +800 mm pulled the blended offset to +160 mm for seconds)
+        self.max_jump_mm = max_jump_mm
+        self.converged = False
         self.stable_count = 0
         self.locked = False
         self.fits = 0
@@ -86,8 +97,11 @@ class TablePlane:
             return
         n, d = fit
         ang = float(np.degrees(np.arccos(np.clip(n @ self.normal, -1.0, 1.0))))
-        if ang > 20.0:  # not the table (a wall, a big box): keep the prior
-            logger.debug("table plane fit rejected: %.1f deg from the current plane", ang)
+        # once a fit has agreed with the estimate; before that a prior far off must still move
+        jump = self.converged and abs(d - self.offset_mm) > self.max_jump_mm
+        if ang > 20.0 or jump:  # not the table (a wall, a big box)
+            logger.debug("table plane fit rejected: %.1f deg, %.0f mm from the current plane", ang,
+                         d - self.offset_mm)
             return
         new_n = (1 - self.blend) * self.normal + self.blend * n
         new_n /= np.linalg.norm(new_n)
@@ -95,6 +109,7 @@ class TablePlane:
         # stable: the new fit agrees with the running estimate (not merely a small step toward it)
         agrees = ang < self.stable_deg and abs(d - self.offset_mm) < self.stable_mm
         self.stable_count = self.stable_count + 1 if agrees else 0
+        self.converged = self.converged or agrees
         self.normal, self.offset_mm = new_n, new_d
         if self.stable_count >= self.lock_after:
             self.locked = True
@@ -121,7 +136,14 @@ def table_points(depth_mm: np.ndarray, camera: CameraModel, T_table_cam: Pose, *
         else:
             raise ValueError(f"depth image of shape {depth_mm.shape} is not 2-D")
     pts_cam, rc = camera.backproject_depth(depth_mm, stride=stride)
-    return T_table_cam.apply(pts_cam), rc
+    return transform_points(T_table_cam, pts_cam), rc
+
+
+def transform_points(T: Pose, pts: np.ndarray) -> np.ndarray:
+    """``T.apply`` for (N, 3) points through cv2.transform: the same float64 result (max
+    difference 0 on a 61k-point depth frame) at ~1/10 of the time of numpy's (N, 3) @ (3, 3)."""
+    p = np.ascontiguousarray(pts, dtype=np.float64).reshape(-1, 1, 3)
+    return cv2.transform(p, np.c_[T.R, T.t]).reshape(-1, 3)
 
 
 def segment_objects(points_mm: np.ndarray, colours_bgr: np.ndarray, plane: TablePlane, *,

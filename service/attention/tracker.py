@@ -64,7 +64,8 @@ class _Track:
     blob: Blob
     last_seen_ns: int
     hits: int = 1
-    label: str = ""
+    label: str = ""  # the default label of ``label_blob`` (objects() runs every frame, blobs change at 5 Hz)
+    label_blob: Blob | None = None
     history_uv: list[tuple[float, float]] = field(default_factory=list)
 
 
@@ -126,7 +127,9 @@ class ObjectTracker:
             if t.hits < self.min_hits:
                 continue
             b = t.blob
-            out.append(TableObject(t.object_id, self._labels.get(t.object_id) or default_label(b),
+            if t.label_blob is not b:
+                t.label, t.label_blob = default_label(b), b
+            out.append(TableObject(t.object_id, self._labels.get(t.object_id) or t.label,
                                    vec3(b.centroid_mm), vec3(b.extent_mm), b.mean_uv, b.size_mm,
                                    t.last_seen_ns, "object", t.last_seen_ns < t_ns))
         return out

@@ -6,9 +6,16 @@ A point q of S is hidden when some s of S is nearer (a(s) < a(q)) and q lies ins
 half-angle theta with apex s and axis d: |w(q) - w(s)| < tan(theta) (a(q) - a(s)), where w is the
 2-D offset across d. The decision is taken on the original S (order independent).
 
-Two implementations of the occlusion test:
+Three implementations of the occlusion test:
 - :func:`occluded_reference`: the definition, pairwise, in blocks (O(N^2)); the ground truth.
-- :func:`occluded_fast`: an orthographic buffer across d holding the lower envelope of the
+- :func:`occluded_exact`: the same arithmetic on the candidate pairs only: no occluding pair is
+  farther apart across d than R = tan(theta) (max a - min a - gap), so points are hashed into
+  cells of side >= R and only the 3x3 neighbouring cells are paired (per depth slab, with the
+  slab's own R). Identical results to the
+  reference; its cost grows with the pairs, so it serves small or short-reach sets (the
+  stage's cone holds ~100-1300 map points: ~1 ms, where the buffer below costs ~5 ms at any N).
+- :func:`occluded_fast`: :func:`occluded_exact` while the pairs stay few (_EXACT_MAX_PAIRS),
+  else an orthographic buffer across d holding the lower envelope of the
   occluders' cones, F(w) = min_s a(s) + |w - w(s)| / tan(theta) (see envelope.py: exact splats,
   fine 5x5 chamfer, coarse level for the long reach); q is hidden when F(w(q)) < a(q), F read
   back by bilinear interpolation. O(N + cells); milliseconds at 200k points.
@@ -24,32 +31,33 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
 
-import cv2
 import numpy as np
 
-from gazetable.service.attention.envelope import FAR, cone_envelope
+from gazetable.service.attention.envelope import occluded_buffer
 
 logger = logging.getLogger(__name__)
 
-_MAX_CELLS = 768  # per side of the fast buffer: bounds memory and time for wide cones
-_MAX_REACH_CELLS = 256  # bounds the coarse chamfer passes; beyond it the cell grows
-_ROW = 1024  # points per row of the remap map
+_EXACT_MAX_POINTS = 6000  # above this the pair count alone is not worth estimating
+_EXACT_MAX_PAIRS = 150_000  # ~2-3 ms of pair arithmetic on this machine, about the buffer's floor
 
 
 def _basis(d: np.ndarray) -> np.ndarray:
     """Rows: d and two unit vectors across it (a right-handed frame)."""
-    d = np.asarray(d, dtype=np.float64).reshape(3)
-    n = np.linalg.norm(d)
-    if not np.isfinite(n) or n < 1e-9:
-        raise ValueError(f"sightline direction {d.tolist()} is not a finite non-zero vector")
-    d = d / n
-    helper = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    e1 = np.cross(d, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(d, e1)
-    return np.stack([d, e1, e2])
+    # plain floats: numpy's cross/norm/stack on 3-vectors cost ~0.1-0.3 ms a frame in overhead
+    x, y, z = (float(v) for v in np.asarray(d, dtype=np.float64).reshape(3))
+    n = math.sqrt(x * x + y * y + z * z)
+    if not math.isfinite(n) or n < 1e-9:
+        raise ValueError(f"sightline direction {[x, y, z]} is not a finite non-zero vector")
+    x, y, z = x / n, y / n, z / n
+    if abs(z) < 0.9:  # e1 = d x (0, 0, 1)
+        a1, a2, a3 = y, -x, 0.0
+    else:  # e1 = d x (1, 0, 0)
+        a1, a2, a3 = 0.0, z, -y
+    m = math.sqrt(a1 * a1 + a2 * a2 + a3 * a3)
+    a1, a2, a3 = a1 / m, a2 / m, a3 / m
+    # e2 = d x e1
+    return np.array([[x, y, z], [a1, a2, a3], [y * a3 - z * a2, z * a1 - x * a3, x * a2 - y * a1]])
 
 
 def _coord_columns(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray) -> list[np.ndarray]:
@@ -119,15 +127,88 @@ def occluded_reference(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.
     return hidden
 
 
+def occluded_exact(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
+                   theta_deg: float, gap_mm: float = 0.0, labels: np.ndarray | None = None,
+                   max_pairs: int | None = None) -> np.ndarray | None:
+    """The reference's decision on candidate pairs only (bool (N,) hidden; see the module doc).
+
+    Returns None, without deciding, when more than ``max_pairs`` candidate pairs would be needed
+    (dense sets with a long reach: the buffer of :func:`occluded_fast` is cheaper there).
+    """
+    pts = np.asarray(points_mm).reshape(-1, 3)
+    lab = _check_labels(labels, pts.shape[0])
+    # float32 coordinates in float64 arithmetic, as the reference: the same rounding, the same answer
+    c = sightline_coords(pts, eye_mm, direction).astype(np.float64)
+    return _exact_from_coords(c, theta_deg=theta_deg, gap_mm=gap_mm, labels=lab, max_pairs=max_pairs)
+
+
+def _exact_from_coords(c: np.ndarray, *, theta_deg: float, gap_mm: float, labels: np.ndarray | None,
+                       max_pairs: int | None) -> np.ndarray | None:
+    """:func:`occluded_exact` on (N, 3) float64 sightline coordinates (a, w1, w2).
+
+    In depth slabs (points sorted by a): a slab's points can only be hidden by the points before
+    its end, whose cones reach at most tan(theta) (slab's max a - min a - gap) across d, so the
+    near slabs use small cells and few pairs (~2.5x fewer pairs than one global cell size)."""
+    n = c.shape[0]
+    hidden = np.zeros(n, dtype=bool)
+    if n < 2:
+        return hidden
+    if not np.isfinite(c.sum()):
+        raise ValueError("occlusion points must be finite (take the visible set S first)")
+    order = np.argsort(c[:, 0], kind="stable")
+    a, w1, w2 = (np.ascontiguousarray(c[order, k]) for k in range(3))
+    lab = None if labels is None else labels[order]
+    tan_t = math.tan(math.radians(theta_deg))
+    lo1, lo2 = float(w1.min()), float(w2.min())
+    area = max(float(w1.max()) - lo1, 1e-6) * max(float(w2.max()) - lo2, 1e-6)
+    n_slabs = 1 if n < 400 else 4
+    plans = []
+    total = 0
+    for j in range(n_slabs):
+        i0, i1 = j * n // n_slabs, (j + 1) * n // n_slabs
+        reach = tan_t * (float(a[i1 - 1] - a[0]) - gap_mm)
+        if not reach > 0:  # nothing this near is far enough behind anything else
+            continue
+        # a cell >= the reach keeps every occluding pair in neighbouring cells; >= area / 4N caps the table
+        side = max(reach * (1 + 1e-9) + 1e-9, math.sqrt(area / (4 * i1)))
+        cx = ((w1[:i1] - lo1) / side).astype(np.int64) + 1  # one empty cell of margin on each side
+        cy = ((w2[:i1] - lo2) / side).astype(np.int64) + 1
+        ny = int(cy.max()) + 2
+        key = cx * ny + cy
+        per = np.bincount(key, minlength=(int(cx.max()) + 2) * ny)
+        nk = key[None, i0:] + np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)])[:, None]
+        cnt = per[nk].reshape(-1)  # candidates of every slab point in each of the 9 cells around it
+        total += int(cnt.sum())
+        plans.append((i0, i1, key, per, nk, cnt))
+    if max_pairs is not None and total > max_pairs:
+        return None
+    for i0, i1, key, per, nk, cnt in plans:
+        m = int(cnt.sum())
+        cell_order = np.argsort(key, kind="stable")
+        first = np.cumsum(per) - per
+        q = np.repeat(np.tile(np.arange(i0, i1), 9), cnt)
+        cum = np.cumsum(cnt) - cnt
+        s = cell_order[np.repeat(first[nk].reshape(-1) - cum, cnt) + np.arange(m)]
+        da = a[q] - a[s] - gap_mm
+        dw2 = (w1[q] - w1[s]) ** 2 + (w2[q] - w2[s]) ** 2
+        hit = (da > 0) & (dw2 < (tan_t * da) ** 2)
+        if lab is not None:
+            lq = lab[q]
+            hit &= (lq < 0) | (lq != lab[s])
+        hidden[order[q[hit]]] = True
+    return hidden
+
+
 def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
                   theta_deg: float, cell_mm: float | None = None, gap_mm: float = 0.0,
-                  labels: np.ndarray | None = None) -> np.ndarray:
-    """Fast occlusion through the cone envelope buffer of envelope.py (bool (N,) hidden).
+                  labels: np.ndarray | None = None, exact_max_pairs: int = _EXACT_MAX_PAIRS) -> np.ndarray:
+    """Fast occlusion: :func:`occluded_exact` up to ``exact_max_pairs`` candidate pairs (0: never),
+    else the cone envelope buffer of envelope.py (bool (N,) hidden).
 
     Same meaning as :func:`occluded_reference` (``gap_mm``, ``labels``). The buffer's cells are
     ``cell_mm`` wide (default 1 mm up to 50k points, where the cells dominate the cost anyway and
     sparse cones need them: agreement 99.3-99.7 % instead of 98.7-99.4 % at 1.5 mm; 1.5 mm above),
-    coarser only when the cloud spans more than _MAX_CELLS - 2 cells across d. Per-point
+    coarser only when the cloud spans more than envelope.MAX_CELLS - 2 cells across d. Per-point
     passes go through OpenCV (cv2.transform for the coordinates, cv2.remap for the bilinear
     read, which quantises the weights to 1/32 cell: ~0.3 mm along d): numpy's strided (N, 3)
     arithmetic and 4-way gathers cost several times more.
@@ -137,92 +218,28 @@ def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarr
     if n == 0:
         return np.zeros(0, dtype=bool)
     lab = _check_labels(labels, n)
+    if n <= _EXACT_MAX_POINTS and exact_max_pairs > 0:
+        exact = occluded_exact(pts, eye_mm, direction, theta_deg=theta_deg, gap_mm=gap_mm, labels=lab,
+                               max_pairs=exact_max_pairs)
+        if exact is not None:
+            return exact
     if cell_mm is None:
         cell_mm = 1.0 if n <= 50_000 else 1.5
-    # padded to whole rows of 1024 with copies of point 0 (remap takes < 32767 per side)
-    npad = -(-n // _ROW) * _ROW
-    P = np.empty((npad, 1, 3), np.float32)
-    P[:n, 0] = pts
-    P[n:, 0] = pts[0]
-    if not np.isfinite(P.sum()):  # one pass; any NaN or inf makes the sum non-finite
-        raise ValueError("occlusion points must be finite (take the visible set S first)")
     B = _basis(direction)
     off = B @ np.asarray(eye_mm, dtype=np.float64).reshape(3)
-    c = cv2.transform(P, np.c_[B, -off]).reshape(npad, 3)  # a, w1, w2
-    tan_t = math.tan(math.radians(theta_deg))
-    # per column: numpy's axis-0 reduce over (N, 3) is ~10x slower here, cv2.reduce ~3x
-    lo = np.array([c[:, k].min() for k in range(3)], dtype=np.float64)
-    hi = np.array([c[:, k].max() for k in range(3)], dtype=np.float64)
-    span = max(float(hi[1] - lo[1]), float(hi[2] - lo[2]))
-    a_lo, a_hi = float(lo[0]), float(hi[0])
-    h = max(cell_mm, span / (_MAX_CELLS - 2), tan_t * (a_hi - a_lo) / _MAX_REACH_CELLS, 1e-3)
-    # continuous cell coordinates (x = across-2 = column, y = across-1 = row), one cell of margin
-    M = np.stack([B[2] / h, B[1] / h])
-    moff = np.array([(-off[2] - lo[2]) / h + 1.0, (-off[1] - lo[1]) / h + 1.0])
-    g = cv2.transform(P, np.c_[M, moff])  # (npad, 1, 2) float32: a remap map as it is
-    gx, gy = g[:n, 0, 0], g[:n, 0, 1]
-    ix, iy = gx.astype(np.int32), gy.astype(np.int32)  # floor: coordinates are >= 1
-    fx, fy = gx - ix.astype(np.float32), gy - iy.astype(np.float32)
-    rows, cols = int(iy.max()) + 3, int(ix.max()) + 3
-    cell = iy * cols + ix
-    a = c[:n, 0]
-    step = h / tan_t
-
-    def reach(a_min: float) -> int:
-        return int(math.ceil(tan_t * (a_hi - a_min) / h)) + 1
-
-    if lab is None or bool(np.all(lab < 0)):
-        F = cone_envelope(cell, fy, fx, a, shape=(rows, cols), step=step, reach_cells=reach(a_lo))
-        env = cv2.remap(F, g.reshape(-1, _ROW, 2), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                        borderValue=float(FAR)).reshape(-1)[:n]
-    else:
-        env = _labelled_envelope(cell, fy, fx, a, lab, rows, cols, step, reach)
-    return env < a - np.float32(gap_mm) - np.float32(1e-3 / tan_t)
-
-
-def _labelled_envelope(cell: np.ndarray, f1: np.ndarray, f2: np.ndarray, a: np.ndarray, lab: np.ndarray,
-                       rows: int, cols: int, step: float, reach: Callable[[float], int]) -> np.ndarray:
-    """Per point: the envelope of all cones except those of its own label (see the module doc)."""
-    free = lab < 0
-    ci, cj = cell // cols, cell % cols
-    if np.any(free):
-        F_free = cone_envelope(cell[free], f1[free], f2[free], a[free], shape=(rows, cols), step=step,
-                               reach_cells=reach(float(a[free].min()))).reshape(-1)
-    else:
-        F_free = np.full(rows * cols, FAR, np.float32)
-    m1 = np.full((rows, cols), FAR, np.float32)  # best labelled envelope, its label, best of other labels
-    l1 = np.full((rows, cols), -1, np.int64)
-    m2 = np.full((rows, cols), FAR, np.float32)
-    order = np.argsort(lab, kind="stable")
-    uniq, starts = np.unique(lab[order], return_index=True)
-    bounds = np.r_[starts, lab.size]
-    for k, L in enumerate(uniq):
-        if L < 0:
-            continue
-        sel = order[bounds[k]:bounds[k + 1]]
-        r = reach(float(a[sel].min()))
-        r0, c0 = max(int(ci[sel].min()) - r - 1, 0), max(int(cj[sel].min()) - r - 1, 0)
-        r1, c1 = min(int(ci[sel].max()) + r + 2, rows), min(int(cj[sel].max()) + r + 2, cols)
-        FL = cone_envelope((ci[sel] - r0) * (c1 - c0) + (cj[sel] - c0), f1[sel], f2[sel], a[sel],
-                           shape=(r1 - r0, c1 - c0), step=step, reach_cells=r)
-        v1, vl, v2 = m1[r0:r1, c0:c1], l1[r0:r1, c0:c1], m2[r0:r1, c0:c1]  # views: updated in place
-        better = FL < v1
-        np.copyto(v2, np.where(better, v1, np.minimum(v2, FL)))
-        np.copyto(v1, np.where(better, FL, v1))
-        np.copyto(vl, np.where(better, L, vl))
-    G = np.minimum(F_free, m1.reshape(-1))  # for points of another label than l1
-    H = np.minimum(F_free, m2.reshape(-1))  # for points of label l1
-    l1f = l1.reshape(-1)
-    base = cell
-    corner = [np.where(l1f[b] == lab, H[b], G[b]) for b in (base, base + 1, base + cols, base + cols + 1)]
-    return (1 - f1) * ((1 - f2) * corner[0] + f2 * corner[1]) + f1 * ((1 - f2) * corner[2] + f2 * corner[3])
+    return occluded_buffer(pts, B, off, tan_t=math.tan(math.radians(theta_deg)), cell_mm=cell_mm,
+                           gap_mm=gap_mm, labels=lab)
 
 
 def gaussian_weights(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
                      sigma_deg: float) -> np.ndarray:
     """Weights in [0, 1] by the angle between (q - p) and d: exp(-angle^2 / (2 sigma^2))."""
     c = sightline_coords(points_mm, eye_mm, direction)
-    ang = np.degrees(np.arctan2(np.sqrt(c[:, 1] ** 2 + c[:, 2] ** 2), c[:, 0]))
+    return _gauss(np.sqrt(c[:, 1] ** 2 + c[:, 2] ** 2), c[:, 0], sigma_deg)
+
+
+def _gauss(lat: np.ndarray, a: np.ndarray, sigma_deg: float) -> np.ndarray:
+    ang = np.degrees(np.arctan2(lat, a))
     s = max(float(sigma_deg), 1e-3)
     with np.errstate(invalid="ignore"):
         wgt = np.exp(-0.5 * (ang / s) ** 2)
@@ -239,15 +256,28 @@ def attended_points(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.nda
     object from occluding itself."""
     pts = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
     out = np.zeros(pts.shape[0], dtype=np.float32)
-    vis = visible_mask(pts, eye_mm, direction, epsilon_deg=epsilon_deg, radius_mm=radius_mm)
+    lab = _check_labels(labels, pts.shape[0]) if occlusion else None
+    # one coordinate pass for the cone, the occlusion and the weights (per point the same values
+    # as visible_mask, occluded_exact and gaussian_weights compute on their own)
+    c = sightline_coords(pts, eye_mm, direction)
+    a = c[:, 0]
+    lat = np.sqrt(c[:, 1] ** 2 + c[:, 2] ** 2)
+    with np.errstate(invalid="ignore"):
+        vis = (a > 0) & (np.maximum(lat - radius_mm, 0.0) < math.tan(math.radians(epsilon_deg)) * a)
     idx = np.flatnonzero(vis)
     if idx.size == 0:
         return out
-    sub = pts[idx]
     keep = np.ones(idx.size, dtype=bool)
     if occlusion:
-        lab = _check_labels(labels, pts.shape[0])
-        keep = ~occluded_fast(sub, eye_mm, direction, theta_deg=theta_deg, gap_mm=gap_mm,
-                              labels=None if lab is None else lab[idx])
-    out[idx[keep]] = gaussian_weights(sub[keep], eye_mm, direction, sigma_deg=sigma_deg)
+        sub_lab = None if lab is None else lab[idx]
+        hidden = None
+        if idx.size <= _EXACT_MAX_POINTS:
+            hidden = _exact_from_coords(c[idx].astype(np.float64), theta_deg=theta_deg, gap_mm=gap_mm,
+                                        labels=sub_lab, max_pairs=_EXACT_MAX_PAIRS)
+        if hidden is None:
+            hidden = occluded_fast(pts[idx], eye_mm, direction, theta_deg=theta_deg, gap_mm=gap_mm,
+                                   labels=sub_lab, exact_max_pairs=0)
+        keep = ~hidden
+    sel = idx[keep]
+    out[sel] = _gauss(lat[sel], a[sel], sigma_deg)
     return out

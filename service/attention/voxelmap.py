@@ -14,6 +14,7 @@ import numpy as np
 
 from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
+from gazetable.service.attention.table import transform_points
 
 logger = logging.getLogger(__name__)
 
@@ -28,19 +29,32 @@ class VoxelMap:
         self.hi = np.array([b[1] for b in bounds_mm], dtype=np.float64)
         self.dims = np.ceil((self.hi - self.lo) / self.voxel_mm).astype(np.int64)
         self.erase_margin_mm = erase_margin_mm
-        self._keys = np.zeros(0, dtype=np.int64)
+        self._keys = np.zeros(0, dtype=np.int64)  # sorted, unique; replaced (never changed in place)
+        self._centres_of: np.ndarray | None = None
+        self._centres = np.zeros((0, 3))
 
     def __len__(self) -> int:
         return int(self._keys.size)
 
     def _key(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         idx = np.floor((pts - self.lo) / self.voxel_mm).astype(np.int64)
-        ok = np.all((idx >= 0) & (idx < self.dims), axis=1)
+        ok = np.ones(idx.shape[0], dtype=bool)
+        for k in range(3):  # per column: np.all(..., axis=1) over (N, 3) is several times slower
+            ok &= (idx[:, k] >= 0) & (idx[:, k] < self.dims[k])
         idx = idx[ok]
         return (idx[:, 0] * self.dims[1] + idx[:, 1]) * self.dims[2] + idx[:, 2], ok
 
     def points(self) -> np.ndarray:
-        """Voxel centres (N, 3) mm."""
+        """Voxel centres (N, 3) mm (a copy: the caller may keep or change it)."""
+        return self._voxel_centres().copy()
+
+    def _voxel_centres(self) -> np.ndarray:
+        """Voxel centres of the current keys, computed once per key array (erase reuses them)."""
+        if self._centres_of is not self._keys:
+            self._centres, self._centres_of = self._compute_centres(), self._keys
+        return self._centres
+
+    def _compute_centres(self) -> np.ndarray:
         k = self._keys
         z = k % self.dims[2]
         y = (k // self.dims[2]) % self.dims[1]
@@ -53,7 +67,7 @@ class VoxelMap:
             return 0
         cam = camera if depth_mm.shape == (camera.height, camera.width) else camera.scaled(
             depth_mm.shape[1], depth_mm.shape[0])
-        p_cam = T_table_cam.inverse().apply(self.points())
+        p_cam = transform_points(T_table_cam.inverse(), self._voxel_centres())
         uv, front = cam.project(p_cam)
         u = np.round(uv[:, 0]).astype(np.int64)
         v = np.round(uv[:, 1]).astype(np.int64)
@@ -71,18 +85,25 @@ class VoxelMap:
                exclude_radius_mm: float = 0.0, body_half_width_mm: float = 0.0) -> int:
         """Add points (voxelised); points in the child's head sphere or body column are skipped."""
         pts = np.asarray(points_table_mm, dtype=np.float64).reshape(-1, 3)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not np.isfinite(pts.sum()):  # one pass in the usual all-finite case
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
         if exclude_centre_mm is not None and pts.size:
             c = np.asarray(exclude_centre_mm, dtype=np.float64).reshape(3)
-            head = np.linalg.norm(pts - c, axis=1) < exclude_radius_mm
+            d2 = (pts[:, 0] - c[0]) ** 2 + (pts[:, 1] - c[1]) ** 2 + (pts[:, 2] - c[2]) ** 2
+            head = d2 < exclude_radius_mm ** 2
             # the body: a column under the head on the child's side of the eyes (not the table top)
             body = ((np.abs(pts[:, 1] - c[1]) < body_half_width_mm) & (pts[:, 0] < c[0] + 50.0)
                     & (pts[:, 2] < c[2]))
             pts = pts[~(head | body)]
         keys, _ = self._key(pts)
-        before = self._keys.size
-        self._keys = np.union1d(self._keys, keys)
-        return int(self._keys.size - before)
+        # np.union1d's result (sorted, unique) by merging: only the new keys are sorted, the map's
+        # own sorted keys are searched, not sorted again with them
+        keys = np.unique(keys)
+        pos = np.searchsorted(self._keys, keys)
+        known = pos < self._keys.size
+        known[known] = self._keys[pos[known]] == keys[known]
+        self._keys = np.insert(self._keys, pos[~known], keys[~known])
+        return int((~known).sum())
 
     def update(self, depth_mm: np.ndarray, camera: CameraModel, T_table_cam: Pose, *, stride: int = 2,
                exclude_centre_mm: np.ndarray | None = None, exclude_radius_mm: float = 160.0,
@@ -94,6 +115,6 @@ class VoxelMap:
         cam = camera if depth_mm.shape == (camera.height, camera.width) else camera.scaled(
             depth_mm.shape[1], depth_mm.shape[0])
         pts_cam, _ = cam.backproject_depth(depth_mm, stride=stride)
-        inserted = self.insert(T_table_cam.apply(pts_cam), exclude_centre_mm=exclude_centre_mm,
+        inserted = self.insert(transform_points(T_table_cam, pts_cam), exclude_centre_mm=exclude_centre_mm,
                                exclude_radius_mm=exclude_radius_mm, body_half_width_mm=body_half_width_mm)
         return erased, inserted

@@ -43,6 +43,32 @@ def test_ransac_finds_the_table_plane_through_clutter():
     assert plane.locked and plane.offset_mm == pytest.approx(-5.0, abs=0.5)
 
 
+def test_plane_ignores_a_far_parallel_plane_once_converged_yet_leaves_a_far_prior():
+    rng = np.random.default_rng(1)
+    table = np.c_[rng.uniform(-600, 600, 3000), rng.uniform(-400, 400, 3000), rng.normal(5.0, 1.0, 3000)]
+    lid = table + [0.0, 0.0, 800.0]  # e.g. an arm or a lid filling the view, parallel to the table
+    plane = TablePlane(prior=(0.0, 0.0, 1.0, 200.0), lock_after=1000)  # the prior 205 mm off
+    for _ in range(40):
+        plane.update(table)
+    assert plane.offset_mm == pytest.approx(-5.0, abs=0.5) and plane.converged
+    plane.update(lid)
+    assert plane.offset_mm == pytest.approx(-5.0, abs=0.5)  # refused: the blend would have moved 160 mm
+
+
+def test_map_insert_merges_keys_like_a_set_union():
+    rng = np.random.default_rng(2)
+    vm = VoxelMap(voxel_mm=10.0)
+    seen: set[tuple[float, ...]] = set()
+    for _ in range(5):
+        p = rng.uniform([-300, -300, 0], [300, 300, 200], (3000, 3))
+        before = len(seen)
+        seen |= {tuple(v) for v in ((np.floor((p - vm.lo) / 10.0) + 0.5) * 10.0 + vm.lo).tolist()}
+        assert vm.insert(p) == len(seen) - before
+        pts = vm.points()
+        assert len(pts) == len(seen) and {tuple(v) for v in pts.tolist()} == seen
+        assert np.all(np.diff(vm._keys) > 0)  # sorted and unique, as erase/insert expect
+
+
 def test_objects_get_stable_ids_labels_and_survive_pick_up_and_put_back():
     small_red = Box(1, (-100.0, 150.0, 30.0), (60.0, 60.0, 60.0), RED)
     big_blue = Box(2, (200.0, -150.0, 60.0), (200.0, 150.0, 120.0), BLUE)

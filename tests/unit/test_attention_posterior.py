@@ -105,3 +105,14 @@ def test_corrupt_stored_prior_is_reported_and_reset_without_touching_others(tmp_
         assert len(json.loads(store.get_child_param("C001", PRIOR_KEY))["samples"]) == 2
     finally:
         store.close()
+
+
+def test_prior_exponent_softens_the_learned_density_but_keeps_its_order():
+    p = ObjectPrior()
+    for uv, size in (((-0.1, 0.25), 70.0), ((-0.1, 0.25), 80.0), ((0.25, -0.1), 200.0)):
+        p.learn(uv, size)
+    feats = np.stack([features((-0.1, 0.25), 75.0), features((0.25, -0.1), 200.0), features((0.0, 0.0), 120.0)])
+    plain, soft = p.probabilities(feats, exponent=1.0), p.probabilities(feats)
+    assert p.exponent < 1.0 and soft.sum() == pytest.approx(1.0)
+    assert np.argsort(plain).tolist() == np.argsort(soft).tolist()
+    assert soft.max() < plain.max() and soft.min() > plain.min()

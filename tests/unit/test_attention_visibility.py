@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import numpy as np
 import pytest
 
-from gazetable.service.attention.visibility import (attended_points, gaussian_weights, occluded_fast,
-                                                    occluded_reference, visible_mask)
+from gazetable.service.attention.visibility import (attended_points, gaussian_weights, occluded_exact,
+                                                    occluded_fast, occluded_reference, visible_mask)
+
+BUFFER = partial(occluded_fast, exact_max_pairs=0)  # the envelope buffer even for a few points
 
 EYE = np.array([-650.0, 0.0, 300.0])
 D = np.array([900.0, 0.0, -300.0]) / np.linalg.norm([900.0, 0.0, -300.0])
@@ -48,8 +51,8 @@ def test_point_directly_behind_an_occluder_is_hidden_and_the_front_one_is_not():
     back = EYE + 700 * D + np.array([0, 5.0, 0])  # 5 mm across at 200 mm behind: inside a 5 deg cone
     side = EYE + 700 * D + np.array([0, 60.0, 0])  # 60 mm across: outside tan(5) * 200 = 17.5 mm
     pts = np.stack([front, back, side])
-    assert occluded_reference(pts, EYE, D, theta_deg=5).tolist() == [False, True, False]
-    assert occluded_fast(pts, EYE, D, theta_deg=5).tolist() == [False, True, False]
+    for fn in (occluded_reference, occluded_exact, occluded_fast, BUFFER):
+        assert fn(pts, EYE, D, theta_deg=5).tolist() == [False, True, False], fn
 
 
 def test_reference_does_not_depend_on_order():
@@ -105,12 +108,47 @@ def test_two_parallel_plates_same_label_do_not_occlude_each_other():
     pts = np.concatenate([front, back])
     same = np.zeros(len(pts), dtype=np.int64)
     other = np.r_[np.zeros(len(front), np.int64), np.ones(len(back), np.int64)]
-    for fn in (occluded_reference, occluded_fast):
+    for fn in (occluded_reference, occluded_exact, occluded_fast, BUFFER):
         assert fn(pts, EYE, D, theta_deg=5)[len(front):].all()
         assert not fn(pts, EYE, D, theta_deg=5, labels=same).any()
         assert fn(pts, EYE, D, theta_deg=5, labels=other)[len(front):].all()
-    with pytest.raises(ValueError, match="labels"):
-        occluded_fast(pts, EYE, D, theta_deg=5, labels=np.zeros(3, np.int64))
+    for fn in (occluded_fast, BUFFER):
+        with pytest.raises(ValueError, match="labels"):
+            fn(pts, EYE, D, theta_deg=5, labels=np.zeros(3, np.int64))
+
+
+@pytest.mark.parametrize("seed,theta_deg,gap_mm", [(0, 5.0, 0.0), (3, 2.0, 12.0)])
+def test_exact_decides_exactly_as_the_reference(seed, theta_deg, gap_mm):
+    """Candidate pairs only, the reference's arithmetic: the same answer point for point."""
+    rng = np.random.default_rng(seed)
+    pts, lab = _labelled_cloud(rng, 40000, voxel_mm=15.0)  # a coarse map: ~2400 points in the cone
+    m = visible_mask(pts, EYE, D, epsilon_deg=15)
+    S, L = pts[m], lab[m]
+    assert 800 < len(S) < 4000
+    for labels in (None, L):
+        ref = occluded_reference(S, EYE, D, theta_deg=theta_deg, gap_mm=gap_mm, labels=labels)
+        assert ref.any() and (~ref).any()
+        assert np.array_equal(occluded_exact(S, EYE, D, theta_deg=theta_deg, gap_mm=gap_mm, labels=labels), ref)
+        assert np.array_equal(occluded_fast(S, EYE, D, theta_deg=theta_deg, gap_mm=gap_mm, labels=labels,
+                                            exact_max_pairs=10**7), ref)
+    # too many candidate pairs: no answer, and occluded_fast falls back to the buffer
+    assert occluded_exact(S, EYE, D, theta_deg=theta_deg, gap_mm=gap_mm, max_pairs=len(S)) is None
+    assert (occluded_fast(S, EYE, D, theta_deg=theta_deg, gap_mm=gap_mm, exact_max_pairs=len(S))
+            == occluded_reference(S, EYE, D, theta_deg=theta_deg, gap_mm=gap_mm)).mean() >= 0.98
+
+
+def test_attended_points_is_the_cone_then_occlusion_then_weights():
+    rng = np.random.default_rng(4)
+    pts, lab = _labelled_cloud(rng, 8000, voxel_mm=15.0)  # ~1500 in the cone: the exact path
+    pts = np.r_[pts, [[np.nan, 0.0, 0.0]]]  # a NaN point is never visible
+    lab = np.r_[lab, -1]
+    w = attended_points(pts, EYE, D, epsilon_deg=15, theta_deg=2, sigma_deg=4, gap_mm=12.0, labels=lab)
+    vis = visible_mask(pts, EYE, D, epsilon_deg=15)
+    idx = np.flatnonzero(vis)
+    hidden = occluded_reference(pts[idx], EYE, D, theta_deg=2, gap_mm=12.0, labels=lab[idx])
+    want = np.zeros(len(pts), np.float32)
+    want[idx[~hidden]] = gaussian_weights(pts[idx[~hidden]], EYE, D, sigma_deg=4)
+    assert hidden.any() and np.array_equal(w, want)
 
 
 def test_weights_fall_with_angle_and_hidden_points_get_none():
