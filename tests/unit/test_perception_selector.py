@@ -19,12 +19,14 @@ def obs(sid: str, frontal: float, *, notes: tuple[str, ...] = (), quality: float
                            eye_corners_px=np.zeros((2, 2, 2)), frontalness_deg=frontal, notes=notes)
 
 
-def step(sel: CameraSelector, views: dict[str, float]) -> tuple[list[str], str | None, str]:
-    """One FrameSet the way the face stage drives the selector: first run, fallback, update."""
-    ran = sel.cameras_to_run(list(CAMS))
+def step(sel: CameraSelector, views: dict[str, float], *, available: tuple[str, ...] = CAMS,
+         t_ns: int | None = None) -> tuple[list[str], str | None, str]:
+    """One FrameSet the way the face stage drives the selector: first run, fallback, update
+    (``available``: the cameras with a frame in it; ``t_ns``: its time, for the selector's hold)."""
+    ran = sel.cameras_to_run(list(available), t_ns=t_ns)
     faces = {s: obs(s, views[s]) for s in ran if s in views}
     # The head pose predicts the other views exactly here (the face stage uses the rig).
-    extra = [s for s in sel.extra_cameras(faces, views, list(CAMS)) if s not in ran]
+    extra = [s for s in sel.extra_cameras(faces, views, list(available)) if s not in ran]
     ran += extra
     faces.update({s: obs(s, views[s]) for s in extra if s in views})
     chosen, reason = sel.update(faces, ran=ran)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from gazetable.service.perception.selector import CameraSelector
-from tests.unit.test_perception_selector import CAMS, obs
+from tests.unit.test_perception_selector import CAMS, step
 
 PERIOD_NS = 33_333_333
 
@@ -11,13 +11,7 @@ PERIOD_NS = 33_333_333
 def frameset(sel: CameraSelector, views: dict[str, float], available: tuple[str, ...],
              i: int) -> tuple[list[str], str | None, str]:
     """FrameSet ``i`` as the face stage drives the selector, with only ``available`` cameras' frames."""
-    ran = sel.cameras_to_run(list(available), t_ns=i * PERIOD_NS)
-    faces = {s: obs(s, views[s]) for s in ran if s in views}
-    extra = [s for s in sel.extra_cameras(faces, views, list(available)) if s not in ran]
-    ran += extra
-    faces.update({s: obs(s, views[s]) for s in extra if s in views})
-    chosen, reason = sel.update(faces, ran=ran)
-    return ran, chosen, reason
+    return step(sel, views, available=available, t_ns=i * PERIOD_NS)
 
 
 def test_late_tracked_frame_holds_then_resumes_tracking_on_one_camera():
