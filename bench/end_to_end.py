@@ -37,6 +37,7 @@ from typing import Any, Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import e2e_breakdown  # noqa: E402
 import e2e_demand  # noqa: E402  (bench/ is on the path: run as a script, or by soak.py)
 
 logger = logging.getLogger("bench.end_to_end")
@@ -139,6 +140,8 @@ class RunResult:
     thread_cpu_share: dict[str, float] = field(default_factory=dict)
     cores_needed: float = float("nan")  # CPU demand at the full 30 fps, whatever the load let us run
     sync: dict[str, Any] = field(default_factory=dict)
+    breakdown: dict[str, dict[str, float]] = field(default_factory=dict)  # ms per latency segment
+    map_age_ms: dict[str, float] = field(default_factory=dict)  # objects/map snapshot age seen by attention
 
 
 def _all_cameras_selector(sel: Any) -> Any:
@@ -172,7 +175,7 @@ def sensor_devices(session: Path, *, lead_s: float = 2.0, depth_cache: bool = Tr
 
 
 def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s: float, selector: bool = True,
-               depth_cache: bool = True, heavy_period_s: float | None = None,
+               depth_cache: bool = True, heavy_period_s: float | None = None, mapping_thread: bool = True,
                sample: Callable[[float], None] | None = None, sample_period_s: float = 1.0) -> RunResult:
     """Serve the looped replay of ``session`` for ``warmup_s + seconds``; measure the last ``seconds``.
 
@@ -214,17 +217,23 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
             bus = open_bus(cfg, store=store, inbox=inbox,
                            session_id=lambda: holder["d"].session_id if "d" in holder else None)
             daemon = make_daemon(cfg, devices=sensor_devices(session, depth_cache=depth_cache), store=store, before=before,
-                                 sinks=[BusStage(bus)], close_store=False)
+                                 sinks=[BusStage(bus)], close_store=False,
+                                 **({} if mapping_thread else {"mapping_stages": ()}))
             holder["d"] = daemon
             sub = Subscriber(endpoint, TableKeys("bench").attention, data / "recv.npy")  # after the bus listens
             sub.wait_ready()
             capture: dict[int, int] = {}  # t_ref_ns -> earliest Frame.t_ns of that FrameSet
+            stamps: dict[int, dict[str, int]] = {}  # t_ref_ns -> the context's monotonic stamps
+            map_age: list[float] = []
             done_ns: list[int] = []
 
             def on_frameset(ctx: Any) -> None:
                 fs = ctx.frameset
                 if fs.frames:
                     capture[fs.t_ref_ns] = min(f.t_ns for f in fs.frames.values())
+                    stamps[fs.t_ref_ns] = dict(ctx.stamps_ns)
+                    if "map_age_ms" in ctx.extras:
+                        map_age.append(float(ctx.extras["map_age_ms"]))
                 done_ns.append(time.monotonic_ns() if not fs.missing else -time.monotonic_ns())
             daemon.on_frameset = on_frameset
             marks: dict[str, Any] = {}
@@ -272,7 +281,13 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                 bus.close()
             store.close()
             rows = sub.stop() if sub is not None else np.zeros((0, 2), np.int64)
-        return _result(marks, done_ns, capture, rows, daemon)
+        res = _result(marks, done_ns, capture, rows, daemon)
+        res.breakdown = e2e_breakdown.breakdown(rows.tolist(), stamps, capture, window_ns=(marks["t0"], marks["t1"]),
+                                                stage_names=[s.name for s in daemon.pipeline.stages])
+        ages = np.asarray(map_age, float)
+        res.map_age_ms = ({"p50": float(np.percentile(ages, 50)), "p95": float(np.percentile(ages, 95))}
+                          if ages.size else {})
+        return res
 
 
 def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], rows: np.ndarray,
@@ -318,20 +333,6 @@ def load_average() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
-def report(label: str, r: RunResult) -> None:
-    print(f"[{label}] {r.seconds:.1f} s measured: {r.fps:.2f} framesets/s ({r.processed} processed, "
-          f"{r.complete} complete of {r.expected} expected), dropped {100 * r.dropped_share:.2f} %")
-    print(f"[{label}] latency capture->subscriber (n={r.received}): p50 {r.latency_ms['p50']:.1f} ms, "
-          f"p95 {r.latency_ms['p95']:.1f} ms, p99 {r.latency_ms['p99']:.1f} ms, max {r.latency_ms['max']:.1f} ms")
-    print(f"[{label}] process CPU {100 * r.process_cpu_share:.0f} % of one core (what the load left us); "
-          f"CPU demand at 30 fps {r.cores_needed:.2f} cores; synchronizer {r.sync}")
-    print(f"[{label}] CPU by thread (share of one core): "
-          + ", ".join(f"{k} {100 * v:.0f} %" for k, v in r.thread_cpu_share.items() if v >= 0.005))
-    for name, st in r.stages.items():
-        print(f"[{label}]   stage {name:<10} {st['cpu_ms_mean']:7.2f} ms CPU, {st['wall_ms_mean']:7.2f} ms wall "
-              f"per frameset ({100 * st['cpu_share']:5.1f} % core), errors {st['errors']}")
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="short runs (< 60 s on a warm cache)")
@@ -346,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
                          "quick 90, on only; 0 = skip)")
     ap.add_argument("--heavy-period-s", type=float, default=None,
                     help="objects/map update period (default: as gazetable wires it; 0 = every frameset)")
+    ap.add_argument("--mapping-baseline", action="store_true",
+                    help="also run with objects + map inline in the analysis thread (before the third thread)")
     ap.add_argument("--png-depth", action="store_true", help="decode depth PNGs every frame (no raw depth cache)")
     ap.add_argument("--subscribe", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--key", default=None, help=argparse.SUPPRESS)
@@ -368,13 +371,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"load average after the demand pass: {load_average()}")
     on = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
                     depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s)
-    report("selector on", on)
+    e2e_breakdown.report_run("selector on", on)
     print(f"load average after run: {load_average()}")
+    if a.mapping_baseline:
+        inline = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                            depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, mapping_thread=False)
+        e2e_breakdown.report_run("mapping inline", inline)
+        print(f"ratio mapping thread/inline: p95 latency {on.latency_ms['p95'] / max(1e-9, inline.latency_ms['p95']):.2f}x, "
+              f"fps {on.fps / max(1e-9, inline.fps):.2f}x; load average {load_average()}")
     off_fps = float("nan")
     if not a.no_baseline:
         off = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=False,
                          depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s)
-        report("selector off", off)
+        e2e_breakdown.report_run("selector off", off)
         off_fps = off.fps
         face_ratio = off.stages["face"]["cpu_ms_mean"] / max(1e-9, on.stages["face"]["cpu_ms_mean"])
         print(f"ratio selector on/off: fps {on.fps / max(1e-9, off.fps):.2f}x, face-stage CPU per frameset "

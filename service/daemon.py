@@ -12,7 +12,12 @@ The frame loop is two threads so two cores overlap its halves: ``stage-perceptio
 newest FrameSets from the synchronizer (older ones counted as superseded) and runs the stages up
 to ``split_after`` (face -> selector); ``stage-analysis`` runs the rest (gaze, objects ... bus)
 on the newest contexts handed over in a :class:`~gazetable.service.handoff.LatestSlot` (replaced
-ones counted). Both keep order. WATCHDOG is sent only while both threads come round their loops.
+ones counted). Both keep order. The 5 Hz objects and map stages (``mapping_stages``) run in a
+third thread, ``stage-mapping``, on the newest context the analysis thread offers it (after gaze,
+whose head position the map keeps out); it publishes an immutable :class:`MapSnapshot` that the
+analysis thread hands to attention (its age in ``ctx.extras["map_age_ms"]``), so their ~30-40 ms
+bursts no longer hold up the 30 Hz gaze path. WATCHDOG is sent only while every thread comes
+round its loop.
 """
 
 from __future__ import annotations
@@ -22,11 +27,14 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from types import FrameType
 from typing import Any, Literal
 
+import numpy as np
+
 from gazetable.core.rig import Rig, rig_to_dict
-from gazetable.core.types import SensorHealth
+from gazetable.core.types import SensorHealth, TableObject
 from gazetable.drivers.base import Device
 from gazetable.drivers.capture import CaptureThread
 from gazetable.service.config import Config
@@ -45,11 +53,23 @@ _HEALTH_PERIOD_S = 0.5
 # FrameSet: the gaze stage goes with the analysis half, which has the time.
 PERCEPTION_LAST_STAGE = "selector"
 _THREADS = ("perception", "analysis")
+# Stages of the third thread (when present): slow-moving table state, updated at their own period.
+MAPPING_STAGES = ("objects", "map")
 # One FrameSet of slack on each side of the perception thread: strictly-newest would drop a
-# FrameSet at every jitter past the period and at every 5 Hz burst of the analysis stages
-# (objects + map ~40 ms); one place more absorbs those for at most a period of latency each.
+# FrameSet at every jitter past the period (a slow face frame, a slow analysis one); one place
+# more absorbs those for at most a period of latency each.
 SYNC_BACKLOG = 1
 HANDOFF_DEPTH = 2
+
+
+@dataclass(frozen=True, slots=True)
+class MapSnapshot:
+    """What the mapping thread published last: objects and map points as of ``t_ref_ns``."""
+
+    t_ref_ns: int
+    objects: tuple[TableObject, ...]
+    map_points_mm: np.ndarray | None
+    published_ns: int  # time.monotonic_ns()
 
 
 class Daemon:
@@ -72,6 +92,8 @@ class Daemon:
         sync_backlog: FrameSets the perception thread may lag behind the newest before older
             ones are superseded (0: always the newest).
         handoff_depth: contexts kept between the threads (1: only the newest).
+        mapping_stages: names of the stages run in the ``stage-mapping`` thread (those present;
+            none: no third thread, they run in order in the analysis thread).
     """
 
     def __init__(self, config: Config, *, devices: Sequence[Device], stages: Sequence[Stage], store: Store | None,
@@ -79,7 +101,7 @@ class Daemon:
                  stall_s: float = 1.0, stop_timeout_s: float = 2.0, notifier: Notifier | None = None,
                  on_frameset: Callable[[FrameContext], None] | None = None, close_store: bool = True,
                  split_after: str | None = PERCEPTION_LAST_STAGE, sync_backlog: int = SYNC_BACKLOG,
-                 handoff_depth: int = HANDOFF_DEPTH) -> None:
+                 handoff_depth: int = HANDOFF_DEPTH, mapping_stages: Sequence[str] = MAPPING_STAGES) -> None:
         if not devices:
             raise ValueError("the daemon needs at least one device")
         self.config = config
@@ -91,10 +113,20 @@ class Daemon:
         fps = max((s.fps for d in config.devices for s in d.streams), default=30.0)
         self.synchronizer = Synchronizer(ids, period_ns=int(period_ns or 1e9 / fps))
         self.pipeline = Pipeline(stages, rig=self.rig)
-        self._perception_stages, self._analysis_stages = self.pipeline.split(split_after)
+        self._perception_stages, rest = self.pipeline.split(split_after)
+        mapping = set(mapping_stages)
+        self._mapping_stages = [st for st in rest if st.name in mapping]
+        # analysis: the stages before the first mapping stage, then (snapshot applied) the others
+        first = next((i for i, st in enumerate(rest) if st.name in mapping), len(rest))
+        self._analysis_pre = [st for st in rest[:first] if st.name not in mapping]
+        self._analysis_post = [st for st in rest[first:] if st.name not in mapping]
+        self._threads = _THREADS + (("mapping",) if self._mapping_stages else ())
         self._handoff: LatestSlot[FrameContext] = LatestSlot(depth=handoff_depth)
+        self._map_slot: LatestSlot[FrameContext] = LatestSlot(depth=1)  # the mapping thread wants the newest only
+        self._table_depth_ids = [sp.sensor_id for sp in self.rig.by_role("table_depth") if sp.sensor_id in ids]
+        self.snapshot: MapSnapshot | None = None  # replaced whole by the mapping thread (atomic under the GIL)
         self.sync_backlog = int(sync_backlog)
-        self._beats = Heartbeats(_THREADS, stale_s=1.0)
+        self._beats = Heartbeats(self._threads, stale_s=1.0)
         self._idle_wait_s = 0.1
         self.stall_s = stall_s
         self.stop_timeout_s = stop_timeout_s
@@ -133,10 +165,11 @@ class Daemon:
         # A thread is hung once it misses its loop for half the watchdog period (systemd's limit
         # is the whole period); idle waits are a third of that so an idle thread never looks hung.
         stale_s = self.notifier.watchdog_interval_s or 1.0
-        self._beats = Heartbeats(_THREADS, stale_s=stale_s)
+        self._beats = Heartbeats(self._threads, stale_s=stale_s)
         self._idle_wait_s = min(0.1, stale_s / 3.0)
+        bodies = (self._perception_body, self._analysis_body, self._mapping_body)
         self._loops = [threading.Thread(target=self._run_loop, args=(body,), name=f"stage-{name}", daemon=True)
-                       for name, body in zip(_THREADS, (self._perception_body, self._analysis_body))]
+                       for name, body in zip(self._threads, bodies)]
         for t in self._loops:
             t.start()
         for dev in self.devices:
@@ -255,13 +288,21 @@ class Daemon:
                         continue
                 ctx = self.pipeline.begin(fs, session_id=self.session_id, child_code=self.child_code,
                                           health=self.health())
+                ctx.stamps_ns.update(self.synchronizer.last_stamps_ns)
                 self.pipeline.run_stages(ctx, self._perception_stages)
                 self.perceived += 1
+                ctx.stamps_ns["perceived"] = time.monotonic_ns()
                 self._handoff.put(ctx)
         finally:
             self._handoff.close()
 
     def _analysis_body(self) -> None:
+        try:
+            self._analysis_loop()
+        finally:
+            self._map_slot.close()
+
+    def _analysis_loop(self) -> None:
         while True:
             ctx = self._handoff.take(self._idle_wait_s)
             self._beat("analysis")
@@ -269,8 +310,13 @@ class Daemon:
                 if self._handoff.closed or self._loop_stop.is_set():
                     break
                 continue
+            ctx.stamps_ns["analysis"] = time.monotonic_ns()
             ctx.session_id, ctx.child_code = self.session_id, self.child_code  # a session may have switched
-            self.pipeline.run_stages(ctx, self._analysis_stages)
+            self.pipeline.run_stages(ctx, self._analysis_pre)
+            if self._mapping_stages:
+                self._map_slot.put(ctx)  # read-only there: the mapping thread fills a context of its own
+                self._apply_snapshot(ctx)
+            self.pipeline.run_stages(ctx, self._analysis_post)
             self.framesets += 1
             self.complete_framesets += not ctx.frameset.missing
             if self.on_frameset is not None:
@@ -278,6 +324,38 @@ class Daemon:
                     self.on_frameset(ctx)
                 except Exception:  # noqa: BLE001 - an observer must not stop the loop
                     logger.exception("on_frameset callback failed")
+
+    def _apply_snapshot(self, ctx: FrameContext) -> None:
+        snap = self.snapshot
+        if snap is None:
+            return  # nothing mapped yet: attention falls back to the rig's static targets
+        t = ctx.frameset.t_ref_ns
+        # The tracker's verdict lags by the mapping thread's delay; a FrameSet without the table's
+        # depth frame (unit lost) makes every object not seen in it stale at once, as in line.
+        if any(sid not in ctx.frameset.frames for sid in self._table_depth_ids):
+            ctx.objects = [replace(o, stale=True) if o.kind == "object" and o.last_seen_ns < t else o
+                           for o in snap.objects]
+        else:
+            ctx.objects = list(snap.objects)
+        if snap.map_points_mm is not None:
+            ctx.extras["map_points_mm"] = snap.map_points_mm
+        ctx.extras["map_age_ms"] = (t - snap.t_ref_ns) / 1e6
+
+    def _mapping_body(self) -> None:
+        while True:
+            src = self._map_slot.take(self._idle_wait_s)
+            self._beat("mapping")
+            if src is None:
+                if self._map_slot.closed or self._loop_stop.is_set():
+                    break
+                continue
+            own = FrameContext(frameset=src.frameset, rig=src.rig, session_id=src.session_id,
+                               child_code=src.child_code, gaze=src.gaze, health=src.health)
+            self.pipeline.run_stages(own, self._mapping_stages)
+            pts = own.extras.get("map_points_mm")
+            self.snapshot = MapSnapshot(t_ref_ns=src.frameset.t_ref_ns, objects=tuple(own.objects),
+                                        map_points_mm=pts if isinstance(pts, np.ndarray) else None,
+                                        published_ns=time.monotonic_ns())
 
     # -- state ---------------------------------------------------------------------------------
     def health(self) -> dict[str, SensorHealth]:
@@ -291,14 +369,14 @@ class Daemon:
         return dict(self._health)
 
     def threads(self) -> list[Any]:
-        """The daemon's threads (capture threads and the two stage threads), for join checks."""
+        """The daemon's threads (capture threads and the stage threads), for join checks."""
         return [*self._captures, *self._loops]
 
     def status(self) -> dict[str, Any]:
         """A snapshot for the state queryable, the dashboard and benchmarks."""
         return {"table_id": self.config.table_id, "session_id": self.session_id, "framesets": self.framesets,
                 "complete_framesets": self.complete_framesets, "perceived": self.perceived,
-                "handoff": self._handoff.stats(), "loop_age_s": self._beats.ages_s(), "sync": self.synchronizer.stats(),
+                "handoff": self._handoff.stats(), "mapping_slot": self._map_slot.stats(), "loop_age_s": self._beats.ages_s(), "sync": self.synchronizer.stats(),
                 "stages": self.pipeline.stage_stats(), "health": {k: v.to_dict() for k, v in self.health().items()},
                 "store": None if self.store is None else self.store.writer_stats(),
                 "stopping": self._stop_requested.is_set(), "stop_reason": self.stop_reason}

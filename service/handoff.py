@@ -5,9 +5,9 @@ The frame loop runs in two threads (perception: face -> selector -> gaze; analys
 Between them sits :class:`LatestSlot`: the producer never waits, and a context the consumer
 had no time for is replaced by the newer one and counted (never dropped silently), so a
 consumer that falls behind works on fresh data and latency stays bounded. ``depth`` > 1 keeps
-the newest few instead of one: the analysis half has 5 Hz bursts (objects and map, ~40 ms) on
-an average of ~19 ms per FrameSet, and a second place absorbs a burst instead of dropping the
-FrameSet behind it, at the cost of at most one period of extra latency.
+the newest few instead of one: a second place absorbs a slow analysis FrameSet instead of
+dropping the one behind it, at the cost of at most one period of extra latency. The mapping
+thread (objects, map) is fed through a depth-1 slot: it only ever wants the newest FrameSet.
 
 :class:`Heartbeats` says whether every thread has come round its loop recently; the daemon
 sends systemd's WATCHDOG only then, so a stage hung in either thread silences it.

@@ -99,6 +99,7 @@ class Pipeline:
             st.cpu_ns += dc
             st.wall_ns += dw
             st.max_wall_ns = max(st.max_wall_ns, dw)
+            ctx.stamps_ns[stage.name] = time.monotonic_ns()
         return ctx
 
     def run(self, frameset: FrameSet, *, session_id: int | None = None, child_code: str | None = None,

@@ -33,6 +33,9 @@ class FrameContext:
     episodes: list[Episode] = field(default_factory=list)
     health: dict[str, SensorHealth] = field(default_factory=dict)
     extras: dict[str, Any] = field(default_factory=dict)
+    # time.monotonic_ns() where the FrameSet went (synchronizer, threads, end of each stage): the
+    # latency breakdown of bench/end_to_end.py; a dict store per step costs well under 1 us
+    stamps_ns: dict[str, int] = field(default_factory=dict)
 
 
 class Stage(Protocol):

@@ -48,6 +48,7 @@ class _Sensor:
     missing: int = 0
     period_ns: float = 0.0  # the sensor's own frame interval (EMA), for "no closer frame can come"
     skew_ns: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_SKEW_HISTORY))
+    arrive_ns: collections.deque = field(default_factory=collections.deque)  # host time of each buffered frame
 
 
 class Synchronizer:
@@ -82,7 +83,8 @@ class Synchronizer:
         if self.reference_sensor not in self.sensor_ids:
             raise ValueError(f"reference sensor {self.reference_sensor!r} not in {self.sensor_ids}")
         streams = dict(streams or {})
-        self._s = {sid: _Sensor(streams.get(sid), collections.deque(maxlen=buffer_len)) for sid in self.sensor_ids}
+        self._s = {sid: _Sensor(streams.get(sid), collections.deque(maxlen=buffer_len),
+                                arrive_ns=collections.deque(maxlen=buffer_len)) for sid in self.sensor_ids}
         for sid, st in self._s.items():
             st.period_ns = 1e9 / st.info.fps if st.info is not None and st.info.fps > 0 else float(self.period_ns)
         self._cv = threading.Condition()
@@ -94,7 +96,11 @@ class Synchronizer:
         self._complete = 0
         self._skipped = 0
         self._superseded = 0
-        self._pending: collections.deque[FrameSet] = collections.deque()  # decided, not yet handed out
+        # decided, not yet handed out: (FrameSet, host time its last frame arrived, host time it was built)
+        self._pending: collections.deque[tuple[FrameSet, int, int]] = collections.deque()
+        self._complete_ns = 0  # of the FrameSet _emit built last
+        # host times of the FrameSet next_latest handed out last (one consumer reads them right after)
+        self.last_stamps_ns: dict[str, int] = {}
         self._unknown = 0
 
     # -- producer side -------------------------------------------------------------------
@@ -122,6 +128,7 @@ class Synchronizer:
             dropped = int(len(s.buf) == s.buf.maxlen)
             s.overflow += dropped
             s.buf.append(frame)
+            s.arrive_ns.append(time.monotonic_ns())  # same maxlen as buf: the two stay aligned
             s.last_t_ns = frame.t_ns
             self._newest_ns = max(self._newest_ns, frame.t_ns)
             self._cv.notify_all()
@@ -186,6 +193,7 @@ class Synchronizer:
         t_ref = self._t_ref
         frames: dict[str, Frame] = {}
         missing = []
+        complete_ns = 0
         for sid, s in self._s.items():
             best = None
             if s.buf:
@@ -198,10 +206,13 @@ class Synchronizer:
                 s.missing += 1
                 while s.buf and s.buf[0].t_ns < t_ref - self.tolerance_ns:
                     s.buf.popleft()
+                    s.arrive_ns.popleft()
                 continue
             f = s.buf[best]
+            complete_ns = max(complete_ns, s.arrive_ns[best])
             for _ in range(best + 1):  # a frame serves one FrameSet; older ones are stale
                 s.buf.popleft()
+                s.arrive_ns.popleft()
             frames[sid] = f
             s.used += 1
             s.skew_ns.append(f.t_ns - t_ref)
@@ -209,6 +220,7 @@ class Synchronizer:
         self._seq += 1
         self._emitted += 1
         self._complete += not missing
+        self._complete_ns = complete_ns
         self._t_ref = self._snap(t_ref + self.period_ns)
         return fs
 
@@ -259,18 +271,21 @@ class Synchronizer:
                 first = self.next(timeout_s)  # the condition's lock is re-entrant; its wait releases it
                 if first is None:
                     return None
-                self._pending.append(first)
+                self._pending.append((first, self._complete_ns, time.monotonic_ns()))
             while True:
                 self._skip_stale()
                 # only ticks the buffered frames decide: in an outage the host clock would
                 # otherwise drain empty ticks up to now in one call
                 if not self._decided_by_data():
                     break
-                self._pending.append(self._emit())
+                fs = self._emit()
+                self._pending.append((fs, self._complete_ns, time.monotonic_ns()))
             while len(self._pending) > 1 + max(0, backlog):
                 self._pending.popleft()
                 self._superseded += 1
-            return self._pending.popleft()
+            fs, complete_ns, built_ns = self._pending.popleft()
+            self.last_stamps_ns = {"complete": complete_ns, "built": built_ns, "taken": time.monotonic_ns()}
+            return fs
 
     # -- statistics ----------------------------------------------------------------------
     def stats(self) -> dict[str, Any]:

@@ -19,7 +19,7 @@ from gazetable.core.rig import Rig
 from gazetable.drivers.base import Device
 from gazetable.drivers.replay import ReplayDevice
 from gazetable.service.config import Config, DeviceConfig
-from gazetable.service.daemon import Daemon
+from gazetable.service.daemon import MAPPING_STAGES, Daemon
 from gazetable.service.pipeline import StoreStage
 from gazetable.service.stage import Stage
 from gazetable.service.store import Store, open_store
@@ -110,6 +110,7 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
     # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
+    # The daemon runs these two in its stage-mapping thread (service/daemon.py MAPPING_STAGES).
     return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapStage(period_s=HEAVY_PERIOD_S),
             AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
@@ -126,8 +127,12 @@ def build_stages(config: Config, *, rig: Rig, store: Store | None, before: Seque
 
 def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, store: Store | None = None,
                 before: Sequence[Stage] = (), sinks: Sequence[Stage] = (), open_db: bool = True,
-                close_store: bool = True) -> Daemon:
-    """A daemon wired from ``config``: its rig, devices, stages and the data directory's store."""
+                close_store: bool = True, mapping_stages: Sequence[str] = MAPPING_STAGES) -> Daemon:
+    """A daemon wired from ``config``: its rig, devices, stages and the data directory's store.
+
+    ``mapping_stages``: the stages of the daemon's third thread (``()``: all in the analysis thread,
+    the benchmarks' baseline).
+    """
     rig = config.load_rig()
     owns_store = store is None and open_db
     if owns_store:
@@ -137,7 +142,7 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
         ids = sensor_ids_for(config, devs, rig)
         stages = build_stages(config, rig=rig, store=store, before=before, sinks=sinks)
         return Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
-                      close_store=close_store)
+                      close_store=close_store, mapping_stages=mapping_stages)
     except BaseException:
         if owns_store and store is not None:
             store.close()

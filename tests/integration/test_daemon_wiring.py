@@ -102,7 +102,11 @@ def test_full_pipeline_wiring_runs_without_stage_errors(five_sensor_session, tmp
     # As-fast-as-possible replay outruns the face model, so the synchronizer skips ticks (counted).
     # The perception thread's stages ran on every FrameSet it took, the analysis thread's on every
     # context not replaced in the handoff between them (counted too).
-    perception = ("face", "selector")
+    # The mapping thread's stages ran on every context offered to it and not replaced by a newer one.
+    perception, mapping = ("face", "selector"), ("objects", "map")
     assert all(v["calls"] == daemon.perceived for k, v in st.items() if k in perception)
-    assert all(v["calls"] == daemon.framesets for k, v in st.items() if k not in perception)
+    assert all(v["calls"] == daemon.framesets for k, v in st.items() if k not in perception + mapping)
+    slot = daemon.status()["mapping_slot"]
+    assert slot["put"] == daemon.framesets and slot["pending"] == 0
+    assert all(v["calls"] == slot["put"] - slot["replaced"] >= 1 for k, v in st.items() if k in mapping)
     assert daemon.perceived == daemon.framesets + daemon.status()["handoff"]["replaced"] and daemon.framesets >= 10

@@ -1,0 +1,165 @@
+"""The third stage thread: objects + map in ``stage-mapping``, their snapshot handed to attention.
+
+Real synchronizer, capture threads and synthetic FaultDevice frames; the stages are probes that
+record what they saw (and sleep or block), as in test_daemon_threads.py.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+
+from gazetable.core.types import Frame, FrameSet, TableObject
+from gazetable.drivers.base import StreamInfo
+from gazetable.drivers.fault import FaultDevice
+from gazetable.service.config import Config
+from gazetable.service.daemon import Daemon, MapSnapshot
+from gazetable.service.sdnotify import Notifier
+from gazetable.service.stage import FrameContext
+
+PERIOD_NS = 33_333_333
+STREAMS = [StreamInfo("face_centre", "face_cam", 64, 48, 30.0),
+           StreamInfo("oak_table", "table_depth", 64, 48, 30.0, True)]
+
+
+class Probe:
+    """Records the FrameSets (and threads) it saw; ``objects``/``map`` probes fill what those stages do."""
+
+    def __init__(self, name: str, *, sleep_s: float = 0.0) -> None:
+        self.name = name
+        self.sleep_s = sleep_s
+        self.seqs: list[int] = []
+        self.threads: set[str] = set()
+        self.seen: list[tuple[int, list[str], object, object, int]] = []
+        self.hang, self.release, self.hung = threading.Event(), threading.Event(), threading.Event()
+
+    def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        self.seqs.append(frameset.seq)
+        self.threads.add(threading.current_thread().name)
+        if self.name == "objects":
+            ctx.objects = [TableObject(f"obj{frameset.seq}", "cup", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0),
+                                       (0.5, 0.5), 60.0, frameset.t_ref_ns)]
+        elif self.name == "map":
+            ctx.extras["map_points_mm"] = np.full((4, 3), float(frameset.seq))
+        elif self.name == "attention":
+            self.seen.append((frameset.seq, [o.object_id for o in ctx.objects], ctx.extras.get("map_points_mm"),
+                              ctx.extras.get("map_age_ms"), frameset.t_ref_ns - ctx.objects[0].last_seen_ns
+                              if ctx.objects else 0))
+        if self.sleep_s:
+            time.sleep(self.sleep_s)
+        if self.hang.is_set():
+            self.hung.set()
+            self.release.wait(30)
+
+    def close(self) -> None:
+        self.release.set()
+
+
+def _daemon(tmp_path, stages, **kw) -> Daemon:
+    devices = [FaultDevice(streams=[s], realtime=True, device_id=f"synthetic:{s.sensor_id}", seed=i)
+               for i, s in enumerate(STREAMS)]
+    return Daemon(Config(data_dir=tmp_path / "d"), devices=devices, stages=stages, store=None,
+                  sensor_ids=[s.sensor_id for s in STREAMS], period_ns=PERIOD_NS, **kw)
+
+
+def _stages(*, map_sleep_s: float = 0.0) -> dict[str, Probe]:
+    return {n: Probe(n, sleep_s=map_sleep_s if n == "map" else 0.0)
+            for n in ("selector", "gaze", "objects", "map", "attention")}
+
+
+def test_mapping_stages_run_in_their_own_thread_and_attention_gets_their_snapshot(tmp_path):
+    p = _stages(map_sleep_s=0.15)  # a mapping burst far longer than a period
+    daemon = _daemon(tmp_path, list(p.values()))
+    daemon.run(duration_s=2.0)
+    st = daemon.status()
+    assert p["objects"].threads == p["map"].threads == {"stage-mapping"}
+    assert p["gaze"].threads == p["attention"].threads == {"stage-analysis"}
+    # the analysis thread never waited for the bursts: it ran on far more FrameSets than mapping did
+    slot = st["mapping_slot"]
+    assert slot["put"] == st["framesets"] == len(p["attention"].seqs)
+    assert len(p["map"].seqs) == slot["put"] - slot["replaced"] and slot["replaced"] > 0
+    assert p["objects"].seqs == p["map"].seqs == sorted(set(p["map"].seqs))
+    mapped = set(p["map"].seqs)
+    with_snap = [s for s in p["attention"].seen if s[1]]
+    assert with_snap and len(with_snap) > len(mapped)  # one snapshot serves several FrameSets
+    for seq, ids, pts, age_ms, behind_ns in with_snap:
+        src = int(ids[0][3:])  # the FrameSet the snapshot was mapped from
+        assert src in mapped and src <= seq and pts is not None and np.all(pts == src)
+        assert age_ms == behind_ns / 1e6 and behind_ns >= 0  # its age: FrameSet time since it was mapped
+    assert not [t for t in daemon.threads() if t.is_alive()]
+
+
+def test_without_mapping_stages_there_is_no_third_thread(tmp_path):
+    p = {n: Probe(n) for n in ("selector", "attention")}
+    daemon = _daemon(tmp_path, list(p.values()))
+    daemon.run(duration_s=0.8)
+    assert [t.name for t in daemon._loops] == ["stage-perception", "stage-analysis"]
+    assert daemon.status()["mapping_slot"]["put"] == 0 and daemon.framesets > 0
+
+
+def test_a_hang_in_the_mapping_thread_stops_the_watchdog(tmp_path, monkeypatch):
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")
+    p = _stages()
+    daemon = _daemon(tmp_path, list(p.values()), notifier=Notifier(socket_path=path))
+
+    def pings(seconds: float) -> int:
+        n, end = 0, time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            sock.settimeout(left)
+            try:
+                n += sock.recv(4096) == b"WATCHDOG=1"
+            except socket.timeout:
+                break
+        return n
+    stage = p["objects"]
+    try:
+        daemon.start()
+        assert pings(1.5) >= 3
+        stage.hang.set()
+        assert stage.hung.wait(5)
+        pings(0.3)
+        n_before = len(p["attention"].seqs)
+        assert pings(1.5) == 0  # analysis keeps looping on the old snapshot, yet systemd hears nothing
+        assert len(p["attention"].seqs) > n_before
+        stage.hang.clear()
+        stage.release.set()
+        assert pings(1.5) >= 3
+    finally:
+        stage.release.set()
+        daemon.stop()
+        sock.close()
+    assert not [t for t in daemon.threads() if t.is_alive()]
+
+
+def _ctx(daemon: Daemon, seq: int, *, with_table: bool) -> FrameContext:
+    img = np.zeros((48, 64, 3), np.uint8)
+    t = 1_000_000_000 + seq * PERIOD_NS
+    frames = {"face_centre": Frame("face_centre", seq, t, img)}
+    if with_table:
+        frames["oak_table"] = Frame("oak_table", seq, t, img, np.zeros((48, 64), np.uint16))
+    fs = FrameSet(seq, t, frames, () if with_table else ("oak_table",))
+    return FrameContext(frameset=fs, rig=daemon.rig)
+
+
+def test_objects_of_the_snapshot_are_stale_while_the_table_depth_unit_is_missing(tmp_path):
+    daemon = _daemon(tmp_path, list(_stages().values()))
+    seen_ns = 1_000_000_000 + 10 * PERIOD_NS
+    obj = TableObject("obj1", "cup", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0), (0.5, 0.5), 60.0, seen_ns)
+    robot = TableObject("robot", "robot", (0.0, 300.0, 0.0), (100.0, 100.0, 100.0), (0.5, 0.5), 100.0, seen_ns,
+                        "robot")
+    daemon.snapshot = MapSnapshot(t_ref_ns=seen_ns, objects=(obj, robot), map_points_mm=np.zeros((2, 3)),
+                                  published_ns=time.monotonic_ns())
+    ok = _ctx(daemon, 11, with_table=True)
+    daemon._apply_snapshot(ok)  # the mapping thread is a frame behind: the tracker's verdict stands
+    assert [o.stale for o in ok.objects] == [False, False] and ok.extras["map_age_ms"] > 0
+    lost = _ctx(daemon, 12, with_table=False)
+    daemon._apply_snapshot(lost)  # unit lost: frozen where last seen, flagged stale (static targets not)
+    assert [(o.object_id, o.centroid_mm, o.stale) for o in lost.objects] == [
+        ("obj1", obj.centroid_mm, True), ("robot", robot.centroid_mm, False)]
+    assert daemon.snapshot.objects[0].stale is False  # the snapshot itself is never changed
