@@ -7,38 +7,31 @@ record what they saw (and sleep or block), as in test_daemon_threads.py.
 from __future__ import annotations
 
 import socket
-import threading
 import time
 
 import numpy as np
 
 from gazetable.core.types import Frame, FrameSet, TableObject
 from gazetable.drivers.base import StreamInfo
-from gazetable.drivers.fault import FaultDevice
-from gazetable.service.config import Config
 from gazetable.service.daemon import Daemon, MapSnapshot
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext
+from tests.unit import test_daemon_threads as threads
 
 PERIOD_NS = 33_333_333
 STREAMS = [StreamInfo("face_centre", "face_cam", 64, 48, 30.0),
            StreamInfo("oak_table", "table_depth", 64, 48, 30.0, True)]
 
 
-class Probe:
-    """Records the FrameSets (and threads) it saw; ``objects``/``map`` probes fill what those stages do."""
+class Probe(threads.Probe):
+    """The two-thread tests' probe; ``objects``/``map`` probes also fill what those stages do, and
+    ``attention`` records the snapshot it was handed."""
 
     def __init__(self, name: str, *, sleep_s: float = 0.0) -> None:
-        self.name = name
-        self.sleep_s = sleep_s
-        self.seqs: list[int] = []
-        self.threads: set[str] = set()
+        super().__init__(name, sleep_s=sleep_s)
         self.seen: list[tuple[int, list[str], object, object, int]] = []
-        self.hang, self.release, self.hung = threading.Event(), threading.Event(), threading.Event()
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
-        self.seqs.append(frameset.seq)
-        self.threads.add(threading.current_thread().name)
         if self.name == "objects":
             ctx.objects = [TableObject(f"obj{frameset.seq}", "cup", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0),
                                        (0.5, 0.5), 60.0, frameset.t_ref_ns)]
@@ -48,21 +41,11 @@ class Probe:
             self.seen.append((frameset.seq, [o.object_id for o in ctx.objects], ctx.extras.get("map_points_mm"),
                               ctx.extras.get("map_age_ms"), frameset.t_ref_ns - ctx.objects[0].last_seen_ns
                               if ctx.objects else 0))
-        if self.sleep_s:
-            time.sleep(self.sleep_s)
-        if self.hang.is_set():
-            self.hung.set()
-            self.release.wait(30)
-
-    def close(self) -> None:
-        self.release.set()
+        super().process(frameset, ctx)  # records, then sleeps or blocks as asked
 
 
 def _daemon(tmp_path, stages, **kw) -> Daemon:
-    devices = [FaultDevice(streams=[s], realtime=True, device_id=f"synthetic:{s.sensor_id}", seed=i)
-               for i, s in enumerate(STREAMS)]
-    return Daemon(Config(data_dir=tmp_path / "d"), devices=devices, stages=stages, store=None,
-                  sensor_ids=[s.sensor_id for s in STREAMS], period_ns=PERIOD_NS, **kw)
+    return threads._daemon(tmp_path, stages, streams=STREAMS, **kw)
 
 
 def _stages(*, map_sleep_s: float = 0.0) -> dict[str, Probe]:

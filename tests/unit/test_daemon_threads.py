@@ -126,11 +126,12 @@ class Probe:
         self.release.set()
 
 
-def _daemon(tmp_path, stages, **kw) -> Daemon:
+def _daemon(tmp_path, stages, *, streams: list[StreamInfo] = STREAMS, **kw) -> Daemon:
+    """A daemon on synthetic realtime FaultDevices, one per stream, with ``stages`` and no store."""
     devices = [FaultDevice(streams=[s], realtime=True, device_id=f"synthetic:{s.sensor_id}", seed=i)
-               for i, s in enumerate(STREAMS)]
+               for i, s in enumerate(streams)]
     return Daemon(Config(data_dir=tmp_path / "d"), devices=devices, stages=stages, store=None,
-                  sensor_ids=[s.sensor_id for s in STREAMS], period_ns=PERIOD_NS, **kw)
+                  sensor_ids=[s.sensor_id for s in streams], period_ns=PERIOD_NS, **kw)
 
 
 def test_two_threads_keep_order_and_count_every_drop(tmp_path):
