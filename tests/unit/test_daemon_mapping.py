@@ -6,7 +6,6 @@ record what they saw (and sleep or block), as in test_daemon_threads.py.
 
 from __future__ import annotations
 
-import socket
 import time
 
 import numpy as np
@@ -84,35 +83,23 @@ def test_without_mapping_stages_there_is_no_third_thread(tmp_path):
 
 
 def test_a_hang_in_the_mapping_thread_stops_the_watchdog(tmp_path, monkeypatch):
-    path = str(tmp_path / "notify.sock")
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(path)
-    monkeypatch.setenv("WATCHDOG_USEC", "200000")
+    sock, path = threads.notify_socket(tmp_path, monkeypatch)
     p = _stages()
     daemon = _daemon(tmp_path, list(p.values()), notifier=Notifier(socket_path=path))
 
-    def pings(seconds: float) -> int:
-        n, end = 0, time.monotonic() + seconds
-        while (left := end - time.monotonic()) > 0:
-            sock.settimeout(left)
-            try:
-                n += sock.recv(4096) == b"WATCHDOG=1"
-            except socket.timeout:
-                break
-        return n
     stage = p["objects"]
     try:
         daemon.start()
-        assert pings(1.5) >= 3
+        assert threads.watchdog_pings(sock, 1.5) >= 3
         stage.hang.set()
         assert stage.hung.wait(5)
-        pings(0.3)
+        threads.watchdog_pings(sock, 0.3)
         n_before = len(p["attention"].seqs)
-        assert pings(1.5) == 0  # analysis keeps looping on the old snapshot, yet systemd hears nothing
+        assert threads.watchdog_pings(sock, 1.5) == 0  # analysis keeps looping on the old snapshot, yet systemd hears nothing
         assert len(p["attention"].seqs) > n_before
         stage.hang.clear()
         stage.release.set()
-        assert pings(1.5) >= 3
+        assert threads.watchdog_pings(sock, 1.5) >= 3
     finally:
         stage.release.set()
         daemon.stop()

@@ -155,38 +155,48 @@ def test_two_threads_keep_order_and_count_every_drop(tmp_path):
     assert not [t for t in daemon.threads() if t.is_alive()]
 
 
-@pytest.mark.parametrize("half", ["selector", "attention"])
-def test_a_hang_in_either_thread_stops_the_watchdog(tmp_path, monkeypatch, half):
+def notify_socket(tmp_path, monkeypatch) -> tuple[socket.socket, str]:
+    """A real unix datagram socket standing in for systemd's notify socket, WATCHDOG_USEC 0.2 s
+    (a ping every 0.1 s); returns the socket and its path for ``Notifier(socket_path=...)``."""
     path = str(tmp_path / "notify.sock")
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(path)
-    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a ping every 0.1 s
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")
+    return sock, path
+
+
+def watchdog_pings(sock: socket.socket, seconds: float) -> int:
+    """WATCHDOG=1 datagrams received on ``sock`` within ``seconds``."""
+    n, end = 0, time.monotonic() + seconds
+    while (left := end - time.monotonic()) > 0:
+        sock.settimeout(left)
+        try:
+            n += sock.recv(4096) == b"WATCHDOG=1"
+        except socket.timeout:
+            break
+    return n
+
+
+@pytest.mark.parametrize("half", ["selector", "attention"])
+def test_a_hang_in_either_thread_stops_the_watchdog(tmp_path, monkeypatch, half):
+    sock, path = notify_socket(tmp_path, monkeypatch)
     probes = {"selector": Probe("selector"), "attention": Probe("attention")}
     daemon = _daemon(tmp_path, list(probes.values()), notifier=Notifier(socket_path=path))
 
-    def pings(seconds: float) -> int:
-        n, end = 0, time.monotonic() + seconds
-        while (left := end - time.monotonic()) > 0:
-            sock.settimeout(left)
-            try:
-                n += sock.recv(4096) == b"WATCHDOG=1"
-            except socket.timeout:
-                break
-        return n
     stage = probes[half]
     try:
         daemon.start()
-        assert pings(1.5) >= 3
+        assert watchdog_pings(sock, 1.5) >= 3
         stage.hang.set()
         assert stage.hung.wait(5)
-        pings(0.3)  # a ping sent just before the stage blocked may still be queued
-        assert pings(1.5) == 0  # the other thread keeps looping, yet systemd hears nothing
+        watchdog_pings(sock, 0.3)  # a ping sent just before the stage blocked may still be queued
+        assert watchdog_pings(sock, 1.5) == 0  # the other thread keeps looping, yet systemd hears nothing
         other = probes["attention" if half == "selector" else "selector"]
         if half == "attention":  # the perception thread ran on meanwhile, its results replaced
             assert len(other.seqs) > len(stage.seqs)
         stage.hang.clear()
         stage.release.set()
-        assert pings(1.5) >= 3  # released: pings again
+        assert watchdog_pings(sock, 1.5) >= 3  # released: pings again
     finally:
         stage.release.set()
         daemon.stop()
