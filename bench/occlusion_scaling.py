@@ -6,8 +6,10 @@ needed for N); ``--raw`` uses the raw random points instead. The reference is O(
 independent, so beyond ``--ref-full`` points it is run on a random subset of rows against the
 whole S and its time scaled by N / rows (said in the output). Agreement is on those rows, at
 200k too (rows only, not timed). ``path`` says which method ``occluded_fast`` took: the exact
-candidate-pair version (few pairs) or the envelope buffer. Times are this thread's CPU (OpenCV on
-one thread), best of the repeats, with the wall time and the load average beside them.
+candidate-pair version (few pairs) or the envelope buffer (occlusion_buffer.py: per-point passes
+in 16k-point chunks, a uint16 chamfer pyramid, workspace arrays reused between calls). Times are
+this thread's CPU (OpenCV on one thread), best of the repeats, with the wall time and the load
+average beside them; ``first`` is the first call at that N (it grows the workspace: page faults).
 Goal: 200k points <= 5 ms; >= 100x the reference at 20k; agreement >= 99%.
 """
 
@@ -100,11 +102,14 @@ def main() -> None:
     agreements = []
     for n in (1000, 5000, 20000, 200000):
         S = cloud(rng, n, voxel_mm=0.0 if a.raw else 4.0)
+        t_first = time.thread_time()
+        occluded_fast(S, EYE, D, theta_deg=a.theta_deg)
+        t_first = time.thread_time() - t_first
         tf, fast = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
         tw = time_wall(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
         exact = n <= 6000 and occluded_exact(S, EYE, D, theta_deg=a.theta_deg, max_pairs=_EXACT_MAX_PAIRS) is not None
-        line = (f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU ({tw * 1e3:.2f} wall, load {os.getloadavg()[0]:.1f}, "
-                f"{'exact' if exact else 'buffer'})  hidden {np.mean(fast):.3f}")
+        line = (f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU ({tw * 1e3:.2f} wall, first {t_first * 1e3:.2f}, load "
+                f"{os.getloadavg()[0]:.1f}, {'exact' if exact else 'buffer'})  hidden {np.mean(fast):.3f}")
         if n <= ref_full:
             tr, ref = time_best(lambda: occluded_reference(S, EYE, D, theta_deg=a.theta_deg), 1)
             agree = float(np.mean(ref == fast))

@@ -1,225 +1,218 @@
 """Lower envelope of occluder cones on an orthographic grid across the sightline (for visibility.py).
 
-:func:`occluded_buffer` is the whole buffer test of ``visibility.occluded_fast``: coordinates in
-chunks that stay in cache (cv2.transform, then planar float32 columns), the splat below, the
-envelope, a bilinear read back (cv2.remap with separate x and y maps) and the comparison.
-
 For occluders s with depth a(s) along d and offset w(s) across it, the envelope is
 F(c) = min_s a(s) + |c - w(s)| / tan(theta); a point q is hidden when F(w(q)) < a(q).
-Built in two levels so the cost does not grow with the cone's reach in cells:
-- fine: exact cone values at the 4 cell centres around each point (np.minimum.at), then a few
-  5x5 chamfer min-plus passes (cv2.erode with flat ring kernels + a constant per ring);
-- coarse (every k-th fine centre): sampled from the fine buffer, chamfer-propagated over the whole
-  reach at 1/k^2 of the cells, brought back by a cone upper bound min_j C_j + |c - c_j| / tan
-  (never below the true envelope, unlike bilinear interpolation, which cuts the ridges between
-  cones and hides points that are visible).
-Every buffer value is a path length >= the straight distance, so errors are misses near cone
-edges, second order in the cell size.
+:func:`cone_envelope` builds it from points in continuous cell coordinates:
+- splat: the exact cone value of each point at the 4 cell centres around it (np.minimum.at),
+  so a point's own cone, read back bilinearly, never drops below its own a (cones are convex);
+- quantised to uint16 (``unit`` a-mm per code, a few hundredths of a mm): a chamfer pass in
+  numpy's uint16 min/add runs ~2.5x faster than with float32 cv2.erode (6x float32 numpy);
+- a pyramid of 5x5 chamfer min-plus passes (flat, contiguous shifted slices): a few passes
+  at the fine level, the long reach at levels of 1/k the cells, each level's centres written
+  back into the finer one and spread by two more passes (5x5 steps of <= 2 cells are exact
+  Euclidean distances). Costs are rounded up, so every value is a path length >= the straight
+  distance: errors are misses near cone edges, never a point hidden by too short a path.
+Arrays come from a per-thread :class:`Workspace`: the stage calls this every frame, and fresh
+multi-megabyte temporaries cost ~1100-3500 page faults (0.7-2.3 ms of system time) a call at 200k points.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+import threading
 
-import cv2
 import numpy as np
 
 logger = logging.getLogger(__name__)
 
-FAR = np.float32(1e9)  # "no occluder" in a buffer
-MAX_CELLS = 768  # per side of the buffer: bounds memory and time for wide cones
-MAX_REACH_CELLS = 256  # bounds the coarse chamfer passes; beyond it the cell grows
-_ROW = 1024  # points per row of the remap maps (remap takes < 32767 per side)
-FINE_ITERS = 4  # fine 5x5 chamfer passes (2 cells each) before the coarse level takes over
-_CHUNK = 16384  # points per coordinate chunk: its (n, 3) float64 transform output stays in L2
-_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
-_SQUARE = np.ones((3, 3), np.uint8)
-# knight moves make it a 5x5 chamfer: within ~2 % of Euclidean instead of 8 % (octagonal)
-_KNIGHT = np.array([[0, 1, 0, 1, 0], [1, 0, 0, 0, 1], [0, 0, 0, 0, 0], [1, 0, 0, 0, 1], [0, 1, 0, 1, 0]], np.uint8)
+FAR_CODE = 65535  # uint16 ceiling; the "no occluder" code sits below it by the largest step cost
+BORDER = 2  # cells of "no occluder" around every grid: the 5x5 passes read 2 cells out
+PYRAMID_K = 4  # cells per coarse cell and axis
+TOP_REACH = 6  # a level whose reach is at most this many cells is chamfered to convergence
+PASSES_BEFORE = 3  # fine passes before a level's centres are sampled (accuracy of the samples)
+PASSES_AFTER = 2  # passes after the coarse centres come back (spreads them over <= 2 cells)
+_SPLAT_FAR = np.float32(1e9)
+CHUNK = 16384  # points per chunk of the per-point passes: a dozen float32 temporaries fit in L2
 
 
-def _chamfer(F: np.ndarray, step: float, iters: int) -> None:
-    """In place: ``iters`` 5x5 chamfer min-plus passes with an axis step of ``step`` (a-units)."""
-    e = np.empty_like(F)
-    costs = ((_KNIGHT, np.float32(step * math.sqrt(5.0))), (_SQUARE, np.float32(step * math.sqrt(2.0))),
-             (_CROSS, np.float32(step)))
-    for it in range(iters):
-        prev = F.copy() if it % 8 == 7 else None
-        for kernel, cost in costs:
-            # numpy for the add: cv2.add with a scalar costs ~1 ms per call here
-            cv2.erode(F, kernel, dst=e, borderType=cv2.BORDER_CONSTANT, borderValue=float(FAR))
-            e += cost
-            np.minimum(F, e, out=F)
-        if prev is not None and np.array_equal(prev, F):  # converged early (short depth range)
-            return
+class Workspace:
+    """Named arrays reused between calls (grown by 25 % when too small); one per thread."""
+
+    def __init__(self) -> None:
+        self._arrays: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape: int | tuple[int, ...], dtype: type | np.dtype) -> np.ndarray:
+        dims = (shape,) if isinstance(shape, int) else tuple(shape)
+        size = math.prod(dims)
+        dt = np.dtype(dtype)
+        arr = self._arrays.get(name)
+        if arr is None or arr.dtype != dt or arr.size < size:
+            arr = np.empty(max(size + size // 4, 16), dt)
+            self._arrays[name] = arr
+        return arr[:size].reshape(dims)
 
 
-def _min_cone_upsample(F: np.ndarray, C: np.ndarray, k: int, step: float) -> None:
-    """In place: F = min(F, min over the 4 coarse centres around of C_j + dist) (coarse j at fine
-    j*k). Written into two preallocated blocks: no full-size temporaries per corner."""
-    R, Q = C.shape
-    r, q = min(F.shape[0], (R - 1) * k), min(F.shape[1], (Q - 1) * k)
-    t = np.arange(k, dtype=np.float32)
-    up = np.empty((R - 1, k, Q - 1, k), np.float32)
-    tmp = np.empty_like(up)
-    for n_corner, (di, dj) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
-        dist = np.sqrt((t[:, None] - di * k) ** 2 + (t[None, :] - dj * k) ** 2) * np.float32(step)
-        dst = up if n_corner == 0 else tmp
-        np.add(C[di:R - 1 + di, dj:Q - 1 + dj][:, None, :, None], dist[None, :, None, :], out=dst)
-        if n_corner:
-            np.minimum(up, tmp, out=up)
-    fine = up.reshape((R - 1) * k, (Q - 1) * k)
-    np.minimum(F[:r, :q], fine[:r, :q], out=F[:r, :q])
+_local = threading.local()
 
 
-def cone_envelope(idx: np.ndarray, f1: np.ndarray, f2: np.ndarray, a: np.ndarray, *, shape: tuple[int, int],
-                  step: float, reach_cells: int, k: int = 4) -> np.ndarray:
-    """Envelope buffer of ``shape`` (float32) from points in flat cells ``idx`` (row-major in ``shape``).
-
-    ``idx`` is the cell at or below-left of each point, (f1, f2) its fractions in [0, 1) along rows
-    and columns (float32); ``idx`` + 1 and + cols + 1 must be inside. ``step`` = cell size /
-    tan(theta); ``reach_cells`` = how far a cone must spread (in cells). Each point writes its
-    exact cone value at the 4 centres around it, so its own cone, read back bilinearly, stays >=
-    its own a (cones are convex): no self-occlusion from the grid.
-    """
-    rows, cols = shape
-    pr, pc = _padded(rows, cols, reach_cells, k)
-    buf = np.full(pr * pc, FAR, np.float32)
-    idx = idx.astype(np.intp, copy=False)  # ufunc.at's fast path wants intp indices
-    if pc != cols:
-        idx = idx + (idx // cols) * (pc - cols)
-    _splat(buf, pc, idx, f1, f2, a, step)
-    return _propagate(buf, (pr, pc), shape, step, reach_cells, k)
+def workspace() -> Workspace:
+    """This thread's workspace (a shared one would race between stage threads)."""
+    ws = getattr(_local, "ws", None)
+    if ws is None:
+        ws = _local.ws = Workspace()
+    return ws
 
 
-def cone_envelope_xy(x: np.ndarray, y: np.ndarray, a: np.ndarray, *, shape: tuple[int, int], step: float,
-                     reach_cells: int, k: int = 4) -> np.ndarray:
-    """:func:`cone_envelope` from continuous cell coordinates (x along columns, y along rows, >= 0;
-    float32), in chunks whose temporaries stay in cache (at 200k points the per-point passes,
-    not the arithmetic, were the cost)."""
-    rows, cols = shape
-    pr, pc = _padded(rows, cols, reach_cells, k)
-    buf = np.full(pr * pc, FAR, np.float32)
-    for i in range(0, a.size, _CHUNK):
-        xs, ys = x[i:i + _CHUNK], y[i:i + _CHUNK]
-        ix, iy = xs.astype(np.intp), ys.astype(np.intp)  # floor: the coordinates are >= 0
-        idx = iy * pc
-        idx += ix
-        _splat(buf, pc, idx, ys - iy.astype(np.float32), xs - ix.astype(np.float32), a[i:i + _CHUNK], step)
-    return _propagate(buf, (pr, pc), shape, step, reach_cells, k)
+def pyramid_levels(reach_cells: int) -> int:
+    """Coarse levels needed for a reach of ``reach_cells`` fine cells."""
+    levels, r = 0, reach_cells
+    while r > TOP_REACH:
+        r, levels = -(-r // PYRAMID_K) + 1, levels + 1
+    return levels
 
 
-def _padded(rows: int, cols: int, reach_cells: int, k: int) -> tuple[int, int]:
-    """Buffer shape with coarse centres on fine ones at both ends (when the coarse level runs)."""
-    if reach_cells <= k:
-        return rows, cols
-    return -(-rows // k) * k + 1, -(-cols // k) * k + 1
+def grid_side(max_coord: float, levels: int) -> int:
+    """Cells along one side for coordinates in [BORDER, max_coord] whose splat reaches floor + 1,
+    the interior padded to a multiple of k^levels plus one (every fine cell then lies within 2
+    cells of a coarse centre)."""
+    interior = int(max_coord) + 2 - BORDER  # floor(max) + 1 is the last corner written
+    m = PYRAMID_K ** levels
+    interior = -(-(interior - 1) // m) * m + 1
+    return interior + 2 * BORDER
 
 
-def _splat(buf: np.ndarray, pc: int, idx: np.ndarray, f1: np.ndarray, f2: np.ndarray, a: np.ndarray,
-           step: float) -> None:
-    """Exact cone values at the 4 cell centres around each point, min-scattered into ``buf``."""
-    s = np.float32(step)
-    # the distances to the 4 centres in a-units, scaled once; cv2.magnitude is one pass per corner
-    d1, d2 = f1 * s, f2 * s
-    e1, e2 = s - d1, s - d2
-    for x1, x2, off in ((d1, d2, 0), (d1, e2, 1), (e1, d2, pc), (e1, e2, pc + 1)):
-        val = cv2.magnitude(x1, x2).reshape(-1)
-        val += a
-        np.minimum.at(buf[off:], idx, val)  # a view per corner instead of idx + off
+def code_unit(a_span_mm: float, step_mm: float, levels: int) -> tuple[float, int]:
+    """(a-mm per uint16 code, "no occluder" code) for a depth span and fine step (a-mm per cell):
+    the largest step cost of the top level must fit above the far code without wrapping."""
+    top_cost = math.sqrt(5.0) * step_mm * PYRAMID_K ** levels
+    unit = max(a_span_mm + 2.0 * top_cost, 1e-6) / 65000.0
+    return unit, FAR_CODE - int(math.ceil(top_cost / unit)) - 2
 
 
-def _propagate(buf: np.ndarray, padded: tuple[int, int], shape: tuple[int, int], step: float, reach_cells: int,
-               k: int) -> np.ndarray:
-    """Fine chamfer over k cells, coarse chamfer over the reach, brought back by cone upper bounds."""
-    pr, pc = padded
-    rows, cols = shape
-    F = buf.reshape(pr, pc)
-    _chamfer(F, step, min(FINE_ITERS, reach_cells))
-    if reach_cells > k:
-        C = np.ascontiguousarray(F[::k, ::k])
-        _chamfer(C, step * k, -(-reach_cells // k) + 1)
-        _min_cone_upsample(F, C, k, step)
-    return F[:rows, :cols]
+def _chamfer(F: np.ndarray, costs: tuple[int, int, int], passes: int, ws: Workspace, tag: str) -> None:
+    """In place: ``passes`` 5x5 chamfer min-plus passes on a uint16 grid with a BORDER of far codes.
+
+    Flat shifted slices are contiguous (2-D slices cost ~5x more in numpy); the row wrap-around
+    they read is the far border, reset after every pass. Axis, diagonal and knight steps cost
+    ``costs``; the diagonal and knight terms read the pass's starting values (Jacobi)."""
+    rows, cols = F.shape
+    flat = F.reshape(-1)
+    size = rows * cols
+    lo, hi = 2 * cols, (rows - 2) * cols
+    c1, c2, c5 = (np.uint16(c) for c in costs)
+    far = F[0, 0]
+    h1 = ws.get(tag + "h1", size, np.uint16)  # min of the neighbours 1 column left and right
+    h2 = ws.get(tag + "h2", size, np.uint16)  # ... 2 columns left and right
+    h1[0] = h1[-1] = far
+    h2[:2] = far
+    h2[-2:] = far
+    t = ws.get(tag + "t", hi - lo, np.uint16)
+    u = ws.get(tag + "u", hi - lo, np.uint16)
+    inner = flat[lo:hi]
+    for _ in range(passes):
+        np.minimum(flat[:-2], flat[2:], out=h1[1:-1])
+        np.minimum(flat[:-4], flat[4:], out=h2[2:-2])
+        np.minimum(flat[lo - cols:hi - cols], flat[lo + cols:hi + cols], out=t)
+        np.minimum(t, h1[lo:hi], out=t)
+        t += c1
+        np.minimum(inner, t, out=inner)
+        np.minimum(h1[lo - cols:hi - cols], h1[lo + cols:hi + cols], out=t)
+        t += c2
+        np.minimum(inner, t, out=inner)
+        np.minimum(h2[lo - cols:hi - cols], h2[lo + cols:hi + cols], out=t)
+        np.minimum(h1[lo - 2 * cols:hi - 2 * cols], h1[lo + 2 * cols:hi + 2 * cols], out=u)
+        np.minimum(t, u, out=t)
+        t += c5
+        np.minimum(inner, t, out=inner)
+        F[:, :BORDER] = far
+        F[:, -BORDER:] = far
 
 
-def occluded_buffer(points_mm: np.ndarray, basis: np.ndarray, eye_offset: np.ndarray, *, tan_t: float,
-                    cell_mm: float, gap_mm: float, labels: np.ndarray | None) -> np.ndarray:
-    """Hidden (bool (N,)) through the envelope buffer: ``basis`` rows d, e1, e2; ``eye_offset`` =
-    basis @ eye. Cells ``cell_mm`` wide, coarser when the cloud spans more than MAX_CELLS - 2."""
-    pts = np.asarray(points_mm).reshape(-1, 1, 3)
-    if pts.dtype not in (np.float32, np.float64):
-        pts = pts.astype(np.float64)
-    n = pts.shape[0]
-    npad = -(-n // _ROW) * _ROW  # whole remap rows, padded with copies of point 0
-    a, y, x = (np.empty(npad, np.float32) for _ in range(3))  # along d; rows (e1), columns (e2)
-    M = np.c_[basis, -np.asarray(eye_offset, dtype=np.float64)]
-    for i in range(0, n, _CHUNK):
-        j = min(i + _CHUNK, n)
-        c = cv2.transform(pts[i:j], M)
-        a[i:j], y[i:j], x[i:j] = c[:, 0, 0], c[:, 0, 1], c[:, 0, 2]
-    for col in (a, y, x):
-        col[n:] = col[0]
-    a_lo, a_hi, y_lo, y_hi, x_lo, x_hi = (float(v) for v in (a.min(), a.max(), y.min(), y.max(), x.min(), x.max()))
-    if not math.isfinite(a_lo + a_hi + y_lo + y_hi + x_lo + x_hi):  # NaN and inf reach the extremes
-        raise ValueError("occlusion points must be finite (take the visible set S first)")
-    h = max(cell_mm, max(y_hi - y_lo, x_hi - x_lo) / (MAX_CELLS - 2), tan_t * (a_hi - a_lo) / MAX_REACH_CELLS, 1e-3)
-    for col, lo in ((y, y_lo), (x, x_lo)):  # continuous cell coordinates, one cell of margin: >= 1
-        m = col.reshape(-1, _ROW)  # image-shaped: OpenCV runs row by row, (N, 1) costs per point
-        cv2.addWeighted(m, 1.0 / h, m, 0.0, 1.0 - lo / h, dst=m)  # one pass for (w - lo) / h + 1
-    rows, cols = int(y[:n].max()) + 3, int(x[:n].max()) + 3
-    an = a[:n]
-    step = h / tan_t
-
-    def reach(a_min: float) -> int:
-        return int(math.ceil(tan_t * (a_hi - a_min) / h)) + 1
-
-    if labels is None or bool(np.all(labels < 0)):
-        F = cone_envelope_xy(x[:n], y[:n], an, shape=(rows, cols), step=step, reach_cells=reach(a_lo))
-        env = cv2.remap(F, x.reshape(-1, _ROW), y.reshape(-1, _ROW), cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=float(FAR)).reshape(-1)[:n]
-    else:
-        iy, ix = y[:n].astype(np.intp), x[:n].astype(np.intp)  # floor, as the coordinates are >= 1
-        fy, fx = y[:n] - iy.astype(np.float32), x[:n] - ix.astype(np.float32)
-        env = _labelled_envelope(iy * cols + ix, fy, fx, an, labels, rows, cols, step, reach)
-    return env < an - np.float32(gap_mm) - np.float32(1e-3 / tan_t)
+def propagate(F: np.ndarray, *, step_code: float, reach_cells: int, ws: Workspace, level: int = 0) -> None:
+    """In place: the envelope over ``reach_cells`` from the splatted grid F (see the module doc)."""
+    costs = tuple(int(math.ceil(step_code * math.sqrt(v))) for v in (1.0, 2.0, 5.0))
+    tag = f"L{level}"
+    if reach_cells <= TOP_REACH:
+        _chamfer(F, costs, reach_cells + 1, ws, tag)  # each pass spreads >= 1 cell every way
+        return
+    _chamfer(F, costs, PASSES_BEFORE, ws, tag)
+    centres = F[BORDER:-BORDER:PYRAMID_K, BORDER:-BORDER:PYRAMID_K]
+    C = ws.get(tag + "C", (centres.shape[0] + 2 * BORDER, centres.shape[1] + 2 * BORDER), np.uint16)
+    C.fill(F[0, 0])
+    C[BORDER:-BORDER, BORDER:-BORDER] = centres
+    propagate(C, step_code=step_code * PYRAMID_K, reach_cells=-(-reach_cells // PYRAMID_K) + 1, ws=ws,
+              level=level + 1)
+    np.minimum(centres, C[BORDER:-BORDER, BORDER:-BORDER], out=centres)
+    _chamfer(F, costs, PASSES_AFTER, ws, tag)
 
 
-def _labelled_envelope(cell: np.ndarray, f1: np.ndarray, f2: np.ndarray, a: np.ndarray, lab: np.ndarray,
-                       rows: int, cols: int, step: float, reach: Callable[[float], int]) -> np.ndarray:
-    """Per point: the envelope of all cones except those of its own label (see the module doc)."""
-    free = lab < 0
-    ci, cj = cell // cols, cell % cols
-    if np.any(free):
-        F_free = cone_envelope(cell[free], f1[free], f2[free], a[free], shape=(rows, cols), step=step,
-                               reach_cells=reach(float(a[free].min()))).reshape(-1)
-    else:
-        F_free = np.full(rows * cols, FAR, np.float32)
-    m1 = np.full((rows, cols), FAR, np.float32)  # best labelled envelope, its label, best of other labels
-    l1 = np.full((rows, cols), -1, np.int64)
-    m2 = np.full((rows, cols), FAR, np.float32)
-    order = np.argsort(lab, kind="stable")
-    uniq, starts = np.unique(lab[order], return_index=True)
-    bounds = np.r_[starts, lab.size]
-    for k, L in enumerate(uniq):
-        if L < 0:
-            continue
-        sel = order[bounds[k]:bounds[k + 1]]
-        r = reach(float(a[sel].min()))
-        r0, c0 = max(int(ci[sel].min()) - r - 1, 0), max(int(cj[sel].min()) - r - 1, 0)
-        r1, c1 = min(int(ci[sel].max()) + r + 2, rows), min(int(cj[sel].max()) + r + 2, cols)
-        FL = cone_envelope((ci[sel] - r0) * (c1 - c0) + (cj[sel] - c0), f1[sel], f2[sel], a[sel],
-                           shape=(r1 - r0, c1 - c0), step=step, reach_cells=r)
-        v1, vl, v2 = m1[r0:r1, c0:c1], l1[r0:r1, c0:c1], m2[r0:r1, c0:c1]  # views: updated in place
-        better = FL < v1
-        np.copyto(v2, np.where(better, v1, np.minimum(v2, FL)))
-        np.copyto(v1, np.where(better, FL, v1))
-        np.copyto(vl, np.where(better, L, vl))
-    G = np.minimum(F_free, m1.reshape(-1))  # for points of another label than l1
-    H = np.minimum(F_free, m2.reshape(-1))  # for points of label l1
-    l1f = l1.reshape(-1)
-    base = cell
-    corner = [np.where(l1f[b] == lab, H[b], G[b]) for b in (base, base + 1, base + cols, base + cols + 1)]
-    return (1 - f1) * ((1 - f2) * corner[0] + f2 * corner[1]) + f1 * ((1 - f2) * corner[2] + f2 * corner[3])
+def splat_buffer(shape: tuple[int, int], ws: Workspace, tag: str = "") -> np.ndarray:
+    """A flat float32 workspace buffer of ``shape`` cells, cleared for :func:`splat`."""
+    buf = ws.get(tag + "buf", shape[0] * shape[1], np.float32)
+    buf.fill(_SPLAT_FAR)
+    return buf
+
+
+def splat(buf: np.ndarray, cols: int, y: np.ndarray, x: np.ndarray, a_code: np.ndarray, *, step_code: float,
+          ws: Workspace) -> None:
+    """Min-scatter into ``buf`` (rows of ``cols``) the cone values of points at cell coordinates
+    (y rows, x columns; float32, >= BORDER, floor + 1 inside) with depths ``a_code`` (float32
+    codes >= 0), in chunks whose temporaries stay in L2 (~3x faster passes than whole arrays).
+    ``step_code``: codes per cell across."""
+    n = a_code.shape[0]
+    m = min(n, CHUNK)
+    scratch = [ws.get(f"sp{k}", m, np.float32) for k in range(7)] + [ws.get("sp_idx", m, np.intp)]
+    for i in range(0, n, CHUNK):
+        j = min(i + CHUNK, n)
+        _splat(buf, cols, y[i:j], x[i:j], a_code[i:j], np.float32(step_code), [arr[:j - i] for arr in scratch])
+
+
+def finish_envelope(buf: np.ndarray, shape: tuple[int, int], *, step_code: float, reach_cells: int,
+                    far_code: int, ws: Workspace, tag: str = "") -> np.ndarray:
+    """The envelope grid (uint16 codes, ``shape`` with its BORDER) from a splatted buffer. The grid
+    is a workspace array: copy it to keep it past the next call with the same ``tag``."""
+    np.minimum(buf, np.float32(far_code), out=buf)
+    F = ws.get(tag + "F", shape, np.uint16)
+    np.copyto(F.reshape(-1), buf, casting="unsafe")  # truncation: codes at most 1 below the value
+    F[:BORDER] = far_code
+    F[-BORDER:] = far_code
+    F[:, :BORDER] = far_code
+    F[:, -BORDER:] = far_code
+    propagate(F, step_code=step_code, reach_cells=reach_cells, ws=ws)
+    return F
+
+
+def cone_envelope(y: np.ndarray, x: np.ndarray, a_code: np.ndarray, *, shape: tuple[int, int], step_code: float,
+                  reach_cells: int, far_code: int, ws: Workspace, tag: str = "") -> np.ndarray:
+    """:func:`splat` then :func:`finish_envelope` on a fresh buffer of ``shape``."""
+    buf = splat_buffer(shape, ws, tag)
+    splat(buf, shape[1], y, x, a_code, step_code=step_code, ws=ws)
+    return finish_envelope(buf, shape, step_code=step_code, reach_cells=reach_cells, far_code=far_code, ws=ws,
+                           tag=tag)
+
+
+def _splat(buf: np.ndarray, cols: int, y: np.ndarray, x: np.ndarray, a_code: np.ndarray, s: np.float32,
+           scratch: list[np.ndarray]) -> None:
+    """Exact cone values (codes) at the 4 cell centres around each point, min-scattered into ``buf``
+    (``scratch``: 7 float32 and one intp array of the points' length)."""
+    fy, fx, t, *sq, idx = scratch
+    np.floor(y, out=fy)
+    np.floor(x, out=fx)
+    np.multiply(fy, np.float32(cols), out=t)
+    t += fx  # exact in float32 below 2^24 cells
+    np.copyto(idx, t, casting="unsafe")
+    np.subtract(y, fy, out=fy)
+    np.subtract(x, fx, out=fx)
+    # squared distances to the near and far centre along each axis, in codes
+    np.multiply(fy, s, out=sq[0])
+    np.subtract(s, sq[0], out=sq[1])
+    np.multiply(fx, s, out=sq[2])
+    np.subtract(s, sq[2], out=sq[3])
+    for arr in sq:
+        np.square(arr, out=arr)
+    for ry, rx, off in ((0, 2, 0), (0, 3, 1), (1, 2, cols), (1, 3, cols + 1)):
+        np.add(sq[ry], sq[rx], out=t)
+        np.sqrt(t, out=t)
+        t += a_code
+        np.minimum.at(buf[off:], idx, t)  # a view per corner instead of idx + off

@@ -13,12 +13,13 @@ Three implementations of the occlusion test:
   cells of side >= R and only the 3x3 neighbouring cells are paired (per depth slab, with the
   slab's own R). Identical results to the
   reference; its cost grows with the pairs, so it serves small or short-reach sets (the
-  stage's cone holds ~100-1300 map points: ~1 ms, where the buffer below costs ~5 ms at any N).
+  stage's cone holds ~100-1300 map points: ~1 ms, and the answer is exact).
 - :func:`occluded_fast`: :func:`occluded_exact` while the pairs stay few (_EXACT_MAX_PAIRS),
   else an orthographic buffer across d holding the lower envelope of the
-  occluders' cones, F(w) = min_s a(s) + |w - w(s)| / tan(theta) (see envelope.py: exact splats,
-  fine 5x5 chamfer, coarse level for the long reach); q is hidden when F(w(q)) < a(q), F read
-  back by bilinear interpolation. O(N + cells); milliseconds at 200k points.
+  occluders' cones, F(w) = min_s a(s) + |w - w(s)| / tan(theta) (occlusion_buffer.py and
+  envelope.py: exact splats, a uint16 5x5 chamfer pyramid for the long reach); q is hidden when
+  F(w(q)) < a(q), F read back by bilinear interpolation. O(N + cells); ~2 ms at 5k-20k points,
+  ~5 ms at 200k.
 
 Self-occlusion: both take ``labels`` (one int per point, -1 = none). An occluder never hides a
 point with its own label (>= 0), so an object's near face does not shadow its own top and sides
@@ -34,12 +35,12 @@ import math
 
 import numpy as np
 
-from gazetable.service.attention.envelope import occluded_buffer
+from gazetable.service.attention.occlusion_buffer import occluded_buffer
 
 logger = logging.getLogger(__name__)
 
 _EXACT_MAX_POINTS = 6000  # above this the pair count alone is not worth estimating
-_EXACT_MAX_PAIRS = 150_000  # ~2-3 ms of pair arithmetic on this machine, about the buffer's floor
+_EXACT_MAX_PAIRS = 150_000  # ~2-3 ms of pair arithmetic on this machine, about the buffer's cost at 5k-20k
 
 
 def _basis(d: np.ndarray) -> np.ndarray:
@@ -203,15 +204,15 @@ def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarr
                   theta_deg: float, cell_mm: float | None = None, gap_mm: float = 0.0,
                   labels: np.ndarray | None = None, exact_max_pairs: int = _EXACT_MAX_PAIRS) -> np.ndarray:
     """Fast occlusion: :func:`occluded_exact` up to ``exact_max_pairs`` candidate pairs (0: never),
-    else the cone envelope buffer of envelope.py (bool (N,) hidden).
+    else the cone envelope buffer of occlusion_buffer.py (bool (N,) hidden).
 
     Same meaning as :func:`occluded_reference` (``gap_mm``, ``labels``). The buffer's cells are
     ``cell_mm`` wide (default 1 mm up to 50k points, where the cells dominate the cost anyway and
     sparse cones need them: agreement 99.3-99.7 % instead of 98.7-99.4 % at 1.5 mm; 1.5 mm above),
-    coarser only when the cloud spans more than envelope.MAX_CELLS - 2 cells across d. Per-point
-    passes go through OpenCV (cv2.transform for the coordinates, cv2.remap for the bilinear
-    read, which quantises the weights to 1/32 cell: ~0.3 mm along d): numpy's strided (N, 3)
-    arithmetic and 4-way gathers cost several times more.
+    coarser only when the cloud spans more than occlusion_buffer.MAX_CELLS - 2 cells across d.
+    Per-point passes go through OpenCV (cv2.transform for the coordinates, cv2.remap for the
+    bilinear read, which quantises the weights to 1/32 cell: ~0.3 mm along d) and numpy in
+    16k-point chunks on per-thread workspace arrays (see occlusion_buffer.py).
     """
     pts = np.asarray(points_mm).reshape(-1, 3)
     n = pts.shape[0]
