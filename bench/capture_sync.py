@@ -7,7 +7,11 @@ temporary folder. Baseline, in this process: decoding every frame of the session
 ReplayDevices (one per sensor, a common start time, looping, at recorded timing) run through
 five CaptureThreads into one Synchronizer, with a consumer pulling FrameSets, for 60 s
 (``--quick``: 15 s). The process CPU over that run minus the decode baseline is the capture +
-sync overhead. Goal: 30 framesets/s, <= 0.1 % dropped, overhead < 10 % of one core.
+sync overhead by subtraction. That figure moves between runs (five decoding threads' GIL and
+scheduling costs fall on either side), so a third run measures the overhead directly: the same
+devices, threads and synchronizer with the MJPG frames handed on encoded (``ReplayDevice(encoded=
+True)``, as the daemon runs them; nothing decodes colour), its CPU minus the depth PNG decoding
+of the frames it delivered. Goal: 30 framesets/s, <= 0.1 % dropped, overhead < 10 % of one core.
 
 Last line: JSON with framesets_per_s, dropped_share, skew_p95_ms, decode_share_of_core,
 overhead_share_of_core.
@@ -47,12 +51,14 @@ STREAMS = [StreamInfo("face_right", "face_cam", 1280, 720, FPS), StreamInfo("fac
            StreamInfo("oak_table", "table_depth", 640, 400, FPS, has_depth=True)]
 
 
-def decode_only(path: Path) -> dict[str, tuple[float, int]]:
-    """Per sensor: CPU seconds to decode every frame once (colour and depth), and the frame count."""
+def decode_only(path: Path) -> dict[str, tuple[float, int, float]]:
+    """Per sensor: CPU seconds to decode every frame once (colour and depth), the frame count, and
+    the depth PNGs' share of those seconds."""
     m = read_manifest(path)
     out = {}
     for s in m.streams:
         cpu0 = time.process_time()
+        depth_s = 0.0
         cap = open_video(path / s.video, s.codec)  # the decoder replay uses
         k = 0
         while True:
@@ -60,21 +66,23 @@ def decode_only(path: Path) -> dict[str, tuple[float, int]]:
             if not ok:
                 break
             if s.depth is not None:
+                d0 = time.process_time()
                 cv2.imread(str(path / s.depth / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+                depth_s += time.process_time() - d0
             k += 1
         cap.release()
-        out[s.info.sensor_id] = (time.process_time() - cpu0, k)
+        out[s.info.sensor_id] = (time.process_time() - cpu0, k, depth_s)
     return out
 
 
-def run(path: Path, *, duration_s: float, streams: list[StreamInfo]) -> dict[str, Any]:
+def run(path: Path, *, duration_s: float, streams: list[StreamInfo], encoded: bool = False) -> dict[str, Any]:
     """Replay through capture threads and the synchronizer; counts and CPU."""
     period_ns = int(1e9 / FPS)
     sync = Synchronizer([s.sensor_id for s in streams], period_ns=period_ns,
                         streams={s.sensor_id: s for s in streams})
     start_ns = time.monotonic_ns() + 200_000_000  # all five devices share one start
     devices = [ReplayDevice(path, realtime=True, loop=True, sensors=[s.sensor_id], start_ns=start_ns,
-                            device_id=f"replay-{s.sensor_id}") for s in streams]
+                            device_id=f"replay-{s.sensor_id}", encoded=encoded) for s in streams]
     stop = threading.Event()
 
     def consume() -> None:  # a consumer that keeps up, as the daemon's stage loop must
@@ -136,7 +144,7 @@ def main() -> None:
                                 jitter_ns=2_000_000)
         print(f"session: {session_s:.0f} s x 5 sensors written in {time.monotonic() - t0:.1f} s")
         dec = decode_only(path)
-        dec_cpu_s, n = sum(c for c, _ in dec.values()), sum(k for _, k in dec.values())
+        dec_cpu_s, n = sum(v[0] for v in dec.values()), sum(v[1] for v in dec.values())
         decode_share = dec_cpu_s / session_s  # CPU per second of 30 fps, five-sensor content
         print(f"baseline decode-only: {n} frames in {dec_cpu_s:.2f} CPU s = {decode_share:.1%} of a core "
               f"at 30 fps x 5 sensors ({dec_cpu_s / n * 1e3:.2f} ms/frame)")
@@ -147,8 +155,11 @@ def main() -> None:
         write_synthetic_session(Path(tmp) / "tiny", streams=tiny, duration_s=2.0, rig=rig, seed=args.seed,
                                 jitter_ns=2_000_000)
         c = run(Path(tmp) / "tiny", duration_s=min(duration_s, 10.0), streams=tiny)
+        e = run(path, duration_s=duration_s, streams=STREAMS, encoded=True)
     # decoding inside the run: what the baseline costs for the frames actually decoded
-    run_decode_s = sum(r["delivered"][sid] * c / k for sid, (c, k) in dec.items())
+    run_decode_s = sum(r["delivered"][sid] * c / k for sid, (c, k, _) in dec.items())
+    enc_depth_s = sum(e["delivered"][sid] * d / k for sid, (_, k, d) in dec.items())
+    direct = max(e["cpu_s"] - enc_depth_s, 0.0) / e["wall_s"]
     total_share = r["cpu_s"] / r["wall_s"]
     overhead = max(r["cpu_s"] - run_decode_s, 0.0) / r["wall_s"]
     attempted = r["framesets"] + r["skipped"]
@@ -163,6 +174,12 @@ def main() -> None:
     print(f"CPU: capture+sync+decode {total_share:.1%} of a core; decode of the {sum(r['delivered'].values())} "
           f"frames delivered {run_decode_s / r['wall_s']:.1%} (full 30 fps: {decode_share:.1%}); overhead "
           f"{overhead:.1%} (goal < 10%); ratio run/decode-only baseline {r['cpu_s'] / max(run_decode_s, 1e-9):.2f}")
+    e_att = e["framesets"] + e["skipped"]
+    print(f"direct (MJPG handed on encoded, same devices/threads/synchronizer): {e['framesets'] / e['wall_s']:.2f} "
+          f"framesets/s, dropped share {(e['incomplete'] + e['skipped']) / max(e_att, 1):.4%}, skew p95 "
+          f"{e['skew_p95_ms']:.2f} ms; CPU {e['cpu_s'] / e['wall_s']:.1%} of a core, of which depth PNG decoding "
+          f"{enc_depth_s / e['wall_s']:.1%}: capture+sync overhead {direct:.1%} (goal < 10%; by subtraction above "
+          f"{overhead:.1%})")
     c_att = c["framesets"] + c["skipped"]
     print(f"control (64x40 frames, same threads and synchronizer): {c['framesets'] / c['wall_s']:.2f} framesets/s, "
           f"dropped share {(c['incomplete'] + c['skipped']) / max(c_att, 1):.4%}, skew p95 {c['skew_p95_ms']:.2f} ms, "
@@ -171,7 +188,7 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores, load average {load1:.1f} during the run (other processes compete)")
     print(json.dumps({"framesets_per_s": round(fps, 3), "dropped_share": round(dropped_share, 6),
                       "skew_p95_ms": round(r["skew_p95_ms"], 3), "decode_share_of_core": round(decode_share, 4),
-                      "overhead_share_of_core": round(overhead, 4)}))
+                      "overhead_share_of_core": round(direct, 4), "overhead_by_subtraction": round(overhead, 4)}))
 
 
 if __name__ == "__main__":

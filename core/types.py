@@ -13,6 +13,7 @@ from typing import Any, ClassVar, Literal, Mapping
 
 import numpy as np
 
+from gazetable.core.encoded import EncodedImage
 from gazetable.core.wire import WireMessage
 
 Vec3 = tuple[float, float, float]
@@ -30,15 +31,27 @@ class Frame:
 
     ``image`` is BGR uint8 HxWx3; ``depth_mm`` is uint16 HxW aligned to ``image`` (0 = invalid);
     ``truth`` is set by the twin only and is stripped by the stage runner before any stage.
+    ``pixels`` holds the image as delivered: an array, or an :class:`EncodedImage` (an MJPG frame)
+    that ``image`` decodes on first access; ``image_shape`` never decodes.
     """
 
     sensor_id: str
     seq: int
     t_ns: int
-    image: np.ndarray
+    pixels: np.ndarray | EncodedImage
     depth_mm: np.ndarray | None = None
     truth: Mapping[str, Any] | None = None
     device_t_ns: int | None = None
+
+    @property
+    def image(self) -> np.ndarray:
+        p = self.pixels
+        return p.decode() if isinstance(p, EncodedImage) else p
+
+    @property
+    def image_shape(self) -> tuple[int, ...]:
+        p = self.pixels
+        return p.shape if isinstance(p, EncodedImage) else tuple(getattr(p, "shape", ()))
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,7 +65,7 @@ class FrameSet:
 
     def without_truth(self) -> "FrameSet":
         frames = {
-            k: Frame(f.sensor_id, f.seq, f.t_ns, f.image, f.depth_mm, None, f.device_t_ns)
+            k: Frame(f.sensor_id, f.seq, f.t_ns, f.pixels, f.depth_mm, None, f.device_t_ns)
             for k, f in self.frames.items()
         }
         return FrameSet(self.seq, self.t_ref_ns, frames, self.missing)

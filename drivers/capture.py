@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
 import threading
 import time
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from typing import Callable
 
 import numpy as np
 
+from gazetable.core.encoded import EncodedImage
 from gazetable.core.types import Frame, SensorHealth, SensorState
 from gazetable.drivers.base import Device, DeviceError, StreamInfo
 from gazetable.drivers.session_format import EndOfStream
@@ -31,6 +33,23 @@ Sink = Callable[[Frame], "int | bool | None"]
 _BACKOFF_START_S = 0.05
 _FPS_WINDOW_S = 2.0
 _DEGRADED_WINDOW_S = 2.0  # bad frames or a reconnect this recent mark the sensor degraded
+
+
+def lower_thread_priority(nice: int, *, what: str) -> bool:
+    """Raise the calling thread's nice value by ``nice`` (Linux: nice is per thread).
+
+    Threads off the latency-critical path (decoding frames the face stage may never look at, the
+    5 Hz map) yield the cores to it when they compete; raising nice needs no privilege (lowering
+    it again would). Returns whether it took effect; a failure is logged, never raised."""
+    if nice <= 0 or not hasattr(os, "setpriority"):
+        return False
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + int(nice)))
+        return True
+    except OSError as e:
+        logger.warning("%s: could not lower the thread's priority by %d: %s", what, nice, e)
+        return False
 
 
 class FrameQueue:
@@ -72,13 +91,19 @@ class _SensorStats:
 
 def frame_problem(frame: Frame, info: StreamInfo | None, last_t_ns: int | None) -> str | None:
     """Why ``frame`` is unusable for its stream (shape, dtype, time order), or ``None``."""
-    img = frame.image
-    if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+    img = frame.pixels  # an MJPG frame is checked by its declared shape; decoding checks the rest
+    if isinstance(img, EncodedImage):
+        shape = img.shape
+        if len(shape) != 3 or shape[2] != 3 or img.data.size == 0:
+            return f"encoded image {shape} of {img.data.size} bytes is not an HxWx3 colour frame"
+    elif not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
         return f"image {getattr(img, 'shape', None)} {getattr(img, 'dtype', None)} is not HxWx3 uint8"
-    if info is not None and img.shape[:2] != (info.height, info.width):
-        return f"image {img.shape[1]}x{img.shape[0]}, stream is {info.width}x{info.height}"
+    else:
+        shape = img.shape
+    if info is not None and shape[:2] != (info.height, info.width):
+        return f"image {shape[1]}x{shape[0]}, stream is {info.width}x{info.height}"
     d = frame.depth_mm
-    if d is not None and (not isinstance(d, np.ndarray) or d.dtype != np.uint16 or d.shape != img.shape[:2]):
+    if d is not None and (not isinstance(d, np.ndarray) or d.dtype != np.uint16 or d.shape != shape[:2]):
         return f"depth {getattr(d, 'shape', None)} {getattr(d, 'dtype', None)} is not HxW uint16 like the image"
     if last_t_ns is not None and frame.t_ns <= last_t_ns:
         return f"t_ns {frame.t_ns} not after previous {last_t_ns} ({(frame.t_ns - last_t_ns) / 1e6:.1f} ms)"
@@ -95,11 +120,13 @@ class CaptureThread:
         backoff_max_s: cap of the exponential reconnect backoff.
         read_timeout_s: how long one ``device.read`` may wait (bounds stop/watchdog latency).
         start: start the thread now.
+        nice: added to the thread's nice value when it starts (0: unchanged).
     """
 
     def __init__(self, device: Device, sink: Sink, *, stall_s: float = 1.0, backoff_max_s: float = 1.0,
-                 read_timeout_s: float = 0.2, start: bool = True) -> None:
+                 read_timeout_s: float = 0.2, start: bool = True, nice: int = 0) -> None:
         self.device = device
+        self.nice = int(nice)
         self.sink = sink
         self.stall_s = stall_s
         self.backoff_max_s = backoff_max_s
@@ -172,6 +199,7 @@ class CaptureThread:
             self.log.debug("close failed: %s", e)
 
     def _run(self) -> None:
+        lower_thread_priority(self.nice, what=self._thread.name)
         backoff_s = _BACKOFF_START_S
         failed = False  # in an outage: log once, count a reconnect when it ends
         try:

@@ -181,10 +181,10 @@ class FaultDevice(Device):
     def _corrupt(self, f: Frame) -> Frame:
         if self._bad.get("bad_shape", 0) > 0:
             self._bad["bad_shape"] -= 1
-            f = replace(f, image=f.image[: f.image.shape[0] // 2])
+            f = replace(f, pixels=f.image[: f.image.shape[0] // 2])
         elif self._bad.get("bad_dtype", 0) > 0:
             self._bad["bad_dtype"] -= 1
-            f = replace(f, image=f.image.astype(np.float32))
+            f = replace(f, pixels=f.image.astype(np.float32))
         count, jump_ns = self._backwards
         if count > 0:
             self._backwards = (count - 1, jump_ns)

@@ -21,6 +21,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
+from gazetable.core.encoded import EncodedImage
 from gazetable.core.types import Frame
 from gazetable.drivers.base import Device, StreamInfo
 from gazetable.drivers.session_format import (EndOfStream, SessionFormatError, SessionManifest, SessionStream,
@@ -96,7 +97,7 @@ class ReplayDevice(Device):
     def __init__(self, path: str | Path, *, realtime: bool = True, loop: bool = False, speed: float = 1.0,
                  sensors: list[str] | None = None, start_ns: int | None = None,
                  timestamps: Literal["shifted", "recorded"] = "shifted", max_lag_s: float = 0.1,
-                 device_id: str | None = None, depth_cache: bool = False) -> None:
+                 device_id: str | None = None, depth_cache: bool = False, encoded: bool = False) -> None:
         if speed <= 0:
             raise ValueError(f"replay speed must be > 0, got {speed}")
         if loop and timestamps == "recorded":
@@ -125,6 +126,9 @@ class ReplayDevice(Device):
         self.skipped = 0
         self.skipped_by_sensor: dict[str, int] = {}
         self.depth_cache = depth_cache
+        # MJPG frames handed out as their JPEG (decoded by whoever looks: core/encoded.py), as a
+        # webcam in raw mode does; FFV1 videos are always decoded here
+        self.encoded = encoded
         self._depth_maps: list[tuple[Any, int] | None] = []
 
     @property
@@ -193,7 +197,7 @@ class ReplayDevice(Device):
             vp = self.path / s.video
             if not vp.is_file():
                 raise SessionFormatError(f"{vp}: missing video")
-            cap = open_video(vp, s.codec)
+            cap = open_video(vp, s.codec, raw=self.encoded)
             if not cap.isOpened():
                 raise SessionFormatError(f"{vp}: cannot open video")
             self._caps.append(cap)
@@ -278,7 +282,10 @@ class ReplayDevice(Device):
         if not ok or img is None:
             raise SessionFormatError(f"{vp}: video ends after {i} frames but {self.path / s.frames} "
                                      f"lists {len(ix.t_ns)}")
-        if img.shape != (info.height, info.width, 3):
+        if self.encoded and s.codec == "MJPG":  # the packet is the frame's JPEG; decoded when looked at
+            img = EncodedImage(img.reshape(-1).copy(), (info.height, info.width, 3),
+                               source=f"{vp} frame {i}")
+        elif img.shape != (info.height, info.width, 3):
             raise SessionFormatError(f"{vp}: frame {i} is {img.shape}, manifest says "
                                      f"{info.width}x{info.height}")
         self._decoded[k] += 1
@@ -343,9 +350,15 @@ class ReplayDevice(Device):
         self._caps = []
 
 
-def open_video(path: Path, codec: str) -> cv2.VideoCapture:
+def open_video(path: Path, codec: str, *, raw: bool = False) -> cv2.VideoCapture:
     """A reader for a session video: OpenCV's own MJPEG demuxer (libjpeg-turbo decode, and a
-    grab that does not decode, so skipping is free) for MJPG; FFmpeg for FFV1."""
+    grab that does not decode, so skipping is free) for MJPG; FFmpeg for FFV1. ``raw`` (MJPG
+    only): FFmpeg's demuxer handing out each frame's JPEG undecoded (``CAP_PROP_FORMAT`` -1)."""
+    if raw and codec == "MJPG":
+        cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        if cap.isOpened() and not cap.set(cv2.CAP_PROP_FORMAT, -1):
+            raise SessionFormatError(f"{path}: this OpenCV build cannot demux MJPG without decoding")
+        return cap
     return cv2.VideoCapture(str(path), cv2.CAP_OPENCV_MJPEG if codec == "MJPG" else cv2.CAP_FFMPEG)
 
 

@@ -6,6 +6,10 @@ are asked for MJPG at the wanted resolution and fps; :meth:`WebcamDevice.streams
 the driver actually granted. Frames are stamped with host ``time.monotonic_ns()`` right after
 the grab returns (before decoding), which is as close to capture as OpenCV lets us get; the
 driver's own buffer time goes into ``device_t_ns`` when it gives one.
+
+``encoded=True`` (cameras delivering MJPG): V4L2 hands over each frame's JPEG undecoded
+(``CAP_PROP_CONVERT_RGB`` off) and the frame carries it as an :class:`EncodedImage`, decoded by
+the first stage that looks at it; a camera or driver that still decodes is used as it is.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from gazetable.core.encoded import EncodedImage
 from gazetable.core.types import Frame
 from gazetable.drivers.base import Device, DeviceError, StreamInfo, StreamRole
 from gazetable.drivers.session_format import EndOfStream
@@ -50,11 +55,12 @@ class WebcamDevice(Device):
         fourcc: the pixel format to request from a camera.
         realtime: pace a video file at its own fps (else as fast as it decodes).
         loop: restart a video file at its end instead of raising :class:`EndOfStream`.
+        encoded: keep a camera's MJPG frames encoded until a stage looks at them (cameras only).
     """
 
     def __init__(self, source: int | str, *, sensor_id: str, role: StreamRole = "face_cam", width: int = 1280,
                  height: int = 720, fps: float = 30.0, fourcc: str = "MJPG", realtime: bool = True,
-                 loop: bool = False, device_id: str | None = None) -> None:
+                 loop: bool = False, device_id: str | None = None, encoded: bool = False) -> None:
         self.kind, self.source = _classify(source)
         self.sensor_id = sensor_id
         self.role: StreamRole = role
@@ -68,6 +74,8 @@ class WebcamDevice(Device):
         self._seq = 0
         self._next_due_ns = 0
         self._period_ns = int(1e9 / fps)
+        self.encoded = encoded
+        self._raw = False  # raw MJPG granted by the driver (checked on every frame too)
 
     def _describe(self) -> str:
         return f"{self.device_id} ({self.kind} {self.source!r})"
@@ -97,6 +105,8 @@ class WebcamDevice(Device):
             cap.set(cv2.CAP_PROP_FRAME_HEIGHT, h)
             cap.set(cv2.CAP_PROP_FPS, fps)
             cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # latest frame, not a backlog
+            if self.encoded and self.fourcc == "MJPG":
+                self._raw = bool(cap.set(cv2.CAP_PROP_CONVERT_RGB, 0))
         got_w, got_h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
         got_fps = float(cap.get(cv2.CAP_PROP_FPS)) or self.want[2]
         if got_w <= 0 or got_h <= 0:
@@ -145,6 +155,15 @@ class WebcamDevice(Device):
         ok, img = cap.retrieve()
         if not ok or img is None:
             raise DeviceError(f"{self._describe()}: frame {self._seq} could not be decoded")
+        info = self._info
+        if self._raw and info is not None and (img.ndim < 3 or img.shape[0] == 1) and img.size > 2 \
+                and int(img.flat[0]) == 0xFF and int(img.flat[1]) == 0xD8:  # a JPEG's start-of-image
+            self._next_due_ns = max(self._next_due_ns + self._period_ns, t_ns - self._period_ns)
+            enc = EncodedImage(img.reshape(-1).copy(), (info.height, info.width, 3),
+                               source=f"{self.sensor_id} frame {self._seq}")
+            frame = Frame(self.sensor_id, self._seq, t_ns, enc, None, None, int(pos_ms * 1e6) if pos_ms > 0 else None)
+            self._seq += 1
+            return [frame]
         if img.ndim == 2:
             img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
         self._next_due_ns = max(self._next_due_ns + self._period_ns, t_ns - self._period_ns)
