@@ -29,18 +29,20 @@ def build_perception_stages(rig: Rig, *, face_sensors: list[str] | None = None, 
                             head_pose_method: HeadPoseMethod = "mediapipe", eye_method: EyeMethod = "mix",
                             frontal_limit_deg: Mapping[str, float] | None = None,
                             check_period: int = 10, corner_source: CornerSource = "model",
-                            ) -> tuple[FaceStage, SelectorStage, GazeStage]:
+                            background_checks: bool = False) -> tuple[FaceStage, SelectorStage, GazeStage]:
     """Face, selector and gaze stages sharing one camera selector.
 
     ``face_sensors`` defaults to the rig's ``face_cam`` sensors; naming one the rig lacks is an
     error here (at start-up) rather than a silent gap later. A missing or mismatched landmarker
     model raises :class:`gazetable.core.models.ModelError` naming the file and expected hash.
+    ``background_checks``: the selector's periodic checks in a worker thread (the daemon's
+    wiring; offline benchmarks keep them inline, where their cost is counted in the stage).
     """
     sensors = face_sensors if face_sensors is not None else [s.sensor_id for s in rig.by_role("face_cam")]
     rig.require(list(sensors))
     selector = CameraSelector(tuple(sensors), check_period=check_period,
                               frontal_limit_deg=dict(frontal_limit_deg or {}))
     face = FaceStage(rig, selector, model_path=model_path, head_pose_method=head_pose_method,
-                     eye_method=eye_method, corner_source=corner_source)
+                     eye_method=eye_method, corner_source=corner_source, background_checks=background_checks)
     return face, SelectorStage(selector), GazeStage(rig, params=params, child_params=child_params,
                                                     mesh_mm=face.model_mm)

@@ -1,7 +1,9 @@
 """The face stage: landmarks, head pose and eye centres per face camera -> ``ctx.faces``.
 
 Runs the cameras the selector asks for (all in detection, the chosen one in tracking, the
-others too when that one loses the face). Anything missing is said, never raised: a camera
+others too when that one loses the face). With ``background_checks`` the selector's periodic
+checks of the other cameras run in a worker thread instead (face_checks.py); their views reach
+the selector through ``ctx.extras["checked_faces"]`` of a later FrameSet. Anything missing is said, never raised: a camera
 without intrinsics, no face, a half face at the edge, a tiny face, closed eyes or non-finite
 landmarks end up in ``ctx.extras["face_notes"][sensor]`` or in the observation's ``notes``.
 """
@@ -9,6 +11,7 @@ landmarks end up in ``ctx.extras["face_notes"][sensor]`` or in the observation's
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 from typing import Literal
 
@@ -20,6 +23,7 @@ from gazetable.core.models import require_model
 from gazetable.core.rig import Rig
 from gazetable.core.types import FaceObservation, Frame, FrameSet
 from gazetable.service.perception.eye_centre import localise_eye_centre
+from gazetable.service.perception.face_checks import BackgroundChecks
 from gazetable.service.perception.face_model import (CHILD_IPD_MM, EYE_CORNERS, EYE_LIDS, IRIS_CENTRE, IRIS_RING,
                                                      head_model_mm)
 from gazetable.service.perception.head_pose import HeadPoseMethod, estimate_head_pose, frontalness_deg
@@ -73,7 +77,7 @@ class FaceStage:
     def __init__(self, rig: Rig, selector: CameraSelector, *, model_path: Path | None = None,
                  head_pose_method: HeadPoseMethod = "mediapipe", eye_method: EyeMethod = "mix",
                  ipd_mm: float = CHILD_IPD_MM, min_face_px: float = 40.0,
-                 corner_source: CornerSource = "model") -> None:
+                 corner_source: CornerSource = "model", background_checks: bool = False) -> None:
         path = model_path if model_path is not None else require_model()  # ModelError names file + hash
         self._model_path = Path(path)
         self.rig = rig
@@ -86,6 +90,10 @@ class FaceStage:
         self._landmarkers: dict[str, CameraLandmarker] = {}
         self._last_pose: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._warned: set[str] = set()
+        # one camera's landmarker and pose guess are used by one thread at a time (the worker
+        # may be checking a camera the selector has just switched to)
+        self._locks = {sid: threading.Lock() for sid in selector.sensor_ids}
+        self.checks = BackgroundChecks(self.observe) if background_checks else None
 
     @property
     def model_mm(self) -> np.ndarray:
@@ -130,9 +138,17 @@ class FaceStage:
         self._run(first, frameset, ctx, notes, ran)
         chosen = ctx.faces.get(self.selector.chosen) if self.selector.chosen else None
         predicted = self.predicted_frontalness(chosen) if chosen is not None else {}
-        extra = self.selector.extra_cameras(ctx.faces, predicted, available)
-        self._run([s for s in extra if s not in ran], frameset, ctx, notes, ran)
+        extra = [s for s in self.selector.extra_cameras(ctx.faces, predicted, available) if s not in ran]
+        if self.checks is not None and chosen is not None and extra:  # a check, not a lost face
+            self.checks.submit(extra, frameset)
+            ctx.extras["face_checks_submitted"] = tuple(extra)
+            extra = []
+        self._run(extra, frameset, ctx, notes, ran)
         ctx.extras["face_cameras_run"] = tuple(ran)
+        if self.checks is not None:
+            done = self.checks.take()
+            if done:
+                ctx.extras["checked_faces"] = {r.sensor_id: r.observation for r in done if r.observation is not None}
 
     def predicted_frontalness(self, obs: FaceObservation) -> dict[str, float]:
         """Each face camera's angle to the head's forward axis, from ``obs``'s pose and the rig."""
@@ -168,7 +184,14 @@ class FaceStage:
                 notes[sid] = note
 
     def observe(self, sensor_id: str, frame: Frame) -> tuple[FaceObservation | None, str]:
-        """The face in one frame, or None and why."""
+        """The face in one frame, or None and why (safe to call from the check worker)."""
+        lock = self._locks.get(sensor_id)
+        if lock is None:
+            return self._observe(sensor_id, frame)
+        with lock:
+            return self._observe(sensor_id, frame)
+
+    def _observe(self, sensor_id: str, frame: Frame) -> tuple[FaceObservation | None, str]:
         cam = self._camera(sensor_id, frame)
         if cam is None:
             return None, f"{sensor_id} has no intrinsics in the rig"
@@ -257,6 +280,8 @@ class FaceStage:
         return w * res.centre_px + (1.0 - w) * iris
 
     def close(self) -> None:
+        if self.checks is not None:
+            self.checks.close()
         for lm in self._landmarkers.values():
             lm.close()
         self._landmarkers.clear()

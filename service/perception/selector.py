@@ -108,17 +108,22 @@ class CameraSelector:
         margin = 0.0 if past else self.switch_margin_deg
         return [s for s in others if predicted_deg.get(s, -1.0) < obs.frontalness_deg - margin]
 
-    def update(self, faces: Mapping[str, FaceObservation], *, ran: tuple[str, ...] | list[str] = ()
-               ) -> tuple[str | None, str]:
-        """Choose the camera for this FrameSet from the faces found (``ran``: cameras that ran)."""
+    def update(self, faces: Mapping[str, FaceObservation], *, ran: tuple[str, ...] | list[str] = (),
+               checked: Mapping[str, FaceObservation] | None = None) -> tuple[str | None, str]:
+        """Choose the camera for this FrameSet from the faces found (``ran``: cameras that ran).
+
+        ``checked``: other cameras' views from a background check of an earlier FrameSet; one
+        clearly better (as a periodic check) becomes the tracked camera from the next FrameSet,
+        this one keeps the current camera's face (the checked views are not of this FrameSet).
+        """
         if self._holding and not faces:
             self._holding = False
             self.held += 1
             return self.chosen, f"holding {self.chosen}: no frame from it ({self.held} FrameSet(s))"
         self._holding = False
         self.held = 0
-        checked = self._checked or len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
-        self._since_check = 0 if checked else self._since_check + 1
+        was_check = self._checked or len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
+        self._since_check = 0 if was_check else self._since_check + 1
         self._checked = False
         costs = {sid: view_cost_deg(obs) for sid, obs in faces.items()}
         if not costs:
@@ -133,6 +138,14 @@ class CameraSelector:
         if cur not in costs:
             self.chosen, self._missing_since_ns = best, None
             return best, f"lost face on {cur}; switched to {best}"
+        cand = {sid: view_cost_deg(o) for sid, o in (checked or {}).items() if sid != cur and sid in self.sensor_ids}
+        if cand:
+            b = min(cand, key=cand.__getitem__)
+            past = faces[cur].frontalness_deg > self.limit_deg(cur)
+            if (past and cand[b] < costs[cur]) or cand[b] + self.switch_margin_deg < costs[cur]:
+                self.chosen = b
+                return cur, (f"background check: {b} better than {cur} ({cand[b]:.0f} vs {costs[cur]:.0f} deg); "
+                             f"{b} from the next FrameSet")
         if faces[cur].frontalness_deg > self.limit_deg(cur) and costs[best] < costs[cur]:
             self.chosen = best
             return best, (f"head pose past {cur}'s limit ({faces[cur].frontalness_deg:.0f} > "
@@ -156,7 +169,8 @@ class SelectorStage:
         self.selector = selector
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
-        sensor, reason = self.selector.update(ctx.faces, ran=ctx.extras.get("face_cameras_run", ()))
+        sensor, reason = self.selector.update(ctx.faces, ran=ctx.extras.get("face_cameras_run", ()),
+                                              checked=ctx.extras.get("checked_faces"))
         ctx.selected_sensor = sensor
         ctx.selection_reason = reason
         ctx.extras["selector_phase"] = self.selector.phase
