@@ -4,7 +4,7 @@ The daemon stamps each FrameContext (``ctx.stamps_ns``, ``time.monotonic_ns()``)
 synchronizer when the FrameSet's last frame arrived (``complete``) and when the perception
 thread took it (``taken``), the perception thread when its stages finished (``perceived``), the
 analysis thread when it took the context (``analysis``), and the pipeline after every stage (by
-stage name). With the capture time of the earliest frame and the subscriber's arrival stamp
+stage name). With the capture time of the selected face frame and the subscriber's arrival stamp
 (one clock for every process on a Linux host) the latency splits into consecutive segments
 that add up to the whole.
 """
@@ -69,8 +69,12 @@ def report_run(label: str, r: Any) -> None:
     """Print one run of bench/end_to_end.py (its RunResult): rate, latency, CPU, stages, breakdown."""
     print(f"[{label}] {r.seconds:.1f} s measured: {r.fps:.2f} framesets/s ({r.processed} processed, "
           f"{r.complete} complete of {r.expected} expected), dropped {100 * r.dropped_share:.2f} %")
-    print(f"[{label}] latency capture->subscriber (n={r.received}): p50 {r.latency_ms['p50']:.1f} ms, "
+    print(f"[{label}] latency face frame capture->subscriber (n={r.received}): p50 {r.latency_ms['p50']:.1f} ms, "
           f"p95 {r.latency_ms['p95']:.1f} ms, p99 {r.latency_ms['p99']:.1f} ms, max {r.latency_ms['max']:.1f} ms")
+    e = r.latency_earliest_ms
+    if e:
+        print(f"[{label}] latency earliest frame of the FrameSet->subscriber: p50 {e['p50']:.1f} ms, "
+              f"p95 {e['p95']:.1f} ms, p99 {e['p99']:.1f} ms, max {e['max']:.1f} ms")
     print(f"[{label}] process CPU {100 * r.process_cpu_share:.0f} % of one core (what the load left us); "
           f"CPU demand at 30 fps {r.cores_needed:.2f} cores; synchronizer {r.sync}")
     print(f"[{label}] CPU by thread (share of one core): "
@@ -80,6 +84,9 @@ def report_run(label: str, r: Any) -> None:
               f"per frameset ({100 * st['cpu_share']:5.1f} % core), errors {st['errors']}")
     if r.breakdown:
         report(label, r.breakdown)
+    if r.gc:
+        print(f"[{label}] GC pauses in the measured window: "
+              + ", ".join(f"{g} {v['n']}x p50 {v['p50_ms']:.1f} / max {v['max_ms']:.1f} ms" for g, v in r.gc.items()))
     if r.map_age_ms:
         print(f"[{label}] objects/map snapshot age at attention: p50 {r.map_age_ms['p50']:.0f} ms, "
               f"p95 {r.map_age_ms['p95']:.0f} ms")

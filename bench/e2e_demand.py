@@ -117,6 +117,9 @@ def measure(session: Path, *, rig_path: str | None, framesets: int, warmup: int 
         store = open_store(data)
         try:
             stages: list[Any] = analysis_stages(cfg, rig=rig, store=store, inbox=EventInbox())
+            if stages[0].checks is not None:  # the selector's checks inline: their CPU counts in the face stage
+                stages[0].checks.close()
+                stages[0].checks = None
             if not selector:
                 sel = e2e._all_cameras_selector(stages[0].selector)
                 stages[0].selector = sel

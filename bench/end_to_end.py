@@ -5,8 +5,12 @@ are replayed in real time by ``ReplayDevice`` into the daemon that ``gazetable r
 (capture threads, synchronizer, face -> selector -> gaze -> objects -> map -> attention ->
 episodes -> store -> bus). A subscriber in ANOTHER process stamps every attention message on
 arrival with ``time.monotonic_ns()`` (one clock for all processes on a Linux host); latency is
-that stamp minus the capture time of the earliest frame in the FrameSet (``Frame.t_ns``), so
-the synchronizer's waiting is included. The same run with the selector off (face stage on all
+that stamp minus the capture time (``Frame.t_ns``) of the face frame the gaze ray was measured
+in (the selected camera's; the earliest frame of the FrameSet when none was selected): how old
+"where the child looks" is when the robot hears it. Beside it, the latency from the earliest
+frame of the FrameSet (any sensor), the previous definition, which also counts how old the
+depth and side-camera frames that went with it are. ``--sync-baseline`` adds a run with the
+synchronizer waiting for every sensor (the policy before the reference-camera one). The same run with the selector off (face stage on all
 three cameras every FrameSet) is the baseline of the ratio.
 
 Last line: JSON with ``fps``, ``dropped_share``, ``latency_p95_ms``, ``latency_p99_ms``,
@@ -38,6 +42,7 @@ from typing import Any, Callable  # noqa: E402
 import numpy as np  # noqa: E402
 
 import e2e_breakdown  # noqa: E402
+from gc_pauses import GcPauses  # noqa: E402
 import e2e_demand  # noqa: E402  (bench/ is on the path: run as a script, or by soak.py)
 
 logger = logging.getLogger("bench.end_to_end")
@@ -133,7 +138,7 @@ class RunResult:
     processed: int
     complete: int
     dropped_share: float
-    latency_ms: dict[str, float]
+    latency_ms: dict[str, float]  # from the selected face frame's capture
     received: int
     stages: dict[str, dict[str, Any]]
     process_cpu_share: float
@@ -142,6 +147,8 @@ class RunResult:
     sync: dict[str, Any] = field(default_factory=dict)
     breakdown: dict[str, dict[str, float]] = field(default_factory=dict)  # ms per latency segment
     map_age_ms: dict[str, float] = field(default_factory=dict)  # objects/map snapshot age seen by attention
+    latency_earliest_ms: dict[str, float] = field(default_factory=dict)  # from the FrameSet's earliest frame
+    gc: dict[str, dict[str, float]] = field(default_factory=dict)  # cyclic-GC pauses in the measured window
 
 
 def _all_cameras_selector(sel: Any) -> Any:
@@ -157,25 +164,29 @@ def _all_cameras_selector(sel: Any) -> Any:
     return AllCameras(sel.sensor_ids, check_period=sel.check_period, frontal_limit_deg=dict(sel.frontal_limit_deg))
 
 
-def sensor_devices(session: Path, *, lead_s: float = 2.0, depth_cache: bool = True) -> list[Any]:
+def sensor_devices(session: Path, *, lead_s: float = 2.0, depth_cache: bool = True, encoded: bool = True) -> list[Any]:
     """One looping realtime replay per sensor, like the rig's five USB devices: each gets its own
     capture thread (and decodes its own MJPG there), all on one start time so they stay aligned.
 
     ``depth_cache``: depth comes raw from a memory map, as from a real OAK, not from PNG inflate
-    (a replay-only cost of ~4 ms per depth frame); False measures the PNG path.
+    (a replay-only cost of ~4 ms per depth frame); False measures the PNG path. ``encoded``: MJPG
+    frames handed on undecoded, decoded by the stage that looks at them (as ``gazetable run``
+    wires a replay; a webcam in raw mode does the same); False decodes all in the capture threads.
     """
     from gazetable.drivers.replay import ReplayDevice
     from gazetable.drivers.session_format import read_manifest
 
     start_ns = time.monotonic_ns() + int(lead_s * 1e9)  # after the stages and bus are up
     devices = [ReplayDevice(session, realtime=True, loop=True, sensors=[s.info.sensor_id], start_ns=start_ns,
-                            device_id=f"replay:{s.info.sensor_id}", depth_cache=depth_cache)
+                            device_id=f"replay:{s.info.sensor_id}", depth_cache=depth_cache, encoded=encoded)
                for s in read_manifest(session).streams]
     return devices
 
 
 def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s: float, selector: bool = True,
                depth_cache: bool = True, heavy_period_s: float | None = None, mapping_thread: bool = True,
+               sync_wait_for: str = "reference", thread_nice: dict[str, int] | None = None, gc_freeze: bool = True,
+               inline_checks: bool = False, encoded: bool = True,
                sample: Callable[[float], None] | None = None, sample_period_s: float = 1.0) -> RunResult:
     """Serve the looped replay of ``session`` for ``warmup_s + seconds``; measure the last ``seconds``.
 
@@ -209,6 +220,9 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                 for st in before:
                     if st.name in ("objects", "map"):
                         st.period_ns = int(heavy_period_s * 1e9)
+            if inline_checks and before[0].checks is not None:  # the selector's checks in the perception thread
+                before[0].checks.close()
+                before[0].checks = None
             if not selector:
                 sel = _all_cameras_selector(before[0].selector)
                 before[0].selector = sel
@@ -216,13 +230,16 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
             holder: dict[str, Any] = {}
             bus = open_bus(cfg, store=store, inbox=inbox,
                            session_id=lambda: holder["d"].session_id if "d" in holder else None)
-            daemon = make_daemon(cfg, devices=sensor_devices(session, depth_cache=depth_cache), store=store, before=before,
-                                 sinks=[BusStage(bus)], close_store=False,
+            daemon = make_daemon(cfg, devices=sensor_devices(session, depth_cache=depth_cache, encoded=encoded),
+                                 store=store, before=before,
+                                 sinks=[BusStage(bus)], close_store=False, sync_wait_for=sync_wait_for,
+                                 thread_nice=thread_nice, gc_freeze=gc_freeze,
                                  **({} if mapping_thread else {"mapping_stages": ()}))
             holder["d"] = daemon
             sub = Subscriber(endpoint, TableKeys("bench").attention, data / "recv.npy")  # after the bus listens
             sub.wait_ready()
             capture: dict[int, int] = {}  # t_ref_ns -> earliest Frame.t_ns of that FrameSet
+            capture_face: dict[int, int] = {}  # t_ref_ns -> Frame.t_ns of the selected face frame
             stamps: dict[int, dict[str, int]] = {}  # t_ref_ns -> the context's monotonic stamps
             map_age: list[float] = []
             done_ns: list[int] = []
@@ -231,6 +248,8 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                 fs = ctx.frameset
                 if fs.frames:
                     capture[fs.t_ref_ns] = min(f.t_ns for f in fs.frames.values())
+                    face = fs.frames.get(ctx.selected_sensor) if ctx.selected_sensor else None
+                    capture_face[fs.t_ref_ns] = face.t_ns if face is not None else capture[fs.t_ref_ns]
                     stamps[fs.t_ref_ns] = dict(ctx.stamps_ns)
                     if "map_age_ms" in ctx.extras:
                         map_age.append(float(ctx.extras["map_age_ms"]))
@@ -238,7 +257,10 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
             daemon.on_frameset = on_frameset
             marks: dict[str, Any] = {}
 
+            gcp = GcPauses()
+
             def at_warmup() -> None:
+                gcp.start()
                 marks["t0"] = time.monotonic_ns()
                 marks["cpu0"] = time.process_time_ns()
                 marks["n0"] = len(done_ns)
@@ -249,6 +271,7 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                 marks["skipped0"] = sum(getattr(d, "skipped", 0) for d in daemon.devices)
             def at_end() -> None:  # before the stop joins the threads, so their CPU is still readable
                 marks["t1"], marks["cpu1"] = time.monotonic_ns(), time.process_time_ns()
+                gcp.stop()
                 marks["n1"] = len(done_ns)
                 marks["threads1"] = e2e_demand.thread_cpu_s()
                 marks["skipped1"] = sum(getattr(d, "skipped", 0) for d in daemon.devices)
@@ -281,13 +304,25 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                 bus.close()
             store.close()
             rows = sub.stop() if sub is not None else np.zeros((0, 2), np.int64)
-        res = _result(marks, done_ns, capture, rows, daemon)
-        res.breakdown = e2e_breakdown.breakdown(rows.tolist(), stamps, capture, window_ns=(marks["t0"], marks["t1"]),
+        res = _result(marks, done_ns, capture_face, rows, daemon)
+        res.latency_earliest_ms = _percentiles(capture, rows, marks["t0"], marks["t1"])
+        res.gc = gcp.summary()
+        res.breakdown = e2e_breakdown.breakdown(rows.tolist(), stamps, capture_face, window_ns=(marks["t0"], marks["t1"]),
                                                 stage_names=[s.name for s in daemon.pipeline.stages])
         ages = np.asarray(map_age, float)
         res.map_age_ms = ({"p50": float(np.percentile(ages, 50)), "p95": float(np.percentile(ages, 95))}
                           if ages.size else {})
         return res
+
+
+def _percentiles(capture: dict[int, int], rows: np.ndarray, t0: int, t1: int) -> dict[str, float]:
+    """p50/p95/p99/max (ms) of subscriber arrival minus ``capture[t_ref]`` over captures in [t0, t1]."""
+    lat = np.asarray([(recv - capture[t_ref]) / 1e6 for t_ref, recv in rows.tolist()
+                      if t_ref in capture and t0 <= capture[t_ref] <= t1], float)
+    pct = {f"p{p}": float(np.percentile(lat, p)) if lat.size else float("nan") for p in (50, 95, 99)}
+    pct["max"] = float(lat.max()) if lat.size else float("nan")
+    pct["n"] = float(lat.size)
+    return pct
 
 
 def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], rows: np.ndarray,
@@ -300,11 +335,7 @@ def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], 
     expected = int(round(span_s * FPS))
     # Dropped: slots of the window that never became a complete FrameSet (late, skipped, partial).
     dropped = max(0, expected - complete)
-    lat = [(recv - capture[t_ref]) / 1e6 for t_ref, recv in rows.tolist()
-           if t_ref in capture and t0 <= capture[t_ref] <= t1]
-    lat_a = np.asarray(lat, float)
-    pct = {f"p{p}": float(np.percentile(lat_a, p)) if lat_a.size else float("nan") for p in (50, 95, 99)}
-    pct["max"] = float(lat_a.max()) if lat_a.size else float("nan")
+    pct = _percentiles(capture, rows, t0, t1)
     stages = {}
     for name, st in daemon.pipeline.stats.items():
         c0, cpu0, w0 = marks["stats0"][name]
@@ -322,9 +353,10 @@ def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], 
     pipeline_ms = sum(st["cpu_ms_mean"] for st in stages.values())
     # capture scales with frames decoded, the stage loop and its native helpers with framesets run
     cores = (threads.get("capture", 0.0) * span_s / decoded * marks["n_devices"] * FPS
-             + (pipeline_ms / 1e3 + threads.get("native", 0.0) * span_s / max(1, processed)) * FPS)
+             + (pipeline_ms / 1e3 + (threads.get("native", 0.0) + threads.get("face-check", 0.0)) * span_s
+                / max(1, processed)) * FPS)
     return RunResult(seconds=span_s, fps=processed / span_s, expected=expected, processed=processed,
-                     complete=complete, dropped_share=dropped / max(1, expected), latency_ms=pct, received=len(lat),
+                     complete=complete, dropped_share=dropped / max(1, expected), latency_ms=pct, received=int(pct["n"]),
                      stages=stages, process_cpu_share=(cpu1 - marks["cpu0"]) / max(1, t1 - t0), sync=sync,
                      thread_cpu_share=threads, cores_needed=cores)
 
@@ -349,6 +381,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="objects/map update period (default: as gazetable wires it; 0 = every frameset)")
     ap.add_argument("--mapping-baseline", action="store_true",
                     help="also run with objects + map inline in the analysis thread (before the third thread)")
+    ap.add_argument("--sync-baseline", action="store_true",
+                    help="also run with the synchronizer waiting for every sensor (the policy before)")
+    ap.add_argument("--decode-baseline", action="store_true",
+                    help="also run with every frame decoded in its capture thread (not only those looked at)")
+    ap.add_argument("--checks-baseline", action="store_true",
+                    help="also run with the selector's periodic checks inline in the perception thread")
+    ap.add_argument("--freeze-baseline", action="store_true",
+                    help="also run without freezing the start-up heap out of the cyclic GC")
+    ap.add_argument("--nice-baseline", action="store_true",
+                    help="also run with every thread at the process's priority (no nice for capture/mapping)")
     ap.add_argument("--png-depth", action="store_true", help="decode depth PNGs every frame (no raw depth cache)")
     ap.add_argument("--subscribe", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--key", default=None, help=argparse.SUPPRESS)
@@ -379,6 +421,42 @@ def main(argv: list[str] | None = None) -> int:
         e2e_breakdown.report_run("mapping inline", inline)
         print(f"ratio mapping thread/inline: p95 latency {on.latency_ms['p95'] / max(1e-9, inline.latency_ms['p95']):.2f}x, "
               f"fps {on.fps / max(1e-9, inline.fps):.2f}x; load average {load_average()}")
+    if a.sync_baseline:
+        allw = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                          depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, sync_wait_for="all")
+        e2e_breakdown.report_run("sync waits for all", allw)
+        print(f"ratio reference camera/wait for all: p95 latency {on.latency_ms['p95'] / max(1e-9, allw.latency_ms['p95']):.2f}x, "
+              f"p50 {on.latency_ms['p50'] / max(1e-9, allw.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, allw.fps):.2f}x; "
+              f"load average {load_average()}")
+    if a.decode_baseline:
+        dec = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                         depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, encoded=False)
+        e2e_breakdown.report_run("decode all", dec)
+        print(f"ratio decode when looked at/decode all: p95 latency {on.latency_ms['p95'] / max(1e-9, dec.latency_ms['p95']):.2f}x, "
+              f"p50 {on.latency_ms['p50'] / max(1e-9, dec.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, dec.fps):.2f}x, "
+              f"CPU demand {on.cores_needed / max(1e-9, dec.cores_needed):.2f}x, "
+              f"dropped {100 * on.dropped_share:.2f} vs {100 * dec.dropped_share:.2f} %; load average {load_average()}")
+    if a.checks_baseline:
+        inl = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                         depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, inline_checks=True)
+        e2e_breakdown.report_run("checks inline", inl)
+        print(f"ratio background/inline checks: p95 latency {on.latency_ms['p95'] / max(1e-9, inl.latency_ms['p95']):.2f}x, "
+              f"p50 {on.latency_ms['p50'] / max(1e-9, inl.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, inl.fps):.2f}x, "
+              f"dropped {100 * on.dropped_share:.2f} vs {100 * inl.dropped_share:.2f} %; load average {load_average()}")
+    if a.freeze_baseline:
+        unfrozen = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                              depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, gc_freeze=False)
+        e2e_breakdown.report_run("no GC freeze", unfrozen)
+        print(f"ratio GC freeze/none: p95 latency {on.latency_ms['p95'] / max(1e-9, unfrozen.latency_ms['p95']):.2f}x, "
+              f"p99 {on.latency_ms['p99'] / max(1e-9, unfrozen.latency_ms['p99']):.2f}x, fps {on.fps / max(1e-9, unfrozen.fps):.2f}x, "
+              f"dropped {100 * on.dropped_share:.2f} vs {100 * unfrozen.dropped_share:.2f} %; load average {load_average()}")
+    if a.nice_baseline:
+        flat = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                          depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, thread_nice={})
+        e2e_breakdown.report_run("no thread nice", flat)
+        print(f"ratio thread nice/none: p95 latency {on.latency_ms['p95'] / max(1e-9, flat.latency_ms['p95']):.2f}x, "
+              f"p50 {on.latency_ms['p50'] / max(1e-9, flat.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, flat.fps):.2f}x, "
+              f"dropped {100 * on.dropped_share:.2f} vs {100 * flat.dropped_share:.2f} %; load average {load_average()}")
     off_fps = float("nan")
     if not a.no_baseline:
         off = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=False,
@@ -390,7 +468,8 @@ def main(argv: list[str] | None = None) -> int:
               f"{face_ratio:.2f}x less with the selector; load average {load_average()}")
     print(json.dumps({"fps": round(on.fps, 3), "dropped_share": round(on.dropped_share, 5),
                       "latency_p95_ms": round(on.latency_ms["p95"], 2), "latency_p99_ms": round(on.latency_ms["p99"], 2),
-                      "selector_off_fps": round(off_fps, 3)}))
+                      "selector_off_fps": round(off_fps, 3),
+                      "latency_p95_ms_from_earliest_frame": round(on.latency_earliest_ms["p95"], 2)}))
     return 0
 
 

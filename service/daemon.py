@@ -18,6 +18,12 @@ whose head position the map keeps out); it publishes an immutable :class:`MapSna
 analysis thread hands to attention (its age in ``ctx.extras["map_age_ms"]``), so their ~30-40 ms
 bursts no longer hold up the 30 Hz gaze path. WATCHDOG is sent only while every thread comes
 round its loop.
+
+Latency: the synchronizer decides a FrameSet when the tracked face camera's frame is in (the
+selector's choice is its reference; the other sensors give their newest frames), the
+selector's periodic checks of the other cameras run in the face stage's worker thread, MJPG
+frames are decoded only when a stage looks at them, the 5 Hz mapping thread runs at a lower
+priority, and the start-up heap is frozen out of the cyclic GC (README "Performance").
 """
 
 from __future__ import annotations
@@ -26,19 +32,19 @@ import logging
 import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping, Sequence
 from types import FrameType
 from typing import Any, Literal
 
 import numpy as np
 
 from gazetable.core.rig import Rig, rig_to_dict
-from gazetable.core.types import SensorHealth, TableObject
+from gazetable.core.types import SensorHealth
 from gazetable.drivers.base import Device
-from gazetable.drivers.capture import CaptureThread
+from gazetable.drivers.capture import CaptureThread, lower_thread_priority
 from gazetable.service.config import Config
 from gazetable.service.handoff import Heartbeats, LatestSlot
+from gazetable.service.mapping import MapSnapshot, apply_snapshot, freeze_heap
 from gazetable.service.pipeline import Pipeline
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext, Stage
@@ -60,16 +66,18 @@ MAPPING_STAGES = ("objects", "map")
 # more absorbs those for at most a period of latency each.
 SYNC_BACKLOG = 1
 HANDOFF_DEPTH = 2
-
-
-@dataclass(frozen=True, slots=True)
-class MapSnapshot:
-    """What the mapping thread published last: objects and map points as of ``t_ref_ns``."""
-
-    t_ref_ns: int
-    objects: tuple[TableObject, ...]
-    map_points_mm: np.ndarray | None
-    published_ns: int  # time.monotonic_ns()
+# FrameSets are decided when the tracked face camera's frame arrives (the selector's choice is
+# the synchronizer's reference), not when all five free-running sensors are in: that wait was
+# 22 ms at the median before the face was looked at (README "Performance").
+SYNC_WAIT_FOR: Literal["all", "reference"] = "reference"
+# Nice increments of the threads off the face -> gaze -> attention -> bus path: on two cores
+# they otherwise take turns with it (decoding side cameras' frames, the 5 Hz map bursts).
+THREAD_NICE = {"capture": 0, "mapping": 10}
+# The heap after start-up (imported libraries, models, stages: millions of objects) is frozen out
+# of the cyclic GC: a full collection scanning it held the GIL for 60-200 ms, stopping every
+# stage at once (bench/end_to_end.py's GC line). Again after this many FrameSets, once the
+# lazily built per-camera landmarkers exist.
+FREEZE_AFTER_FRAMESETS = 90
 
 
 class Daemon:
@@ -94,6 +102,11 @@ class Daemon:
         handoff_depth: contexts kept between the threads (1: only the newest).
         mapping_stages: names of the stages run in the ``stage-mapping`` thread (those present;
             none: no third thread, they run in order in the analysis thread).
+        sync_wait_for: the synchronizer's policy (``"reference"``: decide on the selected face
+            camera's frame; ``"all"``: wait for every sensor).
+        thread_nice: nice increments by thread kind (``"capture"``, ``"mapping"``); {} keeps all at
+            the process's priority.
+        gc_freeze: freeze the start-up heap out of the cyclic GC (see :func:`freeze_heap`).
     """
 
     def __init__(self, config: Config, *, devices: Sequence[Device], stages: Sequence[Stage], store: Store | None,
@@ -101,7 +114,9 @@ class Daemon:
                  stall_s: float = 1.0, stop_timeout_s: float = 2.0, notifier: Notifier | None = None,
                  on_frameset: Callable[[FrameContext], None] | None = None, close_store: bool = True,
                  split_after: str | None = PERCEPTION_LAST_STAGE, sync_backlog: int = SYNC_BACKLOG,
-                 handoff_depth: int = HANDOFF_DEPTH, mapping_stages: Sequence[str] = MAPPING_STAGES) -> None:
+                 handoff_depth: int = HANDOFF_DEPTH, mapping_stages: Sequence[str] = MAPPING_STAGES,
+                 sync_wait_for: Literal["all", "reference"] = SYNC_WAIT_FOR,
+                 thread_nice: Mapping[str, int] | None = None, gc_freeze: bool = True) -> None:
         if not devices:
             raise ValueError("the daemon needs at least one device")
         self.config = config
@@ -111,7 +126,10 @@ class Daemon:
         ids = list(sensor_ids or config.sensor_ids() or self.rig.sensors)
         self.rig.require(ids)
         fps = max((s.fps for d in config.devices for s in d.streams), default=30.0)
-        self.synchronizer = Synchronizer(ids, period_ns=int(period_ns or 1e9 / fps))
+        # until the selector has chosen, the first face camera sets the pace
+        faces = [sp.sensor_id for sp in self.rig.by_role("face_cam") if sp.sensor_id in ids]
+        self.synchronizer = Synchronizer(ids, period_ns=int(period_ns or 1e9 / fps), wait_for=sync_wait_for,
+                                         reference_sensor=faces[0] if faces else None)
         self.pipeline = Pipeline(stages, rig=self.rig)
         self._perception_stages, rest = self.pipeline.split(split_after)
         mapping = set(mapping_stages)
@@ -126,6 +144,8 @@ class Daemon:
         self._table_depth_ids = [sp.sensor_id for sp in self.rig.by_role("table_depth") if sp.sensor_id in ids]
         self.snapshot: MapSnapshot | None = None  # replaced whole by the mapping thread (atomic under the GIL)
         self.sync_backlog = int(sync_backlog)
+        self.thread_nice = dict(THREAD_NICE if thread_nice is None else thread_nice)
+        self.gc_freeze = bool(gc_freeze)
         self._beats = Heartbeats(self._threads, stale_s=1.0)
         self._idle_wait_s = 0.1
         self.stall_s = stall_s
@@ -158,6 +178,8 @@ class Daemon:
         if self._started:
             raise RuntimeError("daemon already started")
         self._started = True
+        if self.gc_freeze:
+            freeze_heap("daemon start")
         if self.store is not None:
             self.session_id = self.store.start_session(
                 table_id=self.config.table_id, child_code=self.config.session.child_code,
@@ -173,7 +195,8 @@ class Daemon:
         for t in self._loops:
             t.start()
         for dev in self.devices:
-            self._captures.append(CaptureThread(dev, self.synchronizer.push, stall_s=self.stall_s))
+            self._captures.append(CaptureThread(dev, self.synchronizer.push, stall_s=self.stall_s,
+                                                nice=self.thread_nice.get("capture", 0)))
         logger.info("daemon running: table %s, %d device(s), sensors %s, stages %s, session %s",
                     self.config.table_id, len(self.devices), self.synchronizer.sensor_ids,
                     [s.name for s in self.pipeline.stages], self.session_id)
@@ -290,7 +313,12 @@ class Daemon:
                                           health=self.health())
                 ctx.stamps_ns.update(self.synchronizer.last_stamps_ns)
                 self.pipeline.run_stages(ctx, self._perception_stages)
+                sel = ctx.selected_sensor
+                if sel is not None and sel != self.synchronizer.reference_sensor and sel in fs.frames:
+                    self.synchronizer.set_reference(sel)  # the next FrameSets wait for this camera only
                 self.perceived += 1
+                if self.gc_freeze and self.perceived == FREEZE_AFTER_FRAMESETS:
+                    freeze_heap(f"{FREEZE_AFTER_FRAMESETS} FrameSets")
                 ctx.stamps_ns["perceived"] = time.monotonic_ns()
                 self._handoff.put(ctx)
         finally:
@@ -326,22 +354,11 @@ class Daemon:
                     logger.exception("on_frameset callback failed")
 
     def _apply_snapshot(self, ctx: FrameContext) -> None:
-        snap = self.snapshot
-        if snap is None:
-            return  # nothing mapped yet: attention falls back to the rig's static targets
-        t = ctx.frameset.t_ref_ns
-        # The tracker's verdict lags by the mapping thread's delay; a FrameSet without the table's
-        # depth frame (unit lost) makes every object not seen in it stale at once, as in line.
-        if any(sid not in ctx.frameset.frames for sid in self._table_depth_ids):
-            ctx.objects = [replace(o, stale=True) if o.kind == "object" and o.last_seen_ns < t else o
-                           for o in snap.objects]
-        else:
-            ctx.objects = list(snap.objects)
-        if snap.map_points_mm is not None:
-            ctx.extras["map_points_mm"] = snap.map_points_mm
-        ctx.extras["map_age_ms"] = (t - snap.t_ref_ns) / 1e6
+        if self.snapshot is not None:  # else nothing mapped yet: attention uses the rig's static targets
+            apply_snapshot(ctx, self.snapshot, table_depth_ids=self._table_depth_ids)
 
     def _mapping_body(self) -> None:
+        lower_thread_priority(self.thread_nice.get("mapping", 0), what="stage-mapping")
         while True:
             src = self._map_slot.take(self._idle_wait_s)
             self._beat("mapping")

@@ -15,6 +15,15 @@ be served (every buffered frame is past them: a consumer that fell behind or a t
 are skipped and counted as dropped; :meth:`Synchronizer.next_latest` hands a consumer that fell
 behind the newest FrameSets and counts the older ones as superseded. ``push`` only appends under
 a short lock: it never blocks a capture thread.
+
+``wait_for="reference"`` is the low-latency policy of the daemon: a tick is decided as soon as
+the reference sensor's frame for it arrives (the selector makes that the tracked face camera,
+:meth:`Synchronizer.set_reference`), and every other sensor contributes its frame nearest to the
+reference time among those already buffered within ``[t_ref - lookback, t_ref + tolerance]``
+(lookback default 1.5 periods). Waiting for all five free-running sensors costs the phase spread
+of their frames (about two thirds of a period at the median) before the face is even looked
+at; here a depth or side-camera frame may be up to a period older instead, and may serve two
+consecutive FrameSets when its next frame is late (counted as ``reused_frames``).
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Literal, Mapping
 
 import numpy as np
 
@@ -49,6 +58,7 @@ class _Sensor:
     period_ns: float = 0.0  # the sensor's own frame interval (EMA), for "no closer frame can come"
     skew_ns: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_SKEW_HISTORY))
     arrive_ns: collections.deque = field(default_factory=collections.deque)  # host time of each buffered frame
+    last_used_t_ns: int | None = None  # "reference" mode: the frame that went into the last FrameSet
 
 
 class Synchronizer:
@@ -65,11 +75,16 @@ class Synchronizer:
         reference_sensor: the sensor the ticks snap onto (default the first of ``sensor_ids``).
         streams: expected stream shapes (else learnt from each sensor's first good frame).
         buffer_len: frames kept per sensor (oldest dropped and counted when full).
+        wait_for: ``"all"`` (wait until every sensor is settled) or ``"reference"`` (decide when
+            the reference sensor's frame is there; see the module doc).
+        lookback_ns: in ``"reference"`` mode, how much older than the reference time another
+            sensor's frame may be (default 1.5 periods).
     """
 
     def __init__(self, sensor_ids: list[str], *, period_ns: int, tolerance_ns: int | None = None,
                  grace_ns: int | None = None, host_slack_ns: int | None = None, reference_sensor: str | None = None,
-                 streams: Mapping[str, StreamInfo] | None = None, buffer_len: int = 8) -> None:
+                 streams: Mapping[str, StreamInfo] | None = None, buffer_len: int = 8,
+                 wait_for: Literal["all", "reference"] = "all", lookback_ns: int | None = None) -> None:
         if not sensor_ids:
             raise ValueError("Synchronizer needs at least one sensor id")
         if period_ns <= 0:
@@ -82,6 +97,12 @@ class Synchronizer:
         self.reference_sensor = reference_sensor or self.sensor_ids[0]
         if self.reference_sensor not in self.sensor_ids:
             raise ValueError(f"reference sensor {self.reference_sensor!r} not in {self.sensor_ids}")
+        if wait_for not in ("all", "reference"):
+            raise ValueError(f"wait_for must be 'all' or 'reference', got {wait_for!r}")
+        self.wait_for = wait_for
+        self.lookback_ns = int(1.5 * period_ns if lookback_ns is None else lookback_ns)
+        if self.lookback_ns < 0:
+            raise ValueError(f"lookback_ns must be >= 0, got {lookback_ns}")
         streams = dict(streams or {})
         self._s = {sid: _Sensor(streams.get(sid), collections.deque(maxlen=buffer_len),
                                 arrive_ns=collections.deque(maxlen=buffer_len)) for sid in self.sensor_ids}
@@ -102,6 +123,8 @@ class Synchronizer:
         # host times of the FrameSet next_latest handed out last (one consumer reads them right after)
         self.last_stamps_ns: dict[str, int] = {}
         self._unknown = 0
+        self._reused = 0
+        self._reference_changes = 0
 
     # -- producer side -------------------------------------------------------------------
     def push(self, frame: Frame) -> int:
@@ -118,7 +141,7 @@ class Synchronizer:
                     logger.warning("sensor %s: ignoring bad frame (%s); %d so far", frame.sensor_id, problem, s.bad)
                 return 0
             if s.info is None:  # learn the stream's shape from its first good frame
-                h, w = frame.image.shape[:2]
+                h, w = frame.image_shape[:2]
                 s.info = StreamInfo(frame.sensor_id, "face_cam", w, h, 1e9 / self.period_ns,
                                     frame.depth_mm is not None)
             if s.last_t_ns is not None:
@@ -178,6 +201,9 @@ class Synchronizer:
     def _ready(self) -> bool:
         assert self._t_ref is not None
         t = self._t_ref
+        if self.wait_for == "reference":  # the reference frame of this tick is in: nothing else waits
+            ref = self._s[self.reference_sensor].buf
+            return self._snapped and bool(ref) and ref[-1].t_ns >= t
         return all(s.buf and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
                    for s in self._s.values())
 
@@ -195,24 +221,33 @@ class Synchronizer:
         missing = []
         complete_ns = 0
         for sid, s in self._s.items():
+            # the reference sensor defines the tick: its own frame is never an older one reused
+            by_ref = self.wait_for == "reference" and sid != self.reference_sensor
+            lo = t_ref - (self.lookback_ns if by_ref else self.tolerance_ns)
             best = None
             if s.buf:
                 ts = np.fromiter((f.t_ns for f in s.buf), np.int64, len(s.buf))
-                i = int(np.argmin(np.abs(ts - t_ref)))
-                if abs(int(ts[i]) - t_ref) <= self.tolerance_ns:
+                err = np.where((ts >= lo) & (ts <= t_ref + self.tolerance_ns), np.abs(ts - t_ref), np.iinfo(np.int64).max)
+                i = int(np.argmin(err))
+                if err[i] != np.iinfo(np.int64).max:
                     best = i
             if best is None:
                 missing.append(sid)
                 s.missing += 1
-                while s.buf and s.buf[0].t_ns < t_ref - self.tolerance_ns:
+                while s.buf and s.buf[0].t_ns < lo:
                     s.buf.popleft()
                     s.arrive_ns.popleft()
                 continue
             f = s.buf[best]
             complete_ns = max(complete_ns, s.arrive_ns[best])
-            for _ in range(best + 1):  # a frame serves one FrameSet; older ones are stale
+            # A frame serves one FrameSet and older ones are stale; by reference, the chosen one
+            # stays for the next tick in case this sensor's next frame is late.
+            for _ in range(best + (0 if by_ref else 1)):
                 s.buf.popleft()
                 s.arrive_ns.popleft()
+            if by_ref:
+                self._reused += f.t_ns == s.last_used_t_ns
+                s.last_used_t_ns = f.t_ns
             frames[sid] = f
             s.used += 1
             s.skew_ns.append(f.t_ns - t_ref)
@@ -233,6 +268,21 @@ class Synchronizer:
                 best = f.t_ns
         self._snapped = best is not None
         return t if best is None else best
+
+    def set_reference(self, sensor_id: str) -> None:
+        """Make ``sensor_id`` the reference sensor from the next undecided tick on (any thread).
+
+        The tick re-snaps onto that sensor's frames, so the ticks take up its phase."""
+        if sensor_id not in self._s:
+            raise ValueError(f"reference sensor {sensor_id!r} not in {self.sensor_ids}")
+        with self._cv:
+            if sensor_id == self.reference_sensor:
+                return
+            logger.info("synchronizer: reference sensor %s -> %s", self.reference_sensor, sensor_id)
+            self.reference_sensor = sensor_id
+            self._reference_changes += 1
+            self._snapped = False
+            self._cv.notify_all()
 
     def next(self, timeout_s: float = 1.0) -> FrameSet | None:
         """The next FrameSet, or ``None`` when none could be decided within ``timeout_s``."""
@@ -301,4 +351,6 @@ class Synchronizer:
                     "incomplete": self._emitted - self._complete, "dropped_framesets": self._skipped,
                     "superseded": self._superseded, "pending": len(self._pending),
                     "bad_frames": sum(s.bad for s in self._s.values()), "unknown_sensor_frames": self._unknown,
+                    "wait_for": self.wait_for, "reference_sensor": self.reference_sensor,
+                    "reference_changes": self._reference_changes, "reused_frames": self._reused,
                     "sensors": per}

@@ -13,13 +13,13 @@ import importlib.util
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from gazetable.core.rig import Rig
 from gazetable.drivers.base import Device
 from gazetable.drivers.replay import ReplayDevice
 from gazetable.service.config import Config, DeviceConfig
-from gazetable.service.daemon import MAPPING_STAGES, Daemon
+from gazetable.service.daemon import MAPPING_STAGES, SYNC_WAIT_FOR, Daemon
 from gazetable.service.pipeline import StoreStage
 from gazetable.service.stage import Stage
 from gazetable.service.store import Store, open_store
@@ -58,7 +58,9 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
     if dev.kind == "replay":
         assert dev.file is not None  # the config model requires it
         sensors = [s.sensor_id for s in dev.streams] or None
-        return ReplayDevice(dev.file, realtime=dev.realtime, loop=bool(dev.loop), sensors=sensors, device_id=name)
+        # MJPG frames stay encoded until a stage looks at them (core/encoded.py)
+        return ReplayDevice(dev.file, realtime=dev.realtime, loop=bool(dev.loop), sensors=sensors, device_id=name,
+                            encoded=True)
     if dev.kind == "twin":
         twin = _driver(TWIN_MODULE, "TwinDevice", what)
         return twin(dev.scenario or DEFAULT_SCENARIO, rig=rig, seed=dev.seed, realtime=dev.realtime,
@@ -70,7 +72,7 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
         assert dev.path is not None
         source: int | str = int(dev.path) if dev.path.isdigit() else dev.path
         return cls(source, sensor_id=s.sensor_id, role=s.role, width=s.width, height=s.height, fps=s.fps,
-                   device_id=name)
+                   device_id=name, encoded=True)
     cls = _driver("gazetable.drivers.oak", "OakDevice", what)
     return cls(dev.mxid, sensor_id=s.sensor_id, role=s.role, width=s.width, height=s.height, fps=s.fps,
                device_id=name)
@@ -106,7 +108,8 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
         raise WiringError(f"perception/attention stages are not installed in this build ({exc})") from None
     path = model_path(data_dir=config.data_dir)
     verify_model(path)  # ModelError: names the file, the expected hash and `gazetable models fetch`
-    face, selector, gaze = build_perception_stages(rig, model_path=path)
+    # the selector's periodic checks of the other cameras run beside the perception thread
+    face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True)
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
     # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
@@ -127,11 +130,16 @@ def build_stages(config: Config, *, rig: Rig, store: Store | None, before: Seque
 
 def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, store: Store | None = None,
                 before: Sequence[Stage] = (), sinks: Sequence[Stage] = (), open_db: bool = True,
-                close_store: bool = True, mapping_stages: Sequence[str] = MAPPING_STAGES) -> Daemon:
+                close_store: bool = True, mapping_stages: Sequence[str] = MAPPING_STAGES,
+                sync_wait_for: Literal["all", "reference"] = SYNC_WAIT_FOR,
+                thread_nice: dict[str, int] | None = None, gc_freeze: bool = True) -> Daemon:
     """A daemon wired from ``config``: its rig, devices, stages and the data directory's store.
 
     ``mapping_stages``: the stages of the daemon's third thread (``()``: all in the analysis thread,
-    the benchmarks' baseline).
+    the benchmarks' baseline). ``sync_wait_for``: the synchronizer's policy (``"all"``: the
+    benchmarks' baseline). ``thread_nice``: the daemon's per-thread-kind nice increments (None:
+    its defaults; {}: none, the benchmarks' baseline). ``gc_freeze``: as the daemon's (False: the
+    benchmarks' baseline).
     """
     rig = config.load_rig()
     owns_store = store is None and open_db
@@ -142,7 +150,8 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
         ids = sensor_ids_for(config, devs, rig)
         stages = build_stages(config, rig=rig, store=store, before=before, sinks=sinks)
         return Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
-                      close_store=close_store, mapping_stages=mapping_stages)
+                      close_store=close_store, mapping_stages=mapping_stages, sync_wait_for=sync_wait_for,
+                      thread_nice=thread_nice, gc_freeze=gc_freeze)
     except BaseException:
         if owns_store and store is not None:
             store.close()

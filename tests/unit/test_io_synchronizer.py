@@ -6,6 +6,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from gazetable.core.types import Frame
 from gazetable.service.synchronizer import Synchronizer
@@ -130,3 +131,60 @@ def test_decides_without_waiting_for_next_frame_when_no_closer_one_can_come():
     sync.push(_f("b", 2, t + P + 1_000_000))
     fs = sync.next(0.05)
     assert fs is not None and fs.frames["b"].seq == 2
+
+
+def test_reference_mode_decides_on_the_reference_frame_without_waiting_for_others():
+    sync = Synchronizer(["a", "b"], period_ns=P, wait_for="reference")
+    t = time.monotonic_ns() + 10**10  # far before any deadline: only the reference frame can decide
+    sync.push(_f("b", 0, t - 20_000_000))  # 20 ms older: outside "all"'s tolerance, inside the lookback
+    assert sync.next(0.05) is None  # the reference frame is not there yet: nothing decides
+    sync.push(_f("b", 1, t - 10_000_000))
+    sync.push(_f("a", 0, t))
+    fs = sync.next(0.05)
+    assert fs is not None and fs.t_ref_ns == t and not fs.missing and fs.frames["b"].seq == 1
+    # b's next frame is late: its last one serves this tick too (1.5 periods back at most), counted
+    sync.push(_f("a", 1, t + P))
+    fs = sync.next(0.05)
+    assert fs is not None and not fs.missing and fs.frames["b"].seq == 1
+    assert sync.stats()["reused_frames"] == 1
+    # two periods later b's old frame is beyond the lookback: b is missing, a's tick still decides
+    sync.push(_f("a", 2, t + 2 * P))
+    fs = sync.next(0.05)
+    assert fs is not None and fs.missing == ("b",) and fs.frames["a"].seq == 2
+    # the same first input in the default mode waits for b (20 ms early could still get closer)
+    allm = Synchronizer(["a", "b"], period_ns=P)
+    allm.push(_f("b", 0, t - 20_000_000))
+    allm.push(_f("a", 0, t))
+    assert allm.next(0.05) is None
+
+
+def test_reference_mode_follows_set_reference_onto_the_new_sensors_phase():
+    sync = Synchronizer(["a", "b", "c"], period_ns=P, wait_for="reference", buffer_len=16)
+    t0 = time.monotonic_ns() + 10**10
+    off = {"a": 0, "b": 12_000_000, "c": -9_000_000}
+    for k in range(3):
+        for sid in ("c", "a", "b"):
+            sync.push(_f(sid, k, t0 + k * P + off[sid]))
+    first = [sync.next(0.05) for _ in range(3)]
+    assert [fs.t_ref_ns - t0 for fs in first] == [0, P, 2 * P]  # on a's frames
+    assert all(not fs.missing for fs in first)
+    sync.set_reference("b")
+    with pytest.raises(ValueError, match="not in"):
+        sync.set_reference("nope")
+    for k in range(3, 6):
+        for sid in ("c", "a"):  # b's frame of this period not yet in: no decision
+            sync.push(_f(sid, k, t0 + k * P + off[sid]))
+        assert sync.next(0.02) is None
+        sync.push(_f("b", k, t0 + k * P + off["b"]))
+        fs = sync.next(0.05)
+        assert fs is not None and fs.t_ref_ns == t0 + k * P + off["b"] and not fs.missing
+        assert fs.frames["a"].seq == k and fs.frames["c"].seq == k  # each the newest before b's
+    st = sync.stats()
+    assert st["reference_sensor"] == "b" and st["reference_changes"] == 1 and st["wait_for"] == "reference"
+
+
+def test_reference_mode_rejects_bad_options():
+    with pytest.raises(ValueError, match="wait_for"):
+        Synchronizer(["a"], period_ns=P, wait_for="some")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="lookback_ns"):
+        Synchronizer(["a"], period_ns=P, wait_for="reference", lookback_ns=-1)
