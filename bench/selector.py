@@ -52,6 +52,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", default=None, help="comma-separated seeds (default 0-4; --quick: 0)")
     ap.add_argument("--fps", type=float, default=None, help="render rate (default 10; --quick 1 / 2)")
     ap.add_argument("--check-period", type=int, default=10, help="FrameSets between periodic checks (daemon default)")
+    ap.add_argument("--background-checks", action="store_true",
+                    help="periodic checks in the face stage's worker thread, as the daemon runs them (each "
+                         "FrameSet's timing waits for the worker, so its CPU counts)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     rig = load_rig(args.rig) if args.rig else default_rig()
@@ -61,12 +64,15 @@ def main(argv: list[str] | None = None) -> int:
     cpu_track = cpu_all = 0.0
     n_sets = right = judged = 0
     runs_per_set: list[int] = []
+    switches = 0
     for seed in seeds:
         for name in names:
             fps = args.fps or (quick_fps.get(name, 2.0) if args.quick else 10.0)
             sess = pt.ensure_session(name, rig=rig, seed=seed, fps=fps, seconds=None)
             track_sel = CameraSelector(pt.FACE_CAMS, check_period=args.check_period)
-            track, track_stage = FaceStage(rig, track_sel), SelectorStage(track_sel)
+            track = FaceStage(rig, track_sel, background_checks=args.background_checks)
+            track_stage = SelectorStage(track_sel)
+            prev = None
             every_sel = CameraSelector(pt.FACE_CAMS, check_period=1)
             every = FaceStage(rig, every_sel)
             try:
@@ -74,8 +80,12 @@ def main(argv: list[str] | None = None) -> int:
                     ctx = FrameContext(fs, rig)
                     t0 = time.process_time()
                     track.process(fs, ctx)
+                    if track.checks is not None:
+                        track.checks.wait_idle()  # results reach the selector with the next FrameSet
                     cpu_track += time.process_time() - t0
                     track_stage.process(fs, ctx)
+                    switches += prev is not None and ctx.selected_sensor not in (None, prev)
+                    prev = ctx.selected_sensor or prev
                     runs_per_set.append(len(ctx.extras.get("face_cameras_run", ())))
                     ctx2 = FrameContext(fs, rig)
                     t0 = time.process_time()
@@ -100,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
           f"(cameras run: mean {np.mean(runs_per_set):.2f}) vs all cameras every frame (baseline) "
           f"{1000 * cpu_all / max(n_sets, 1):.1f} ms: {speedup:.2f}x cheaper (goal >= 2.5x)")
     print(f"right camera (closest to the face's forward direction, ties within {TIE_DEG:g} deg): "
-          f"{right}/{judged} = {100 * share:.1f}% (goal >= 95%)")
+          f"{right}/{judged} = {100 * share:.1f}% (goal >= 95%); camera switches {switches}; periodic checks "
+          f"{'in the worker thread' if args.background_checks else 'inline'}")
     print(json.dumps({"tracking_speedup": round(speedup, 3), "right_camera_share": round(share, 4)}))
     return 0
 

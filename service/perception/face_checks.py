@@ -1,13 +1,12 @@
 """The selector's periodic checks of the other face cameras, run beside the perception thread.
 
-While tracking, the selector now and then asks whether another camera sees the face clearly
-better (every ``check_period`` FrameSets, or when the head turns past the tracked camera's
-limit). Run inline, such a check doubles that FrameSet's face stage (a second MediaPipe pass,
-~10-15 ms), and on two cores every FrameSet behind it then waits: the checks were most of the
-perception thread's slow FrameSets. Here they run in one worker thread ("face-check") on the
-same frames, and their observations reach the selector with a later FrameSet, which may then
-switch cameras from the FrameSet after. A lost face still runs every camera inline (nothing
-else could keep the gaze going).
+While tracking, the selector asks every ``check_period`` FrameSets whether another camera sees
+the face clearly better. Run inline, such a check doubles that FrameSet's face stage (a second
+MediaPipe pass, ~10-15 ms), and on two cores every FrameSet behind it then waits: the checks
+were most of the perception thread's slow FrameSets. Here they run in one worker thread
+("face-check") on the same frames, and their observations reach the selector with a later
+FrameSet, which may then switch cameras from the FrameSet after. A lost face, or a head turned
+past the tracked camera's limit, still runs the other cameras inline (the switch cannot wait).
 
 One request at a time: a check asked for while the worker is busy replaces the one waiting
 (the newest frames matter), and is counted.

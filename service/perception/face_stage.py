@@ -139,7 +139,9 @@ class FaceStage:
         chosen = ctx.faces.get(self.selector.chosen) if self.selector.chosen else None
         predicted = self.predicted_frontalness(chosen) if chosen is not None else {}
         extra = [s for s in self.selector.extra_cameras(ctx.faces, predicted, available) if s not in ran]
-        if self.checks is not None and chosen is not None and extra:  # a check, not a lost face
+        # only a routine check waits for the worker; a lost face or a head turned past the camera's
+        # limit needs the other views in this FrameSet
+        if self.checks is not None and extra and self.selector.extra_reason == "periodic":
             self.checks.submit(extra, frameset)
             ctx.extras["face_checks_submitted"] = tuple(extra)
             extra = []

@@ -57,6 +57,10 @@ class CameraSelector:
     _checked: bool = False
     _holding: bool = False
     _missing_since_ns: int | None = None
+    # why extra_cameras asked for others this FrameSet: "lost" (face lost), "past" (head past the
+    # camera's limit), "periodic" (a routine check; the only kind the face stage may run later)
+    extra_reason: str = ""
+    _past_checked: tuple[str, float] | None = None  # (camera, frontalness) at the last past-the-limit check
 
     def __post_init__(self) -> None:
         if not self.sensor_ids:
@@ -94,17 +98,30 @@ class CameraSelector:
         rig) -- by the switch margin for a periodic check -- so a check costs at most the
         camera(s) the head turns toward, not all of them.
         """
+        self.extra_reason = ""
         if self.phase != "tracking" or self.chosen is None or self._holding:
             return []
         others = [s for s in self.sensor_ids if s in available and s != self.chosen and s not in faces]
         obs = faces.get(self.chosen)
         if obs is None:
+            self.extra_reason = "lost"
             return others
         due = self._since_check >= self.check_period - 1
         past = obs.frontalness_deg > self.limit_deg(self.chosen)
+        last = self._past_checked
+        if not past:
+            self._past_checked = None
+        elif last is not None and last[0] == self.chosen and obs.frontalness_deg < last[1] + self.switch_margin_deg:
+            # checked at this turn already and no view was better: again only at the periodic
+            # cadence or once the head turns further by the margin (it otherwise re-ran the same
+            # camera every FrameSet while the head stayed there: 5 % of FrameSets on the demo)
+            past = False
+        if past:
+            self._past_checked = (self.chosen, obs.frontalness_deg)
         if not (due or past):
             return []
         self._checked = True
+        self.extra_reason = "past" if past else "periodic"
         margin = 0.0 if past else self.switch_margin_deg
         return [s for s in others if predicted_deg.get(s, -1.0) < obs.frontalness_deg - margin]
 
@@ -157,6 +174,7 @@ class CameraSelector:
 
     def reset(self) -> None:
         self.phase, self.chosen, self._since_check, self._checked = "detection", None, 0, False
+        self._past_checked, self.extra_reason = None, ""
         self.held, self._holding, self._missing_since_ns = 0, False, None
 
 

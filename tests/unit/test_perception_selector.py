@@ -99,3 +99,27 @@ def test_selector_stage_fills_the_context():
     SelectorStage(sel).process(ctx.frameset, ctx)
     assert ctx.selected_sensor == "face_left" and "detection" in ctx.selection_reason
     assert ctx.extras["selector_phase"] == "tracking"
+
+
+def test_a_past_the_limit_check_that_found_nothing_better_is_not_repeated_every_frameset():
+    sel = CameraSelector(CAMS, check_period=10, default_limit_deg=25.0)
+    sel.update({s: obs(s, f) for s, f in zip(CAMS, (50, 10, 40))}, ran=CAMS)  # detection: face_centre
+    predicted = {"face_right": 60.0, "face_left": 20.0}  # the pose says face_left would be better...
+
+    def frameset(frontal: float, left_seen: float | None) -> list[str]:
+        faces = {"face_centre": obs("face_centre", frontal)}
+        extra = sel.extra_cameras(faces, predicted, list(CAMS))
+        if "face_left" in extra and left_seen is not None:
+            faces["face_left"] = obs("face_left", left_seen)
+        sel.update(faces, ran=["face_centre", *extra])
+        return extra
+
+    assert frameset(30.0, 35.0) == ["face_left"] and sel.extra_reason == "past"  # ...but it is not
+    assert sel.chosen == "face_centre"
+    assert [frameset(31.0, 35.0) for _ in range(3)] == [[], [], []]  # same turn: not re-run
+    assert frameset(35.5, 36.0) == ["face_left"]  # turned further by the margin: checked again
+    for _ in range(9):  # check_period 10: the 10th FrameSet after a check is due
+        assert frameset(35.5, 36.0) == []
+    assert frameset(35.5, 36.0) == ["face_left"] and sel.extra_reason == "periodic"  # the cadence still runs
+    frameset(10.0, None)  # back inside the limit: the next turn past it checks at once
+    assert frameset(30.0, 20.0) == ["face_left"] and sel.chosen == "face_left"
