@@ -318,7 +318,7 @@ class Daemon:
                     self.synchronizer.set_reference(sel)  # the next FrameSets wait for this camera only
                 self.perceived += 1
                 if self.gc_freeze and self.perceived == FREEZE_AFTER_FRAMESETS:
-                    freeze_heap(f"{FREEZE_AFTER_FRAMESETS} FrameSets")
+                    freeze_heap(f"{FREEZE_AFTER_FRAMESETS} FrameSets", generation=1)  # not a 0.65 s full pass mid-run
                 ctx.stamps_ns["perceived"] = time.monotonic_ns()
                 self._handoff.put(ctx)
         finally:

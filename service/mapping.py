@@ -46,13 +46,15 @@ def apply_snapshot(ctx: FrameContext, snap: MapSnapshot, *, table_depth_ids: Seq
     ctx.extras["map_age_ms"] = (t - snap.t_ref_ns) / 1e6
 
 
-def freeze_heap(when: str) -> None:
+def freeze_heap(when: str, *, generation: int = 2) -> None:
     """Collect garbage, then move every object still alive out of the cyclic GC's generations.
 
     Frozen objects are still freed by reference counting; only cycles among them would stay,
-    and the collection just before leaves none that are garbage now."""
+    and the collection just before leaves none that are garbage now (``generation`` < 2: only
+    the young generations are collected first, ~0.65 s less on a running pipeline; older cyclic
+    garbage, if any, then stays for good)."""
     t0 = time.monotonic()
-    gc.collect()
+    gc.collect(generation)
     gc.freeze()
     logger.info("heap frozen at %s: %d objects out of the GC's scans (%.0f ms)", when, gc.get_freeze_count(),
                 1e3 * (time.monotonic() - t0))

@@ -278,7 +278,7 @@ class Synchronizer:
         with self._cv:
             if sensor_id == self.reference_sensor:
                 return
-            logger.info("synchronizer: reference sensor %s -> %s", self.reference_sensor, sensor_id)
+            logger.debug("synchronizer: reference sensor %s -> %s", self.reference_sensor, sensor_id)
             self.reference_sensor = sensor_id
             self._reference_changes += 1
             self._snapped = False
