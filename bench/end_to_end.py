@@ -361,6 +361,17 @@ def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], 
                      thread_cpu_share=threads, cores_needed=cores)
 
 
+# (argument, label, run_daemon keywords): the daemon with one of the third session's latency
+# changes undone, for the ratio against the default wiring in the same process
+ABLATIONS: tuple[tuple[str, str, dict[str, Any]], ...] = (
+    ("sync_baseline", "the synchronizer waiting for every sensor", {"sync_wait_for": "all"}),
+    ("decode_baseline", "every frame decoded in its capture thread", {"encoded": False}),
+    ("checks_baseline", "the selector's checks inline", {"inline_checks": True}),
+    ("freeze_baseline", "no GC heap freeze", {"gc_freeze": False}),
+    ("nice_baseline", "every thread at the process's priority", {"thread_nice": {}}),
+)
+
+
 def load_average() -> str:
     return " ".join(f"{x:.2f}" for x in os.getloadavg())
 
@@ -381,16 +392,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="objects/map update period (default: as gazetable wires it; 0 = every frameset)")
     ap.add_argument("--mapping-baseline", action="store_true",
                     help="also run with objects + map inline in the analysis thread (before the third thread)")
-    ap.add_argument("--sync-baseline", action="store_true",
-                    help="also run with the synchronizer waiting for every sensor (the policy before)")
-    ap.add_argument("--decode-baseline", action="store_true",
-                    help="also run with every frame decoded in its capture thread (not only those looked at)")
-    ap.add_argument("--checks-baseline", action="store_true",
-                    help="also run with the selector's periodic checks inline in the perception thread")
-    ap.add_argument("--freeze-baseline", action="store_true",
-                    help="also run without freezing the start-up heap out of the cyclic GC")
-    ap.add_argument("--nice-baseline", action="store_true",
-                    help="also run with every thread at the process's priority (no nice for capture/mapping)")
+    for flag, label, _change in ABLATIONS:
+        ap.add_argument(f"--{flag.replace('_', '-')}", action="store_true", help=f"also run with {label}")
     ap.add_argument("--png-depth", action="store_true", help="decode depth PNGs every frame (no raw depth cache)")
     ap.add_argument("--subscribe", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--key", default=None, help=argparse.SUPPRESS)
@@ -421,42 +424,15 @@ def main(argv: list[str] | None = None) -> int:
         e2e_breakdown.report_run("mapping inline", inline)
         print(f"ratio mapping thread/inline: p95 latency {on.latency_ms['p95'] / max(1e-9, inline.latency_ms['p95']):.2f}x, "
               f"fps {on.fps / max(1e-9, inline.fps):.2f}x; load average {load_average()}")
-    if a.sync_baseline:
-        allw = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
-                          depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, sync_wait_for="all")
-        e2e_breakdown.report_run("sync waits for all", allw)
-        print(f"ratio reference camera/wait for all: p95 latency {on.latency_ms['p95'] / max(1e-9, allw.latency_ms['p95']):.2f}x, "
-              f"p50 {on.latency_ms['p50'] / max(1e-9, allw.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, allw.fps):.2f}x; "
-              f"load average {load_average()}")
-    if a.decode_baseline:
-        dec = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
-                         depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, encoded=False)
-        e2e_breakdown.report_run("decode all", dec)
-        print(f"ratio decode when looked at/decode all: p95 latency {on.latency_ms['p95'] / max(1e-9, dec.latency_ms['p95']):.2f}x, "
-              f"p50 {on.latency_ms['p50'] / max(1e-9, dec.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, dec.fps):.2f}x, "
-              f"CPU demand {on.cores_needed / max(1e-9, dec.cores_needed):.2f}x, "
-              f"dropped {100 * on.dropped_share:.2f} vs {100 * dec.dropped_share:.2f} %; load average {load_average()}")
-    if a.checks_baseline:
-        inl = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
-                         depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, inline_checks=True)
-        e2e_breakdown.report_run("checks inline", inl)
-        print(f"ratio background/inline checks: p95 latency {on.latency_ms['p95'] / max(1e-9, inl.latency_ms['p95']):.2f}x, "
-              f"p50 {on.latency_ms['p50'] / max(1e-9, inl.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, inl.fps):.2f}x, "
-              f"dropped {100 * on.dropped_share:.2f} vs {100 * inl.dropped_share:.2f} %; load average {load_average()}")
-    if a.freeze_baseline:
-        unfrozen = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
-                              depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, gc_freeze=False)
-        e2e_breakdown.report_run("no GC freeze", unfrozen)
-        print(f"ratio GC freeze/none: p95 latency {on.latency_ms['p95'] / max(1e-9, unfrozen.latency_ms['p95']):.2f}x, "
-              f"p99 {on.latency_ms['p99'] / max(1e-9, unfrozen.latency_ms['p99']):.2f}x, fps {on.fps / max(1e-9, unfrozen.fps):.2f}x, "
-              f"dropped {100 * on.dropped_share:.2f} vs {100 * unfrozen.dropped_share:.2f} %; load average {load_average()}")
-    if a.nice_baseline:
-        flat = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
-                          depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, thread_nice={})
-        e2e_breakdown.report_run("no thread nice", flat)
-        print(f"ratio thread nice/none: p95 latency {on.latency_ms['p95'] / max(1e-9, flat.latency_ms['p95']):.2f}x, "
-              f"p50 {on.latency_ms['p50'] / max(1e-9, flat.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, flat.fps):.2f}x, "
-              f"dropped {100 * on.dropped_share:.2f} vs {100 * flat.dropped_share:.2f} %; load average {load_average()}")
+    for flag, label, change in ABLATIONS:  # one run per asked-for ablation, ratios against the default
+        if getattr(a, flag):
+            alt = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=True,
+                             depth_cache=not a.png_depth, heavy_period_s=a.heavy_period_s, **change)
+            e2e_breakdown.report_run(label, alt)
+            print(f"ratio default/{label}: p95 latency {on.latency_ms['p95'] / max(1e-9, alt.latency_ms['p95']):.2f}x, "
+                  f"p50 {on.latency_ms['p50'] / max(1e-9, alt.latency_ms['p50']):.2f}x, fps {on.fps / max(1e-9, alt.fps):.2f}x, "
+                  f"CPU demand {on.cores_needed / max(1e-9, alt.cores_needed):.2f}x, dropped {100 * on.dropped_share:.2f} "
+                  f"vs {100 * alt.dropped_share:.2f} %; load average {load_average()}")
     off_fps = float("nan")
     if not a.no_baseline:
         off = run_daemon(session, rig_path=a.rig, seconds=seconds, warmup_s=warmup_s, selector=False,
