@@ -28,9 +28,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the service's entry poi
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
-import signal  # noqa: E402
 import socket  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import threading  # noqa: E402
@@ -42,6 +40,7 @@ from typing import Any, Callable  # noqa: E402
 import numpy as np  # noqa: E402
 
 import e2e_breakdown  # noqa: E402
+from e2e_subscriber import Subscriber  # noqa: E402
 from gc_pauses import GcPauses  # noqa: E402
 import e2e_demand  # noqa: E402  (bench/ is on the path: run as a script, or by soak.py)
 
@@ -74,59 +73,6 @@ def pre_rendered(scenario: str, *, rig: Any, seed: int, seconds: float) -> Path:
     dev.close()
     logger.info("twin session %s ready in %.1f s", path, time.monotonic() - t0)
     return path
-
-
-# -- the subscriber process -------------------------------------------------------------------
-def subscriber_main(endpoint: str, key: str, out: Path) -> int:
-    """Child process: stamp every sample on ``key`` on arrival; write them to ``out`` on SIGTERM."""
-    import zenoh
-
-    from gazetable.service.bus import client_config
-
-    got: list[tuple[int, int]] = []
-    done = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: done.set())
-
-    def on(sample: Any) -> None:
-        now = time.monotonic_ns()  # stamp first: parsing is not latency of the system under test
-        try:
-            got.append((int(json.loads(bytes(sample.payload.to_bytes()))["t_ns"]), now))
-        except (ValueError, KeyError, TypeError):
-            got.append((-1, now))
-    with zenoh.open(client_config([endpoint])) as z:
-        sub = z.declare_subscriber(key, on)
-        print("ready", flush=True)
-        done.wait()
-        sub.undeclare()
-    np.save(out, np.asarray(got, np.int64).reshape(-1, 2))
-    return 0
-
-
-class Subscriber:
-    """The subscriber process; :meth:`stop` returns its (t_ref_ns, recv_ns) rows."""
-
-    def __init__(self, endpoint: str, key: str, out: Path) -> None:
-        self.out = out
-        self.proc = subprocess.Popen([sys.executable, __file__, "--subscribe", endpoint, "--key", key,
-                                      "--out", str(out)], stdout=subprocess.PIPE, text=True)
-
-    def wait_ready(self, timeout_s: float = 30.0) -> None:
-        assert self.proc.stdout is not None
-        t_end = time.monotonic() + timeout_s
-        while time.monotonic() < t_end:
-            line = self.proc.stdout.readline()
-            if line.strip() == "ready":
-                return
-            if self.proc.poll() is not None:
-                break
-        raise RuntimeError(f"subscriber process did not become ready (exit {self.proc.poll()})")
-
-    def stop(self) -> np.ndarray:
-        self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(timeout=15)
-        if self.proc.stdout is not None:
-            self.proc.stdout.close()
-        return np.load(self.out) if self.out.is_file() else np.zeros((0, 2), np.int64)
 
 
 # -- the daemon, wired like `gazetable run` ------------------------------------------------------
@@ -395,12 +341,7 @@ def main(argv: list[str] | None = None) -> int:
     for flag, label, _change in ABLATIONS:
         ap.add_argument(f"--{flag.replace('_', '-')}", action="store_true", help=f"also run with {label}")
     ap.add_argument("--png-depth", action="store_true", help="decode depth PNGs every frame (no raw depth cache)")
-    ap.add_argument("--subscribe", default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--key", default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--out", default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
-    if a.subscribe:
-        return subscriber_main(a.subscribe, a.key, Path(a.out))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     seconds = a.seconds if a.seconds is not None else (12.0 if a.quick else 600.0)
     warmup_s = 4.0 if a.quick else 10.0
