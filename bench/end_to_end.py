@@ -291,7 +291,8 @@ def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], 
                         "cpu_share": (st.cpu_ns - cpu0) / max(1, t1 - t0), "errors": st.errors}
     sync1 = marks["sync1"]
     sync = {k: sync1[k] - marks["sync0"][k]
-            for k in ("framesets", "complete", "dropped_framesets", "superseded", "bad_frames")}
+            for k in ("framesets", "complete", "dropped_framesets", "superseded", "bad_frames", "reused_frames",
+                      "reference_changes")}
     # contexts the analysis thread had no time for (replaced in the one-slot handoff)
     sync["handoff_replaced"] = marks["handoff1"]["replaced"] - marks["handoff0"]["replaced"]
     threads = {k: v / span_s for k, v in e2e_demand.cpu_by_group(marks["threads0"], marks["threads1"]).items()}
