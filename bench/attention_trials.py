@@ -5,15 +5,19 @@ is a fixed 3-component mixture over (UV colour, log size), and each trial's layo
 until no object has a choice probability above 0.5. The child looks at the chosen object (noisy
 ray from the twin); the system guesses objects in order of its score until it hits; attempts =
 rank of the true object. After each trial the found object is a confirmed fixation, the only
-thing the learned prior learns from. Methods: random, gaze only, gaze + learned prior, and the
-Bayes ceiling (true preference and true noise model). Paper: about 4 attempts with gaze only vs
-about 2 after 20 trials with the learned prior.
+thing the learned prior learns from, together with the other nine objects of that table (the
+prior fits its weights as a choice model). Methods: random, gaze only, gaze + learned prior, and the
+Bayes ceiling (true preference and the twin's true sigma through the system's likelihood, which
+models the object's extent). Printed beside: the learned prior learning from the chosen objects
+alone (the third wave's learner, same trials: the baseline ratio), and the ceiling under the twin's
+exact generative model (the twin aims at the centroid: no extent), a diagnostic. Paper: about 4
+attempts with gaze only vs about 2 after 20 trials with the learned prior.
 
 Noise levels: seed 002's Table II, and the project's own measured error: ``OWN_MEASURED`` below,
 the calibrated per-fixation mean |horizontal| / |vertical| errors per head yaw that
 ``bench/gaze_accuracy.py --seed 0,1,2,3,4 --fps 2`` measured on 2026-12-14 (the README's
-"Perception" figures, 4.62 deg at yaw 0-30); ``--own-noise FILE`` (JSON of NoiseModel.from_json) replaces it with a newer
-measurement. Both arms that use gaze take their likelihood from the system's error model for the
+"Perception" figures, 4.62 deg at yaw 0-30); ``--own-noise FILE`` (JSON of NoiseModel.from_json)
+replaces it with a newer measurement. Both arms that use gaze take their likelihood from the system's error model for the
 level being run (seed 002's table, or the measured one); the ceiling uses the twin's true noise,
 which is the same table here.
 """
@@ -55,7 +59,10 @@ def pref_density(uv: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
     return (PREF_W * np.exp(-0.5 * (z ** 2).sum(-1)) / PREF_SD.prod(axis=1)).sum(axis=1) + 1e-12
 
 
-ARMS = ("random", "gaze", "prior", "prior_plain", "ceiling")  # prior_plain: exponent 1, the baseline
+# prior_chosen: the same prior learning from the chosen objects alone (EM weights; the third wave's
+# learner), the baseline; ceiling_exact: the true preference x the twin's exact generative model (aim
+# at the centroid, Gaussian yaw / pitch offsets: no object extent), a diagnostic beside the ceiling
+ARMS = ("random", "gaze", "prior", "prior_chosen", "ceiling", "ceiling_exact")
 
 
 def draw_layout(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -86,6 +93,7 @@ def run_level(noise: NoiseModel, *, system_model: GazeErrorModel, rig_path: str 
     att = {k: np.zeros((sequences, trials), dtype=np.int32) for k in ARMS}
     for s in range(sequences):
         prior = ObjectPrior(components=3, exponent=prior_exponent)
+        chosen_only = ObjectPrior(components=3, exponent=prior_exponent)
         for t in range(trials):
             uv, size, p = draw_layout(rng, 10)
             objs = twin.layout(10, sizes_mm=size, uvs=uv)
@@ -97,12 +105,21 @@ def run_level(noise: NoiseModel, *, system_model: GazeErrorModel, rig_path: str 
             lik_true, lik_sys = (gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv))
                                  for sh, sv in (m.sigma_deg(ray.head_yaw_deg) for m in (truth_model, system_model)))
             feats = np.array([features(tuple(uv[i]), float(size[i] * np.sqrt(3))) for i in range(10)])
+            sh, sv = truth_model.sigma_deg(ray.head_yaw_deg)
+            to = centres - o
+            dyaw = np.degrees(np.angle(np.exp(1j * (np.arctan2(d[1], d[0]) - np.arctan2(to[:, 1], to[:, 0])))))
+            dpit = np.degrees(np.arcsin(np.clip(d[2], -1, 1)) - np.arcsin(to[:, 2] / np.linalg.norm(to, axis=1)))
+            lik_exact = np.exp(-0.5 * ((dyaw / sh) ** 2 + (dpit / sv) ** 2))
             att["random"][s, t] = rank_of(rng.uniform(size=10), truth, ties)
             att["gaze"][s, t] = rank_of(lik_sys, truth, ties)
             att["prior"][s, t] = rank_of(lik_sys * prior.probabilities(feats), truth, ties)
-            att["prior_plain"][s, t] = rank_of(lik_sys * prior.probabilities(feats, exponent=1.0), truth, ties)
+            att["prior_chosen"][s, t] = rank_of(lik_sys * chosen_only.probabilities(feats), truth, ties)
             att["ceiling"][s, t] = rank_of(lik_true * p, truth, ties)
-            prior.learn(tuple(uv[truth]), float(size[truth] * np.sqrt(3)))  # the found object, confirmed
+            att["ceiling_exact"][s, t] = rank_of(lik_exact * p, truth, ties)
+            # the found object, confirmed, with the rest of the table
+            found = (tuple(uv[truth]), float(size[truth] * np.sqrt(3)))
+            prior.learn(*found, others=[(tuple(uv[i]), float(size[i] * np.sqrt(3))) for i in range(10) if i != truth])
+            chosen_only.learn(*found)
     return att
 
 
@@ -114,7 +131,7 @@ def ci95(x: np.ndarray) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="200 sequences (< 60 s)")
+    ap.add_argument("--quick", action="store_true", help="100 sequences (< 60 s)")
     ap.add_argument("--sequences", type=int, default=2000)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--scenario", default="seed001_trials", help="only seed001_trials exists")
@@ -126,7 +143,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.scenario != "seed001_trials":
         raise SystemExit(f"--scenario {a.scenario!r}: only 'seed001_trials' is defined")
-    seqs = 200 if a.quick else a.sequences
+    seqs = 100 if a.quick else a.sequences
     seed002 = NoiseModel()
     own = NoiseModel.from_json(a.own_noise) if a.own_noise else OWN_MEASURED
     print(f"'_own' level: {own.name}: yaw {own.yaw_deg}, MAE h {own.mae_h_deg}, v {own.mae_v_deg} deg")
@@ -154,10 +171,18 @@ def main() -> None:
         ft_ceil = float((att["ceiling"][:, -1] == 1).mean())
         ratio = ft_prior / max(ft_ceil, 1e-9)
         ratios.append(ratio)
-        ft_plain = float((att["prior_plain"][:, -1] == 1).mean())
-        print(f"  learned prior exponent {a.prior_exponent:g}: first try {ft_prior:.3f} vs the plain mixture"
-              f" (exponent 1, same trials) {ft_plain:.3f}: ratio to the baseline {ft_prior / max(ft_plain, 1e-9):.3f};"
-              f" to the ceiling {ratio:.3f} vs {ft_plain / max(ft_ceil, 1e-9):.3f}")
+        ft_base = float((att["prior_chosen"][:, -1] == 1).mean())
+        ft_exact = float((att["ceiling_exact"][:, -1] == 1).mean())
+        print(f"  learned prior (choice-model weights, exponent {a.prior_exponent:g}): first try {ft_prior:.3f} vs"
+              f" learning from the chosen objects alone (same trials) {ft_base:.3f}: ratio to the baseline"
+              f" {ft_prior / max(ft_base, 1e-9):.3f}; to the ceiling {ratio:.3f} vs {ft_base / max(ft_ceil, 1e-9):.3f}")
+        late = slice(max(0, a.trials - 5), a.trials)  # trials 16-20: five times the trials, a steadier figure
+        ft_late = {k: float((att[k][:, late] == 1).mean()) for k in ("prior", "prior_chosen", "ceiling")}
+        print(f"  first try over trials {late.start + 1}-{a.trials}: prior {ft_late['prior']:.3f}, chosen objects"
+              f" alone {ft_late['prior_chosen']:.3f}, ceiling {ft_late['ceiling']:.3f}: ratio"
+              f" {ft_late['prior'] / max(ft_late['ceiling'], 1e-9):.3f} vs {ft_late['prior_chosen'] / max(ft_late['ceiling'], 1e-9):.3f}")
+        print(f"  ceiling with the twin's exact generative model (no object extent) {ft_exact:.3f}: the learned"
+              f" prior reaches {ft_prior / max(ft_exact, 1e-9):.3f} of it (the system's likelihood keeps the extent)")
         print(f"  paper (seed 001 Fig. 5): ~4 attempts gaze only, ~2 after 20 trials with the prior;"
               f" ratio prior/ceiling first-try = {ratio:.3f} (baseline random first-try"
               f" {(att['random'][:, -1] == 1).mean():.3f})")

@@ -3,13 +3,21 @@
 S is a Gaussian mixture over object appearance (U, V colour and log size), trained by EM on
 confirmed fixations only (joint attention success, or a therapist's ``reward`` marker). With few
 samples the prior is shrunk toward uniform, so it starts uniform and earns its influence.
-Stored per child as JSON through a small ``PriorStore`` (the service store satisfies it).
+
+The chosen objects are draws from pref(x) x (what the tables offered), so EM on them alone learns
+the preference times the layouts' density. Each confirmed sample therefore also keeps the other
+objects on the table at that moment, and the mixture's weights are refitted (after EM, from
+uniform) by the conditional-logit likelihood of the choices, P(i | table) = pref(x_i) / sum_j
+pref(x_j), with a symmetric Dirichlet(``PRIOR_ALPHA``) MAP prior that shrinks them toward equal.
+Stored per child as JSON through a small ``PriorStore`` (the service store satisfies it);
+version 1 (samples only) still loads, its samples just carry no table.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from typing import Protocol
 
 import numpy as np
@@ -27,8 +35,26 @@ _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-siz
 # Earlier (101 only): floor 1 0.87, 5 0.87, 8 0.72. Not better on 101-102: Normal-inverse-Wishart
 # MAP-EM with Student-t predictives (scale 0.5-8), kernel densities of the chosen objects or of
 # the ratio chosen / seen, and an exponent chosen per child from its own past choices (prequential).
+# Fourth wave (600 sequences per seed, trials 16-20, seed 002 noise, 101+102 pooled): EM weights
+# 0.923; equal weights 0.940; conditional-logit weights with Dirichlet alpha 1 / 2 / 3 / 5 / 10 / 20:
+# 0.936 / 0.939 / 0.942 / 0.946 / 0.948 / 0.944; on 103+104: EM 0.926, equal 0.943, alpha 5 / 10 / 15
+# 0.947 / 0.950 / 0.948 (alpha 10 shipped; exponent 0.4 / 0.6 with it 0.951 / 0.948, kept 0.5).
+# Not better: refitting the means too by the conditional likelihood (L2 pull to the EM fit, 1-3:
+# 0.934-0.943, and 10x the CPU), the covariances too (means fixed, pull 3 / 30; 300 sequences of
+# 101-104: 0.942 / 0.943 vs 0.943), bagging 5 bootstrap fits (0.933 vs 0.943), the exponent on the
+# components only, inside the choice model too (101-104: 0.936-0.940 vs 0.949), unpenalised means
+# and covariances (0.854, over-fits 19 choices), a conditional-logit temperature (0.882), 5
+# components (0.932), floor 1.5 / 3 (0.935 / 0.925), CL-weighted kernels per sample (0.917-0.930),
+# exponent 0.4 / 0.6 / 0.7 / 1 with alpha 3 (0.940 / 0.940 / 0.929 / 0.914). Diagnostics (seed 101,
+# trial 20): EM on 300 pooled chosen samples 0.974, so EM's selection bias costs ~2.5 %; the rest is
+# what 19 choices carry (true means and spreads, weights by the conditional likelihood: 0.972). The
+# true preference raised to 0.5 scores 1.014-1.02 of the bench's ceiling: the system's likelihood
+# (flat over the object's extent) is not the twin's (aims at centroids), and the exponent partly
+# makes up for that, not only for over-confidence.
 _REG = 2.0
 PRIOR_EXPONENT = 0.5
+PRIOR_ALPHA = 10.0
+_MAX_OTHERS = 24  # other objects kept per confirmed sample (a table holds ~10)
 
 
 class PriorStore(Protocol):
@@ -88,27 +114,123 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: i
     return w, mu, cov
 
 
+def fit_choice_weights(chosen: np.ndarray, others: Sequence[np.ndarray], mu: np.ndarray, cov: np.ndarray,
+                       *, alpha: float = PRIOR_ALPHA) -> np.ndarray | None:
+    """Mixture weights maximising the conditional-logit likelihood of the choices (means, covariances
+    fixed), times a symmetric Dirichlet(``alpha``) prior; from uniform. None if no choice had
+    rivals (or the fit did not stay finite).
+
+    ``chosen`` (T, 3) scaled features, ``others[t]`` (M_t, 3) the objects not chosen at trial t."""
+    keep = [t for t in range(len(others)) if len(others[t])]
+    if not keep:
+        return None
+    k = mu.shape[0]
+    width = 1 + max(len(others[t]) for t in keep)
+    x = np.zeros((len(keep), width, 3))
+    valid = np.zeros((len(keep), width), dtype=bool)
+    for row, t in enumerate(keep):  # pad the tables to one width; column 0 is the chosen object
+        x[row, 0] = chosen[t]
+        x[row, 1:1 + len(others[t])] = others[t]
+        valid[row, :1 + len(others[t])] = True
+    lnk = _logpdf(x.reshape(-1, 3), mu, cov).reshape(len(keep), width, k)
+    lnk = np.where(valid[..., None], lnk, -np.inf)
+    a = np.zeros(k)
+    best = _choice_objective(a, lnk, alpha)
+    for _ in range(30):  # damped Newton on the log-weights (~1.5 ms; scipy's L-BFGS took ~4x that)
+        val, grad, hess = best
+        # the objective is flat along a + c (one gauge direction): solve in the complement
+        step = np.linalg.lstsq(hess - 1e-9 * np.eye(k), -grad, rcond=None)[0]
+        step -= step.mean()
+        if float(grad @ step) <= 0:  # not concave here: fall back to the gradient
+            step = grad - grad.mean()
+        t = 1.0
+        while t > 1e-4:
+            cand = _choice_objective(a + t * step, lnk, alpha)
+            if cand[0] >= val - 1e-12:
+                break
+            t *= 0.5
+        else:
+            break
+        a, best = a + t * step, cand
+        if cand[0] - val < 1e-10 * max(1.0, abs(val)):
+            break
+    w = np.exp(a - a.max())
+    w /= w.sum()
+    return w if np.all(np.isfinite(w)) else None  # None: keep the EM weights
+
+
+def _choice_objective(a: np.ndarray, lnk: np.ndarray, alpha: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """Conditional-logit log-likelihood of column 0 of each table plus the Dirichlet term, with its
+    gradient and Hessian in the log-weights ``a``; ``lnk`` (T, J, K) is -inf at padding."""
+    k = a.shape[0]
+    s = lnk + a
+    m = np.max(s, axis=-1, keepdims=True)
+    pad = ~np.isfinite(m)
+    m = np.where(pad, 0.0, m)
+    e = np.exp(s - m)
+    tot = e.sum(axis=-1, keepdims=True)
+    with np.errstate(divide="ignore"):
+        lp = m[..., 0] + np.log(tot[..., 0])  # log pref (unnormalised) per object, -inf at padding
+    resp = e / np.where(tot > 0, tot, 1.0)
+    mt = lp.max(axis=1, keepdims=True)
+    soft = np.exp(lp - mt)
+    z = soft.sum(axis=1, keepdims=True)
+    soft /= z
+    ll = float(np.sum(lp[:, 0] - mt[:, 0] - np.log(z[:, 0])))
+    mean_r = np.einsum("tj,tjk->tk", soft, resp)
+    grad = np.sum(resp[:, 0] - mean_r, axis=0)
+    r0 = resp[:, 0]
+    # Hessian of log pref of the chosen minus that of the log-sum over the table (see the derivation
+    # of a nested softmax): the rr^T terms cancel between the within- and between-object parts
+    hess = np.diag(r0.sum(axis=0)) - r0.T @ r0 - np.diag(mean_r.sum(axis=0)) + mean_r.T @ mean_r
+    w = np.exp(a - a.max())
+    w /= w.sum()
+    ll += alpha * float(np.log(w).sum())
+    grad = grad + alpha * (1.0 - k * w)
+    hess = hess - alpha * k * (np.diag(w) - np.outer(w, w))
+    return ll, grad, hess
+
+
 class ObjectPrior:
-    """The learned prior of one child: samples, the fitted mixture, shrinkage to uniform."""
+    """The learned prior of one child: confirmed samples with their tables, the mixture, shrinkage."""
 
     def __init__(self, *, components: int = 3, shrink_samples: float = 0.5, max_samples: int = 500,
-                 exponent: float = PRIOR_EXPONENT) -> None:
+                 exponent: float = PRIOR_EXPONENT, alpha: float = PRIOR_ALPHA) -> None:
         self.components = components
         self.exponent = exponent
+        self.alpha = alpha
         self.shrink_samples = shrink_samples
         self.max_samples = max_samples
         self.samples: list[list[float]] = []
+        self.others: list[list[list[float]]] = []  # per sample: the other objects on the table then
         self._model: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
-    def learn(self, mean_uv: tuple[float, float], size_mm: float) -> None:
-        """Add one confirmed fixation's object appearance and refit."""
+    def learn(self, mean_uv: tuple[float, float], size_mm: float, *,
+              others: Sequence[tuple[tuple[float, float], float]] = ()) -> None:
+        """Add one confirmed fixation's object appearance, with the (uv, size_mm) of the other
+        objects on the table at that moment (they make the fit a choice model), and refit."""
         f = features(mean_uv, size_mm)
         if not np.all(np.isfinite(f)):
             logger.warning("prior: ignoring a confirmed sample with non-finite features %s", f.tolist())
             return
+        rivals = [features(uv, sz) for uv, sz in others]
+        rivals = [[float(v) for v in r] for r in rivals if np.all(np.isfinite(r))][:_MAX_OTHERS]
         self.samples.append([float(v) for v in f])
+        self.others.append(rivals)
         self.samples = self.samples[-self.max_samples:]
-        self._model = fit_gmm(np.array(self.samples), components=self.components, seed=len(self.samples))
+        self.others = self.others[-self.max_samples:]
+        self._refit()
+
+    def _refit(self) -> None:
+        """EM on the chosen objects (from uniform), then the weights by the choices' likelihood."""
+        if not self.samples:
+            self._model = None
+            return
+        x = np.array(self.samples)
+        w, mu, cov = fit_gmm(x, components=self.components, seed=len(self.samples))
+        w_choice = fit_choice_weights(x, [np.array(o).reshape(-1, 3) for o in self.others], mu, cov,
+                                      alpha=self.alpha)
+        self._model = (w if w_choice is None else w_choice, mu, cov)
 
     def probabilities(self, feats: np.ndarray, *, exponent: float | None = None) -> np.ndarray:
         """P(target = j | S) over the given objects' scaled features (N, 3); sums to 1.
@@ -122,7 +244,7 @@ class ObjectPrior:
         if self._model is None:
             return uniform
         w, mu, cov = self._model
-        lp = _logpdf(np.nan_to_num(feats, nan=1e3), mu, cov) + np.log(w)
+        lp = _logpdf(np.nan_to_num(feats, nan=1e3), mu, cov) + np.log(np.maximum(w, 1e-300))
         m = lp.max(axis=1, keepdims=True)
         power = self.exponent if exponent is None else exponent
         log_dens = (m[:, 0] + np.log(np.exp(lp - m).sum(axis=1))) * power
@@ -132,32 +254,44 @@ class ObjectPrior:
         return lam * dens + (1 - lam) * uniform
 
     def to_json(self) -> str:
-        return json.dumps({"version": 1, "components": self.components, "samples": self.samples})
+        return json.dumps({"version": 2, "components": self.components, "samples": self.samples,
+                           "others": self.others})
 
     @staticmethod
     def from_json(text: str, *, where: str) -> "ObjectPrior":
-        """Parse a stored prior; raises ValueError naming ``where`` on anything malformed."""
+        """Parse a stored prior (version 1 or 2); raises ValueError naming ``where`` on anything malformed."""
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(f"{where}: not JSON ({exc})") from None
-        if not isinstance(data, dict) or data.get("version") != 1:
-            raise ValueError(f"{where}: expected an object with version 1")
+        if not isinstance(data, dict) or data.get("version") not in (1, 2):
+            raise ValueError(f"{where}: expected an object with version 1 or 2")
         samples = data.get("samples")
         comps = data.get("components", 3)
         if not isinstance(comps, int) or not 1 <= comps <= 10:
             raise ValueError(f"{where}.components: expected 1..10, got {comps!r}")
-        try:
-            arr = np.asarray(samples, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{where}.samples: expected a list of [u, v, size] triples") from None
-        if arr.size and (arr.ndim != 2 or arr.shape[1] != 3 or not np.all(np.isfinite(arr))):
-            raise ValueError(f"{where}.samples: expected finite [u, v, size] triples, got shape {arr.shape}")
+        arr = _triples(samples, where=f"{where}.samples")
+        others = data.get("others") if data["version"] == 2 else None
+        if others is None:
+            others = [[] for _ in range(arr.shape[0])]  # version 1: samples without their tables
+        if not isinstance(others, list) or len(others) != arr.shape[0]:
+            raise ValueError(f"{where}.others: expected one list per sample ({arr.shape[0]})")
         prior = ObjectPrior(components=comps)
-        prior.samples = arr.reshape(-1, 3).tolist()
-        if prior.samples:
-            prior._model = fit_gmm(arr.reshape(-1, 3), components=comps, seed=len(prior.samples))
+        prior.samples = arr.tolist()
+        prior.others = [_triples(o, where=f"{where}.others[{i}]").tolist() for i, o in enumerate(others)]
+        prior._refit()
         return prior
+
+
+def _triples(value: object, *, where: str) -> np.ndarray:
+    """A list of finite [u, v, size] feature triples as an (N, 3) array; ValueError otherwise."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"{where}: expected a list of [u, v, size] triples") from None
+    if arr.size and (arr.ndim != 2 or arr.shape[1] != 3 or not np.all(np.isfinite(arr))):
+        raise ValueError(f"{where}: expected finite [u, v, size] triples, got shape {arr.shape}")
+    return arr.reshape(-1, 3)
 
 
 class PriorBook:
@@ -187,8 +321,10 @@ class PriorBook:
         self._priors[code] = prior
         return prior
 
-    def learn(self, child_code: str | None, mean_uv: tuple[float, float], size_mm: float) -> None:
+    def learn(self, child_code: str | None, mean_uv: tuple[float, float], size_mm: float, *,
+              others: Sequence[tuple[tuple[float, float], float]] = ()) -> None:
+        """A confirmed fixation on (mean_uv, size_mm), with the other objects on the table then."""
         prior = self.get(child_code)
-        prior.learn(mean_uv, size_mm)
+        prior.learn(mean_uv, size_mm, others=others)
         if self.store is not None and child_code:
             self.store.set_child_param(child_code, PRIOR_KEY, prior.to_json())

@@ -198,10 +198,11 @@ class AttentionStage:
     def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject]) -> np.ndarray:
         spec = _depth_sensor(rig, "table_depth", self.saliency_sensor)
         f = frameset.frames.get(spec.sensor_id) if spec is not None else None
-        if f is None or f.image is None or f.image.ndim != 3:
+        shape = f.image_shape if f is not None else ()  # not f.image: that decodes an MJPG frame each time
+        if len(shape) != 3:
             return np.ones(len(objs))
         t = frameset.t_ref_ns
-        if (self._sal is None or self._sal.shape != f.image.shape[:2]
+        if (self._sal is None or self._sal.shape != shape[:2]
                 or not 0 <= t - self._sal_t_ns < self.saliency_period_ns):
             self._sal, self._sal_t_ns = saliency_map(f.image), t
             self._sal_version += 1
@@ -209,7 +210,7 @@ class AttentionStage:
         key = (self._sal_version, spec.sensor_id, _boxes_key(objs))
         if key == self._sal_key:
             return self._sal_targets.copy()
-        cam = spec.camera.scaled(f.image.shape[1], f.image.shape[0])
+        cam = spec.camera.scaled(shape[1], shape[0])
         c = np.array([o.centroid_mm for o in objs])
         p_cam = spec.T_table_sensor.inverse().apply(c)
         uv, front = cam.project(p_cam)
@@ -310,7 +311,10 @@ class EpisodeStage:
         obj = self._objects.get(target_id)
         self.confirmed.append(target_id)
         if obj is not None and obj.kind == "object":
-            self.priors.learn(self._child, obj.mean_uv, obj.size_mm)
+            # the rest of the table makes the prior's fit a choice model (selection bias)
+            others = [(o.mean_uv, o.size_mm) for o in self._objects.values()
+                      if o.kind == "object" and o.object_id != target_id]
+            self.priors.learn(self._child, obj.mean_uv, obj.size_mm, others=others)
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         self._objects = {o.object_id: o for o in ctx.objects}

@@ -59,6 +59,7 @@ def test_stages_find_the_looked_at_object_and_score_joint_attention(tmp_path):
         assert any(e.kind == "eye_contact" for e in episodes)
         stored = json.loads(store.get_child_param("C007", PRIOR_KEY))
         assert len(stored["samples"]) == 1  # the confirmed fixation taught the prior
+        assert len(stored["others"]) == 1 and len(stored["others"][0]) == 1  # with the blue box beside it
         assert "map_weights" in ctx.extras and float(ctx.extras["map_weights"].max()) > 0
         mass = ctx.extras["attention_mass"]
         assert max(mass, key=mass.get) == red_id  # the looked-at object holds the most attention
