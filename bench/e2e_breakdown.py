@@ -50,6 +50,17 @@ def breakdown(rows: Sequence[tuple[int, int]], stamps: Mapping[int, Mapping[str,
         if seg is not None:
             for k, v in seg.items():
                 per[k].append(v)
+    # the analysis thread's stages one by one (stamped after each): which one makes its tail
+    stage_keys = [n for n in names if n not in ("face", "selector", "bus")]
+    for t_ref, recv in rows:
+        cap, st = capture.get(t_ref), stamps.get(t_ref)
+        if cap is None or st is None or not t0 <= cap <= t1 or "analysis" not in st:
+            continue
+        prev = st["analysis"]
+        for n in stage_keys:
+            if n in st:
+                per.setdefault(f"  {n}", []).append((st[n] - prev) / 1e6)
+                prev = st[n]
     out = {}
     for k, vals in per.items():
         a = np.asarray(vals, float)

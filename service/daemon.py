@@ -44,7 +44,7 @@ from gazetable.drivers.base import Device
 from gazetable.drivers.capture import CaptureThread, lower_thread_priority
 from gazetable.service.config import Config
 from gazetable.service.handoff import Heartbeats, LatestSlot
-from gazetable.service.mapping import MapSnapshot, apply_snapshot, freeze_heap
+from gazetable.service.mapping import PUBLISHED_EXTRAS, MapSnapshot, apply_snapshot, freeze_heap
 from gazetable.service.pipeline import Pipeline
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext, Stage
@@ -60,7 +60,7 @@ _HEALTH_PERIOD_S = 0.5
 PERCEPTION_LAST_STAGE = "selector"
 _THREADS = ("perception", "analysis")
 # Stages of the third thread (when present): slow-moving table state, updated at their own period.
-MAPPING_STAGES = ("objects", "map")
+MAPPING_STAGES = ("objects", "map", "saliency", "map_labels")
 # One FrameSet of slack on each side of the perception thread: strictly-newest would drop a
 # FrameSet at every jitter past the period (a slow face frame, a slow analysis one); one place
 # more absorbs those for at most a period of latency each.
@@ -372,6 +372,7 @@ class Daemon:
             pts = own.extras.get("map_points_mm")
             self.snapshot = MapSnapshot(t_ref_ns=src.frameset.t_ref_ns, objects=tuple(own.objects),
                                         map_points_mm=pts if isinstance(pts, np.ndarray) else None,
+                                        extras={k: own.extras[k] for k in PUBLISHED_EXTRAS if k in own.extras},
                                         published_ns=time.monotonic_ns())
 
     # -- state ---------------------------------------------------------------------------------

@@ -10,8 +10,9 @@ from __future__ import annotations
 import gc
 import logging
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from gazetable.core.types import TableObject
 from gazetable.service.stage import FrameContext
 
 logger = logging.getLogger(__name__)
+
+# ctx.extras the mapping stages fill that travel to attention with the snapshot
+PUBLISHED_EXTRAS = ("saliency_map", "map_labels")
 
 
 @dataclass(frozen=True, slots=True)
@@ -29,6 +33,8 @@ class MapSnapshot:
     objects: tuple[TableObject, ...]
     map_points_mm: np.ndarray | None
     published_ns: int  # time.monotonic_ns()
+    # what else the mapping stages prepared for attention (PUBLISHED_EXTRAS: saliency, map labels)
+    extras: Mapping[str, Any] = field(default_factory=dict)
 
 
 def apply_snapshot(ctx: FrameContext, snap: MapSnapshot, *, table_depth_ids: Sequence[str]) -> None:
@@ -43,6 +49,7 @@ def apply_snapshot(ctx: FrameContext, snap: MapSnapshot, *, table_depth_ids: Seq
         ctx.objects = list(snap.objects)
     if snap.map_points_mm is not None:
         ctx.extras["map_points_mm"] = snap.map_points_mm
+    ctx.extras.update(snap.extras)
     ctx.extras["map_age_ms"] = (t - snap.t_ref_ns) / 1e6
 
 

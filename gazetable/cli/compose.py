@@ -103,6 +103,8 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
         from gazetable.core.models import model_path, verify_model
         from gazetable.service.attention import AttentionStage, EpisodeStage, EventInbox, MapStage, ObjectsStage
         from gazetable.service.attention.prior import PriorBook
+        from gazetable.service.attention.prepared import MapLabelsStage
+        from gazetable.service.attention.saliency_stage import SaliencyStage
         from gazetable.service.perception import build_perception_stages
     except ImportError as exc:
         raise WiringError(f"perception/attention stages are not installed in this build ({exc})") from None
@@ -113,9 +115,10 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
     # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
-    # The daemon runs these two in its stage-mapping thread (service/daemon.py MAPPING_STAGES).
+    # The daemon runs these four in its stage-mapping thread (service/daemon.py MAPPING_STAGES).
     return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
-            MapStage(period_s=HEAVY_PERIOD_S),
+            MapStage(period_s=HEAVY_PERIOD_S), SaliencyStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
+            MapLabelsStage(),
             AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
 
 

@@ -19,6 +19,8 @@ from gazetable.service.attention.episodes import EpisodeTracker
 from gazetable.service.attention.events import EventInbox
 from gazetable.service.attention.heatmap import attention_heatmap, mean_in_boxes, saliency_map
 from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, posterior
+from gazetable.service.attention.prepared import DEFAULT_TABLE_MARGIN_MM, above_table, point_labels
+from gazetable.service.attention.prepared import boxes_key as _boxes_key
 from gazetable.service.attention.prior import PriorBook, features
 from gazetable.service.attention.table import TablePlane, segment_objects, table_points
 from gazetable.service.attention.tracker import ObjectTracker
@@ -50,25 +52,6 @@ def object_mass(points_mm: np.ndarray, weights: np.ndarray, objs: list[TableObje
         inside = np.all((points_mm >= lo) & (points_mm <= hi), axis=1)
         out[o.object_id] = float(weights[inside].sum()) / total if total > 0 else 0.0
     return out
-
-
-def _boxes_key(objs: list[TableObject]) -> tuple:
-    """What point labels and target saliency depend on: each target's box, kind and order."""
-    return tuple((o.centroid_mm, o.extent_mm, o.kind) for o in objs)
-
-
-def point_labels(points_mm: np.ndarray, objs: list[TableObject], *, margin_mm: float = 10.0) -> np.ndarray:
-    """Per map point: the index of the movable object whose extent box holds it, else -1.
-
-    Fed to the occlusion test so an object never shadows its own top and sides (visibility.py)."""
-    lab = np.full(points_mm.shape[0], -1, dtype=np.int64)
-    for k, o in enumerate(objs):  # a few objects; each test is vectorised over the points
-        if o.kind != "object":
-            continue
-        lo = np.asarray(o.centroid_mm) - np.asarray(o.extent_mm) / 2 - margin_mm
-        hi = np.asarray(o.centroid_mm) + np.asarray(o.extent_mm) / 2 + margin_mm
-        lab[np.all((points_mm >= lo) & (points_mm <= hi), axis=1) & (lab < 0)] = k
-    return lab
 
 
 def _depth_sensor(rig: Rig, role: str, sensor_id: str | None) -> SensorSpec | None:
@@ -170,7 +153,7 @@ class AttentionStage:
     def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
                  saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 2.0,
                  map_voxel_mm: float = 6.0, heatmap_sensor: str | None = None,
-                 table_margin_mm: float = 8.0, saliency_period_s: float = 0.0) -> None:
+                 table_margin_mm: float = DEFAULT_TABLE_MARGIN_MM, saliency_period_s: float = 0.0) -> None:
         self.priors = priors or PriorBook()
         self.model = model
         self.saliency_sensor = saliency_sensor
@@ -195,16 +178,24 @@ class AttentionStage:
         self._labels_key: tuple | None = None
         self._labels = np.zeros(0, np.int64)
 
-    def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject]) -> np.ndarray:
+    def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject],
+                  published: object = None) -> np.ndarray:
         spec = _depth_sensor(rig, "table_depth", self.saliency_sensor)
-        f = frameset.frames.get(spec.sensor_id) if spec is not None else None
-        shape = f.image_shape if f is not None else ()  # not f.image: that decodes an MJPG frame each time
-        if len(shape) != 3:
+        if spec is None:
             return np.ones(len(objs))
-        t = frameset.t_ref_ns
-        if (self._sal is None or self._sal.shape != shape[:2]
-                or not 0 <= t - self._sal_t_ns < self.saliency_period_ns):
-            self._sal, self._sal_t_ns = saliency_map(f.image), t
+        f = frameset.frames.get(spec.sensor_id)
+        shape = f.image_shape if f is not None else ()  # not f.image: that decodes an MJPG frame each time
+        if isinstance(published, tuple) and isinstance(published[0], np.ndarray):
+            # a SaliencyStage's map (the daemon's mapping thread): taken as it is, never recomputed here
+            if published[0] is not self._sal:
+                self._sal, self._sal_t_ns = published
+                self._sal_version += 1
+            shape = (*self._sal.shape[:2], 3)
+        elif len(shape) != 3:
+            return np.ones(len(objs))
+        elif (self._sal is None or self._sal.shape != shape[:2]
+                or not 0 <= frameset.t_ref_ns - self._sal_t_ns < self.saliency_period_ns):
+            self._sal, self._sal_t_ns = saliency_map(f.image), frameset.t_ref_ns
             self._sal_version += 1
         sal = self._sal
         key = (self._sal_version, spec.sensor_id, _boxes_key(objs))
@@ -224,8 +215,7 @@ class AttentionStage:
     def _above_table(self, pts: np.ndarray, rig: Rig) -> np.ndarray:
         """The map points above the table top (the top is background), once per map update."""
         if pts is not self._map_src:
-            n_, d_ = np.asarray(rig.table_plane[:3]), float(rig.table_plane[3])
-            self._map_above = pts[pts @ n_ + d_ > self.table_margin_mm]
+            self._map_above = above_table(pts, rig, margin_mm=self.table_margin_mm)
             self._map_src = pts  # held, so no other array can take its identity
             self._map_version += 1
         return self._map_above
@@ -260,25 +250,32 @@ class AttentionStage:
                 prior_p[movable] = p * len(movable)  # static targets keep a neutral prior of 1
             ts = TargetSet(tuple(o.object_id for o in objs), np.array([o.centroid_mm for o in objs]),
                            np.array([0.5 * max(o.extent_mm) for o in objs]),
-                           self._saliency(frameset, ctx.rig, objs), prior_p)
+                           self._saliency(frameset, ctx.rig, objs, ctx.extras.get("saliency_map")), prior_p)
             est = posterior(ctx.gaze, ts, model=self.model, t_ns=ctx.gaze.t_ns if ctx.gaze is not None else t_ns)
             ctx.extras["attention_reason"] = "ok" if est.map_target != ELSEWHERE else "elsewhere"
             pts = ctx.extras.get("map_points_mm")
+            labels = None
+            prep = ctx.extras.get("map_labels")  # prepared in the mapping thread (prepared.py)
             if isinstance(pts, np.ndarray) and pts.size:
-                pts = self._above_table(pts, ctx.rig)
+                if (isinstance(prep, tuple) and prep[0] is pts and prep[3] == _boxes_key(objs)
+                        and prep[4] == self.table_margin_mm):
+                    pts, labels = prep[1], prep[2]
+                else:
+                    pts = self._above_table(pts, ctx.rig)
             if isinstance(pts, np.ndarray) and pts.size and ctx.gaze is not None and est.map_target != ELSEWHERE:
+                if labels is None:
+                    labels = self._point_labels(pts, objs)
                 sh, _ = self.model.sigma_deg(ctx.gaze.head_yaw_deg)
                 w = attended_points(
                     pts, np.asarray(ctx.gaze.origin_mm), np.asarray(ctx.gaze.direction),
                     epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
-                    gap_mm=2.0 * self.map_voxel_mm, labels=self._point_labels(pts, objs))
+                    gap_mm=2.0 * self.map_voxel_mm, labels=labels)
                 ctx.extras["attention_points_mm"] = pts  # the points ``map_weights`` belong to
                 ctx.extras["map_weights"] = w
                 hit = np.flatnonzero(w)  # points outside the cone or hidden add nothing to any mass
                 ctx.extras["attention_mass"] = object_mass(pts[hit], w[hit], objs)
                 if self.heatmap_sensor is not None:
-                    ctx.extras["attention_heatmap"] = self._heatmap(frameset, ctx.rig, pts, w,
-                                                                    self._point_labels(pts, objs))
+                    ctx.extras["attention_heatmap"] = self._heatmap(frameset, ctx.rig, pts, w, labels)
         except Exception as exc:  # noqa: BLE001 - the issue: bad input gives "elsewhere", never an exception
             self.errors += 1
             if self.errors == 1 or self.errors % 100 == 0:

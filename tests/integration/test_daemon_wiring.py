@@ -99,13 +99,13 @@ def test_full_pipeline_wiring_runs_without_stage_errors(five_sensor_session, tmp
     daemon = make_daemon(cfg, store=store, before=stages)
     assert daemon.run(duration_s=4.0) == 0 and "ran for" in daemon.stop_reason
     st = daemon.status()["stages"]
-    assert list(st)[-1] == "store" and len(st) == 8, list(st)
+    assert list(st)[-1] == "store" and len(st) == 10, list(st)
     assert {k: v["errors"] for k, v in st.items()} == {k: 0 for k in st}, {k: v["last_error"] for k, v in st.items()}
     # As-fast-as-possible replay outruns the face model, so the synchronizer skips ticks (counted).
     # The perception thread's stages ran on every FrameSet it took, the analysis thread's on every
     # context not replaced in the handoff between them (counted too).
     # The mapping thread's stages ran on every context offered to it and not replaced by a newer one.
-    perception, mapping = ("face", "selector"), ("objects", "map")
+    perception, mapping = ("face", "selector"), ("objects", "map", "saliency", "map_labels")
     assert all(v["calls"] == daemon.perceived for k, v in st.items() if k in perception)
     assert all(v["calls"] == daemon.framesets for k, v in st.items() if k not in perception + mapping)
     slot = daemon.status()["mapping_slot"]
