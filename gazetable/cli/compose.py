@@ -58,9 +58,11 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
     if dev.kind == "replay":
         assert dev.file is not None  # the config model requires it
         sensors = [s.sensor_id for s in dev.streams] or None
-        # MJPG frames stay encoded until a stage looks at them (core/encoded.py)
+        # At sensor rate MJPG frames stay encoded until a stage looks at them (core/encoded.py); an
+        # as-fast-as-possible replay (offline re-analysis) decodes in its capture threads, on the
+        # spare core, and is paced by that as before
         return ReplayDevice(dev.file, realtime=dev.realtime, loop=bool(dev.loop), sensors=sensors, device_id=name,
-                            encoded=True)
+                            encoded=dev.realtime)
     if dev.kind == "twin":
         twin = _driver(TWIN_MODULE, "TwinDevice", what)
         return twin(dev.scenario or DEFAULT_SCENARIO, rig=rig, seed=dev.seed, realtime=dev.realtime,
