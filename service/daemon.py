@@ -70,9 +70,11 @@ HANDOFF_DEPTH = 2
 # the synchronizer's reference), not when all five free-running sensors are in: that wait was
 # 22 ms at the median before the face was looked at (README "Performance").
 SYNC_WAIT_FOR: Literal["all", "reference"] = "reference"
-# Nice increments of the threads off the face -> gaze -> attention -> bus path: on two cores
-# they otherwise take turns with it (decoding side cameras' frames, the 5 Hz map bursts).
-THREAD_NICE = {"capture": 0, "mapping": 10}
+# Nice increments by thread kind, none by default: capture threads niced delayed the tracked
+# camera's own frame (end-to-end p95 1.34x), and a niced mapping thread starved behind a live
+# twin rendering in the same process, so its objects lagged (the robot-trial latencies came out
+# two frames late under load). The mechanism stays for rigs where it pays.
+THREAD_NICE = {"capture": 0, "mapping": 0}
 # The heap after start-up (imported libraries, models, stages: millions of objects) is frozen out
 # of the cyclic GC: a full collection scanning it held the GIL for 60-200 ms, stopping every
 # stage at once (bench/end_to_end.py's GC line). Again after this many FrameSets, once the
