@@ -315,7 +315,7 @@ ABLATIONS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("decode_baseline", "every frame decoded in its capture thread", {"encoded": False}),
     ("checks_baseline", "the selector's checks inline", {"inline_checks": True}),
     ("freeze_baseline", "no GC heap freeze", {"gc_freeze": False}),
-    ("nice_baseline", "every thread at the process's priority", {"thread_nice": {}}),
+    ("nice_mapping", "the mapping thread at nice +10 (a default dropped)", {"thread_nice": {"mapping": 10}}),
 )
 
 
