@@ -26,6 +26,7 @@ os.environ["DEPTHAI_TELEMETRY"] = "0"
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as the service's entry point (gazetable.cli)
 
 import argparse  # noqa: E402
+import array  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
 import socket  # noqa: E402
@@ -132,7 +133,7 @@ def sensor_devices(session: Path, *, lead_s: float = 2.0, depth_cache: bool = Tr
 def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s: float, selector: bool = True,
                depth_cache: bool = True, heavy_period_s: float | None = None, mapping_thread: bool = True,
                sync_wait_for: str = "reference", thread_nice: dict[str, int] | None = None, gc_freeze: bool = True,
-               inline_checks: bool = False, encoded: bool = True,
+               inline_checks: bool = False, encoded: bool = True, records: bool = True,
                sample: Callable[[float], None] | None = None, sample_period_s: float = 1.0) -> RunResult:
     """Serve the looped replay of ``session`` for ``warmup_s + seconds``; measure the last ``seconds``.
 
@@ -188,11 +189,14 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
             capture_face: dict[int, int] = {}  # t_ref_ns -> Frame.t_ns of the selected face frame
             stamps: dict[int, dict[str, int]] = {}  # t_ref_ns -> the context's monotonic stamps
             map_age: list[float] = []
-            done_ns: list[int] = []
+            # one int64 per FrameSet (done time, negative when incomplete): the rate and drops
+            done_ns = array.array("q")
 
             def on_frameset(ctx: Any) -> None:
                 fs = ctx.frameset
-                if fs.frames:
+                # The latency records cost ~1.3 kB per FrameSet (128 MiB an hour at 30 fps): a soak
+                # measuring the daemon's memory runs without them (records=False)
+                if fs.frames and records:
                     capture[fs.t_ref_ns] = min(f.t_ns for f in fs.frames.values())
                     face = fs.frames.get(ctx.selected_sensor) if ctx.selected_sensor else None
                     capture_face[fs.t_ref_ns] = face.t_ns if face is not None else capture[fs.t_ref_ns]
@@ -206,7 +210,8 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
             gcp = GcPauses()
 
             def at_warmup() -> None:
-                gcp.start()
+                if records:
+                    gcp.start()
                 marks["t0"] = time.monotonic_ns()
                 marks["cpu0"] = time.process_time_ns()
                 marks["n0"] = len(done_ns)
@@ -271,7 +276,7 @@ def _percentiles(capture: dict[int, int], rows: np.ndarray, t0: int, t1: int) ->
     return pct
 
 
-def _result(marks: dict[str, Any], done_ns: list[int], capture: dict[int, int], rows: np.ndarray,
+def _result(marks: dict[str, Any], done_ns: Any, capture: dict[int, int], rows: np.ndarray,
             daemon: Any) -> RunResult:
     t0, t1, cpu1 = marks["t0"], marks["t1"], marks["cpu1"]
     span_s = (t1 - t0) / 1e9

@@ -101,8 +101,9 @@ def main(argv: list[str] | None = None) -> int:
 
     def sample(elapsed_s: float) -> None:
         rows.append((elapsed_s, rss_kib(), fd_count(), thread_count(), rss_kib("VmRSS")))
+    # records=False: the bench's per-FrameSet latency records (~1.3 kB each) would be the growth
     r = e2e.run_daemon(session, rig_path=a.rig, seconds=total_s - warmup_s, warmup_s=warmup_s,
-                       sample=sample, sample_period_s=period_s)
+                       sample=sample, sample_period_s=period_s, records=False)
     after = (rss_kib(), fd_count(), thread_count())
     s = np.asarray(rows, float)
     g = growth(s, warmup_s)
