@@ -8,16 +8,21 @@ SIGTERM, writes the (t_ref_ns, recv_ns) rows to OUT (.npy).
 
 from __future__ import annotations
 
-import json
-import signal
-import subprocess
-import sys
-import threading
-import time
-from pathlib import Path
-from typing import Any
+import os
 
-import numpy as np
+os.environ["DEPTHAI_PROTOCOL"] = "usb"  # also run as a script of its own (the parent sets them too)
+os.environ["DEPTHAI_TELEMETRY"] = "0"
+
+import json  # noqa: E402
+import signal  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import threading  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 
 def subscriber_main(endpoint: str, key: str, out: Path) -> int:
