@@ -124,8 +124,11 @@ def _db(tmp: Path) -> dict[str, list[tuple[Any, ...]]]:
         return {"markers": db.execute("SELECT kind, note, target_id, source FROM markers ORDER BY t_ns").fetchall(),
                 "cues": db.execute("SELECT who, target_id, cue_id FROM cues ORDER BY t_ns").fetchall(),
                 "cues_t": db.execute("SELECT t_ns, target_id, cue_id FROM cues ORDER BY t_ns").fetchall(),
-                # FrameSets with a usable gaze (rows without one carry t_ns 0: no ray, no time)
+                # FrameSets the daemon processed (rows without a time carry t_ns 0)
                 "frames": [t for (t,) in db.execute("SELECT t_ns FROM attention WHERE t_ns > 0 ORDER BY t_ns")],
+                # ... and those with a usable gaze: a blink's FrameSet has none (confidence 0)
+                "gazed": [t for (t,) in db.execute("SELECT t_ns FROM attention WHERE t_ns > 0 "
+                                                   "AND gaze_confidence > 0 ORDER BY t_ns")],
                 "joint": db.execute("SELECT target, cue_id, latency_s, success FROM episodes "
                                     "WHERE kind = 'joint_attention' ORDER BY start_ns").fetchall()}
 
@@ -244,15 +247,17 @@ def test_trial_log_matches_the_scenarios_truth_within_one_frame(react_run, tmp_p
     assert all(r["success"] == "1" and r["level_reached"] == "1" and r["prompts"] == "1" for r in log)
     scenario = _scenario(tmp_path, "react")
     db = react_run["db"]
-    frames = np.array(db["frames"], dtype=np.int64)  # the FrameSets the daemon processed with a gaze
+    frames = np.array(db["frames"], dtype=np.int64)  # the FrameSets the daemon processed
+    gazed = np.array(db["gazed"], dtype=np.int64)  # those with a gaze: a fixation can only start on one
     cue_t = {c: t for t, _, c in db["cues_t"]}
     for r, (_, cue_id, _, _) in zip(log, db["joint"]):
         truth = _truth_latency_s(r["cue_target"], scenario)
-        # One frame period, or the real gap between processed frames at the truth instant when a
-        # loaded machine made the realtime twin skip one (the episode can only start on a frame).
+        # One frame period, or the real gap between frames with a gaze at the truth instant: a
+        # loaded machine can make the realtime twin skip a frame, and the scripted blinks (at
+        # scene times, so at any phase of a cue the client times) leave frames without a gaze.
         at = cue_t[cue_id] + int(truth * 1e9)
-        i = int(np.searchsorted(frames, at))
-        gap_s = (frames[min(i, len(frames) - 1)] - frames[max(i - 1, 0)]) / 1e9
+        i = int(np.searchsorted(gazed, at))
+        gap_s = (gazed[min(i, len(gazed) - 1)] - gazed[max(i - 1, 0)]) / 1e9
         assert abs(float(r["latency_s"]) - truth) <= max(1.0 / FPS, gap_s) + 1e-3, (r, truth, gap_s)
     span_s = (frames[-1] - frames[0]) / 1e9
     assert len(frames) >= 0.8 * span_s * FPS  # the twin kept (nearly) its frame rate (blinks have no gaze)
