@@ -23,6 +23,8 @@ import mediapipe as mp
 import numpy as np
 from mediapipe.tasks.python import BaseOptions, vision
 
+from gazetable.service.perception import mp_direct
+
 logger = logging.getLogger(__name__)
 
 
@@ -51,6 +53,12 @@ class CameraLandmarker:
             min_tracking_confidence=min_confidence,
             output_face_blendshapes=blendshapes, output_facial_transformation_matrixes=True)
         self._lm = vision.FaceLandmarker.create_from_options(self._opts)
+        # The C entry point called from this thread (mp_direct.py: the API's executor hand-over
+        # waits for the GIL); blendshapes only come through the API.
+        self._direct = not blendshapes and mp_direct.direct_available(self._lm)
+        if not self._direct and not blendshapes:
+            self._log.warning("mediapipe %s: landmarker called through its public API (slower under load)",
+                              getattr(mp, "__version__", "?"))
         # A fresh landmarker takes up to ~1 s to build: keep a spare built off the frame loop,
         # so a restart (after the crop moved) never stalls every camera's pipeline.
         self._spare: Any = None
@@ -131,7 +139,6 @@ class CameraLandmarker:
         h, w = image_bgr.shape[:2]
         x0, y0, cw, ch = self._choose_crop(w, h)
         crop = np.ascontiguousarray(cv2.cvtColor(image_bgr[y0:y0 + ch, x0:x0 + cw], cv2.COLOR_BGR2RGB))
-        image = mp.Image(image_format=mp.ImageFormat.SRGB, data=crop)
         if self._crop_moved:
             # VIDEO mode tracks in crop coordinates: after the crop moved, its last face is in
             # the wrong place (landmarks came out ~20 px off). A fresh landmarker detects anew;
@@ -139,24 +146,29 @@ class CameraLandmarker:
             self._fresh_landmarker()
             self.restarts += 1
             self._crop_moved = False
-        res = self._lm.detect_for_video(image, self._timestamp_ms(t_ns))
-        if not res.face_landmarks:
+        shapes: dict[str, float] = {}
+        if self._direct:
+            pts, mat = mp_direct.detect_for_video(self._lm, crop, self._timestamp_ms(t_ns))
+        else:
+            res = self._lm.detect_for_video(mp.Image(image_format=mp.ImageFormat.SRGB, data=crop),
+                                            self._timestamp_ms(t_ns))
+            pts = np.array([[p.x, p.y, p.z] for p in res.face_landmarks[0]], dtype=np.float64) \
+                if res.face_landmarks else None
+            shapes = {c.category_name: float(c.score) for c in res.face_blendshapes[0]} if res.face_blendshapes else {}
+            mat = np.asarray(res.facial_transformation_matrixes[0], dtype=np.float64) \
+                if res.facial_transformation_matrixes else None
+        if pts is None:
             self._misses += 1
             if self._misses >= 2 and self._crop is not None and self._crop != self._prior_crop(w, h):
                 self._crop = None  # back to the prior crop after losing the face
                 self._crop_moved = True
             return None
-        # The Tasks API hands back Python objects; this one conversion (~0.3 ms) is unavoidable.
-        pts = np.array([[p.x, p.y, p.z] for p in res.face_landmarks[0]], dtype=np.float64)
         if pts.shape[0] < 478 or not np.all(np.isfinite(pts)):
             self._log.debug("landmarks incomplete or non-finite (%s points)", pts.shape[0])
             self._misses += 1
             return None
         self._misses = 0
         lm_px = pts[:, :2] * [cw, ch] + [x0, y0]
-        shapes = {c.category_name: float(c.score) for c in res.face_blendshapes[0]} if res.face_blendshapes else {}
-        mat = np.asarray(res.facial_transformation_matrixes[0], dtype=np.float64) \
-            if res.facial_transformation_matrixes else None
         self._update_crop(lm_px, w, h)
         return RawFace(lm_px, pts[:, 2] * cw, shapes, mat, (x0, y0, cw, ch))
 
