@@ -134,6 +134,7 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                depth_cache: bool = True, heavy_period_s: float | None = None, mapping_thread: bool = True,
                sync_wait_for: str = "reference", thread_nice: dict[str, int] | None = None, gc_freeze: bool = True,
                inline_checks: bool = False, encoded: bool = True, records: bool = True,
+               mp_direct: bool = True, sync_backlog: int | None = None, map_after_analysis: bool = True,
                sample: Callable[[float], None] | None = None, sample_period_s: float = 1.0) -> RunResult:
     """Serve the looped replay of ``session`` for ``warmup_s + seconds``; measure the last ``seconds``.
 
@@ -146,7 +147,10 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
     from gazetable.service.bus import BusStage
     from gazetable.service.bus.config import TableKeys
     from gazetable.service.config import Config, SessionOptions, ZenohConfig
+    from gazetable.service.perception import landmarker
     from gazetable.service.store import open_store
+
+    landmarker.DIRECT_CALL = mp_direct  # read as each camera's landmarker is built
 
     port = _free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -182,6 +186,9 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                                  sinks=[BusStage(bus)], close_store=False, sync_wait_for=sync_wait_for,
                                  thread_nice=thread_nice, gc_freeze=gc_freeze,
                                  **({} if mapping_thread else {"mapping_stages": ()}))
+            if sync_backlog is not None:  # read by the perception thread's loop
+                daemon.sync_backlog = int(sync_backlog)
+            daemon.map_after_analysis = map_after_analysis  # read by the analysis thread's loop
             holder["d"] = daemon
             sub = Subscriber(endpoint, TableKeys("bench").attention, data / "recv.npy")  # after the bus listens
             sub.wait_ready()
@@ -251,6 +258,7 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
             if code != 0 or "t1" not in marks:
                 raise RuntimeError(f"daemon stopped early (exit {code}): {daemon.stop_reason}")
         finally:
+            landmarker.DIRECT_CALL = True
             if bus is not None:
                 bus.close()
             store.close()
@@ -321,6 +329,9 @@ ABLATIONS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("checks_baseline", "the selector's checks inline", {"inline_checks": True}),
     ("freeze_baseline", "no GC heap freeze", {"gc_freeze": False}),
     ("nice_mapping", "the mapping thread at nice +10 (a default dropped)", {"thread_nice": {"mapping": 10}}),
+    ("mp_api_baseline", "the landmarker through mediapipe's public API", {"mp_direct": False}),
+    ("backlog2", "a synchronizer backlog of 2 FrameSets", {"sync_backlog": 2}),
+    ("map_before_baseline", "the mapping thread handed each FrameSet before attention", {"map_after_analysis": False}),
 )
 
 

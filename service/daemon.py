@@ -80,6 +80,10 @@ THREAD_NICE = {"capture": 0, "mapping": 0}
 # stage at once (bench/end_to_end.py's GC line). Again after this many FrameSets, once the
 # lazily built per-camera landmarkers exist.
 FREEZE_AFTER_FRAMESETS = 90
+# The mapping thread gets each FrameSet once its attention is done, not before: handed over
+# before, its 5 Hz updates (~25 ms of numpy and Python) started exactly when attention did and
+# the two shared the GIL (attention p95 11 ms against 3 ms with no map updates).
+MAP_AFTER_ANALYSIS = True
 
 
 class Daemon:
@@ -109,6 +113,8 @@ class Daemon:
         thread_nice: nice increments by thread kind (``"capture"``, ``"mapping"``); {} keeps all at
             the process's priority.
         gc_freeze: freeze the start-up heap out of the cyclic GC (see :func:`freeze_heap`).
+        map_after_analysis: hand each FrameSet to the mapping thread after its attention (True)
+            or before it (False; the benchmarks' baseline).
     """
 
     def __init__(self, config: Config, *, devices: Sequence[Device], stages: Sequence[Stage], store: Store | None,
@@ -118,7 +124,8 @@ class Daemon:
                  split_after: str | None = PERCEPTION_LAST_STAGE, sync_backlog: int = SYNC_BACKLOG,
                  handoff_depth: int = HANDOFF_DEPTH, mapping_stages: Sequence[str] = MAPPING_STAGES,
                  sync_wait_for: Literal["all", "reference"] = SYNC_WAIT_FOR,
-                 thread_nice: Mapping[str, int] | None = None, gc_freeze: bool = True) -> None:
+                 thread_nice: Mapping[str, int] | None = None, gc_freeze: bool = True,
+                 map_after_analysis: bool = MAP_AFTER_ANALYSIS) -> None:
         if not devices:
             raise ValueError("the daemon needs at least one device")
         self.config = config
@@ -146,6 +153,7 @@ class Daemon:
         self._table_depth_ids = [sp.sensor_id for sp in self.rig.by_role("table_depth") if sp.sensor_id in ids]
         self.snapshot: MapSnapshot | None = None  # replaced whole by the mapping thread (atomic under the GIL)
         self.sync_backlog = int(sync_backlog)
+        self.map_after_analysis = bool(map_after_analysis)
         self.thread_nice = dict(THREAD_NICE if thread_nice is None else thread_nice)
         self.gc_freeze = bool(gc_freeze)
         self._beats = Heartbeats(self._threads, stale_s=1.0)
@@ -344,9 +352,12 @@ class Daemon:
             ctx.session_id, ctx.child_code = self.session_id, self.child_code  # a session may have switched
             self.pipeline.run_stages(ctx, self._analysis_pre)
             if self._mapping_stages:
-                self._map_slot.put(ctx)  # read-only there: the mapping thread fills a context of its own
+                if not self.map_after_analysis:
+                    self._map_slot.put(ctx)  # read-only there: the mapping thread fills a context of its own
                 self._apply_snapshot(ctx)
             self.pipeline.run_stages(ctx, self._analysis_post)
+            if self._mapping_stages and self.map_after_analysis:
+                self._map_slot.put(ctx)
             self.framesets += 1
             self.complete_framesets += not ctx.frameset.missing
             if self.on_frameset is not None:

@@ -27,6 +27,10 @@ from gazetable.service.perception import mp_direct
 
 logger = logging.getLogger(__name__)
 
+# Call the C entry point from the caller's thread (mp_direct.py); False: mediapipe's public API
+# (bench/end_to_end.py --mp-api-baseline). Read when a landmarker is built.
+DIRECT_CALL = True
+
 
 @dataclass(frozen=True, slots=True)
 class RawFace:
@@ -55,8 +59,8 @@ class CameraLandmarker:
         self._lm = vision.FaceLandmarker.create_from_options(self._opts)
         # The C entry point called from this thread (mp_direct.py: the API's executor hand-over
         # waits for the GIL); blendshapes only come through the API.
-        self._direct = not blendshapes and mp_direct.direct_available(self._lm)
-        if not self._direct and not blendshapes:
+        self._direct = DIRECT_CALL and not blendshapes and mp_direct.direct_available(self._lm)
+        if DIRECT_CALL and not self._direct and not blendshapes:
             self._log.warning("mediapipe %s: landmarker called through its public API (slower under load)",
                               getattr(mp, "__version__", "?"))
         # A fresh landmarker takes up to ~1 s to build: keep a spare built off the frame loop,

@@ -133,3 +133,42 @@ def test_objects_of_the_snapshot_are_stale_while_the_table_depth_unit_is_missing
     assert [(o.object_id, o.centroid_mm, o.stale) for o in lost.objects] == [
         ("obj1", obj.centroid_mm, True), ("robot", robot.centroid_mm, False)]
     assert daemon.snapshot.objects[0].stale is False  # the snapshot itself is never changed
+
+
+class Timed(Probe):
+    """A probe that also keeps, per FrameSet, when its ``process`` began and ended."""
+
+    def __init__(self, name: str, *, sleep_s: float = 0.0) -> None:
+        super().__init__(name, sleep_s=sleep_s)
+        self.span_ns: dict[int, tuple[int, int]] = {}
+
+    def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
+        t0 = time.monotonic_ns()
+        super().process(frameset, ctx)
+        self.span_ns[frameset.seq] = (t0, time.monotonic_ns())
+
+
+def test_mapping_gets_a_frameset_only_once_its_attention_is_done(tmp_path):
+    """So the 5 Hz bursts never start together with attention (they shared the GIL)."""
+    p = {n: Timed(n, sleep_s=0.01 if n == "attention" else 0.0)
+         for n in ("selector", "gaze", "objects", "map", "attention")}
+    daemon = _daemon(tmp_path, list(p.values()))
+    assert daemon.map_after_analysis  # the default
+    daemon.run(duration_s=1.5)
+    mapped = p["objects"].span_ns
+    assert len(mapped) > 10
+    for seq, (start, _) in mapped.items():
+        assert start >= p["attention"].span_ns[seq][1], seq
+    for seq, ids, *_ in p["attention"].seen:
+        if ids:
+            assert int(ids[0][3:]) < seq  # attention sees the snapshot of an earlier FrameSet
+
+
+def test_handed_over_before_attention_when_asked(tmp_path):
+    p = {n: Timed(n, sleep_s=0.01 if n == "attention" else 0.0)
+         for n in ("selector", "gaze", "objects", "map", "attention")}
+    daemon = _daemon(tmp_path, list(p.values()), map_after_analysis=False)
+    daemon.run(duration_s=1.5)
+    early = [seq for seq, (start, _) in p["objects"].span_ns.items()
+             if start < p["attention"].span_ns[seq][1]]
+    assert len(early) > 0.8 * len(p["objects"].span_ns)  # mapping ran beside that FrameSet's attention
