@@ -117,18 +117,23 @@ class CaptureThread:
         device: the device (opened by the thread).
         sink: called with each frame; must not block (see module docstring).
         stall_s: no frame for this long -> ``stalled``, close and reopen.
+        first_frame_s: how long the first frame after an open may take before the device is
+            reopened (at least ``stall_s``): an OAK's pipeline or a webcam's auto-exposure can take
+            over a second, and reopening would only start that wait again. Health still says
+            ``stalled`` after ``stall_s`` without a frame (it is the truth for the session).
         backoff_max_s: cap of the exponential reconnect backoff.
         read_timeout_s: how long one ``device.read`` may wait (bounds stop/watchdog latency).
         start: start the thread now.
         nice: added to the thread's nice value when it starts (0: unchanged).
     """
 
-    def __init__(self, device: Device, sink: Sink, *, stall_s: float = 1.0, backoff_max_s: float = 1.0,
-                 read_timeout_s: float = 0.2, start: bool = True, nice: int = 0) -> None:
+    def __init__(self, device: Device, sink: Sink, *, stall_s: float = 1.0, first_frame_s: float = 5.0,
+                 backoff_max_s: float = 1.0, read_timeout_s: float = 0.2, start: bool = True, nice: int = 0) -> None:
         self.device = device
         self.nice = int(nice)
         self.sink = sink
         self.stall_s = stall_s
+        self.first_frame_s = max(float(first_frame_s), float(stall_s))
         self.backoff_max_s = backoff_max_s
         self.read_timeout_s = min(read_timeout_s, stall_s / 2)
         self.log = logger.getChild(device.device_id.replace(".", "_"))
@@ -240,6 +245,7 @@ class CaptureThread:
     def _read_loop(self) -> str | None:
         """Read until stop (``None``) or a failure / stall (the reason)."""
         last_frame_s = time.monotonic()
+        limit_s = self.first_frame_s  # until the first frame since this open
         while not self._stop.is_set():
             try:
                 frames = self.device.read(self.read_timeout_s)
@@ -250,11 +256,13 @@ class CaptureThread:
                 return f"read failed ({e})"
             now = time.monotonic()
             if not frames:
-                if now - last_frame_s > self.stall_s:
-                    self._set("stalled", f"no frame for {now - last_frame_s:.1f} s")
-                    return f"stalled for {now - last_frame_s:.1f} s"
+                if now - last_frame_s > limit_s:
+                    what = "no first frame" if limit_s != self.stall_s else "no frame"
+                    self._set("stalled", f"{what} for {now - last_frame_s:.1f} s")
+                    return f"stalled for {now - last_frame_s:.1f} s ({what})"
                 continue
             last_frame_s = now
+            limit_s = self.stall_s
             for f in frames:
                 self._deliver(f, now)
         return None

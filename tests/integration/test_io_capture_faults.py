@@ -109,3 +109,26 @@ def test_stop_joins_quickly_while_device_is_down():
     start = time.monotonic()
     t.stop()
     assert not t.is_alive() and time.monotonic() - start < 2.0
+
+
+def _opens_and_frames(first_frame_s: float) -> tuple[int, int, set[str]]:
+    """A device whose first frame comes 1.2 s after it opened, under a 0.4 s stall limit."""
+    dev = FaultDevice(streams=[BAD], faults=[Fault("stall", 0, duration_s=1.2)], device_id="slow_start")
+    got: list = []
+    cap = CaptureThread(dev, got.append, stall_s=0.4, first_frame_s=first_frame_s)
+    states = set()
+    t_end = time.monotonic() + 2.5
+    while time.monotonic() < t_end:
+        states.add(cap.health()["bad_cam"].state)
+        time.sleep(0.02)
+    cap.stop()
+    return dev.opens, len(got), states
+
+
+def test_a_slow_first_frame_is_waited_for_not_reopened():
+    opens, frames, states = _opens_and_frames(first_frame_s=3.0)
+    assert opens == 1 and frames > 20  # one open; frames flowed once the device started
+    assert "stalled" in states  # health says so meanwhile: nothing came for over stall_s
+    # the same device with no first-frame grace is reopened before it ever delivers
+    opens, frames, states = _opens_and_frames(first_frame_s=0.4)
+    assert opens >= 2 and "stalled" in states
