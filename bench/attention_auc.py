@@ -21,7 +21,9 @@ Only map points above the table plane carry attention (the table top is backgrou
 attention stage). Occlusion with per-point object labels (the object box each map point lies in,
 10 mm margin; the stage takes them from its tracked objects), so an object's own faces never
 shadow it; ``--no-labels`` shows the old self-shadowing.
-Variants as in seed 000: Gaze (cone + Gaussian weights), Gaze+occlusion, Gaze+occlusion+saliency.
+Variants as in seed 000: Gaze (cone + Gaussian weights), Gaze+occlusion, Gaze+occlusion+saliency
+(the heatmap's default saliency, colour contrast); beside them in the same run the previous
+wave's full heatmap (spectral residual saliency, floor 0.3) and the first waves' (5 px dilation).
 Score: pixels of the attended object in a camera's id buffer are positives, all other pixels
 negatives; ROC-AUC by ranks and PR-AUC as average precision, averaged over rays. The table camera
 also sees the parts of an object hidden from the child, so occlusion is penalised there for being
@@ -239,8 +241,13 @@ def score(samples: Iterator[Sample], *, theta_deg: float, model: GazeErrorModel)
                         hm = attention_heatmap(smp.pts, w, cam, T, image_bgr=sal, splat_mm=smp.voxel_mm,
                                                labels=smp.labels)
                         res.setdefault((source, view, key), []).append(roc_pr_auc(hm, positive))
-                    # the baseline in the same run: the first waves' heatmap (5 px dilation, point weights)
-                    hm = attention_heatmap(smp.pts, w_o, cam, T, image_bgr=im, dilate_px=5)
+                    # baselines in the same run: the previous wave's heatmap (spectral residual saliency, floor
+                    # 0.3) and the first waves' (5 px dilation, point weights, spectral residual, floor 0.3)
+                    hm = attention_heatmap(smp.pts, w_o, cam, T, image_bgr=im, splat_mm=smp.voxel_mm,
+                                           labels=smp.labels, saliency_method="spectral", saliency_floor=0.3)
+                    res.setdefault((source, view, "full_spectral"), []).append(roc_pr_auc(hm, positive))
+                    hm = attention_heatmap(smp.pts, w_o, cam, T, image_bgr=im, dilate_px=5, saliency_method="spectral",
+                                           saliency_floor=0.3)
                     res.setdefault((source, view, "full_old"), []).append(roc_pr_auc(hm, positive))
     return res
 
@@ -274,18 +281,20 @@ def main() -> None:
           f" {os.getloadavg()[0]:.1f}); theta {a.theta_deg} deg, labels {'off' if a.no_labels else 'on'}")
     out = {}
     for (source, view, key), rows in sorted(res.items()):
-        i = {"gaze": 0, "occl": 1, "full": 2, "full_old": 2}[key]
+        i = {"gaze": 0, "occl": 1, "full": 2, "full_spectral": 2, "full_old": 2}[key]
         r = np.array(rows, dtype=float)
         roc, pr = np.nanmean(r[:, 0]), np.nanmean(r[:, 1])
-        if source == "seed002" and view == a.view:
+        if source == "seed002" and view == a.view and key in ("gaze", "occl", "full"):
             out[f"roc_auc_{key}"], out[f"pr_auc_{key}"] = round(float(roc), 4), round(float(pr), 4)
         print(f"  {source:7s} {view:5s} {key:8s} ({len(r):3d} rays) ROC-AUC {roc:.3f} (paper {PAPER['roc'][i]:.3f},"
               f" ratio {roc / PAPER['roc'][i]:.2f})  PR-AUC {pr:.3f} (paper {PAPER['pr'][i]:.3f},"
               f" ratio {pr / PAPER['pr'][i]:.2f})")
     for source, view in sorted({(s_, v_) for s_, v_, _ in res}):
-        new, old = (np.nanmean(np.array(res[(source, view, k)], dtype=float)[:, 1]) for k in ("full", "full_old"))
-        print(f"  {source} {view}: full PR-AUC {new:.3f} vs the old heatmap (5 px dilation, point weights)"
-              f" {old:.3f}: ratio {new / max(old, 1e-9):.2f}")
+        new, spec, old = (np.nanmean(np.array(res[(source, view, k)], dtype=float)[:, 1])
+                          for k in ("full", "full_spectral", "full_old"))
+        print(f"  {source} {view}: full PR-AUC {new:.3f} (colour-contrast saliency) vs spectral residual saliency (floor 0.3)"
+              f" {spec:.3f} (ratio {new / max(spec, 1e-9):.2f}) and the first heatmap (5 px dilation, point weights,"
+              f" spectral residual) {old:.3f} (ratio {new / max(old, 1e-9):.2f})")
     print(f"goals: ROC-AUC >= 0.95, PR-AUC >= 0.55 (full, {a.view} view, seed 002 rays)")
     print(json.dumps({k: out.get(k) for k in ("roc_auc_gaze", "roc_auc_occl", "roc_auc_full",
                                               "pr_auc_gaze", "pr_auc_occl", "pr_auc_full")}))

@@ -2,8 +2,8 @@
 
 Weighted map points are projected into any camera of the rig (z-buffered so a far point never
 paints over a near one), turned into a continuous map by dilation and Gaussian blur, and
-multiplied with bottom-up saliency of that camera's image (OpenCV's spectral-residual static
-saliency from opencv-contrib).
+multiplied with bottom-up saliency of that camera's image (frequency-tuned colour contrast by
+default, OpenCV's spectral residual from opencv-contrib as the alternative).
 
 Two choices measured on the rendered twin (bench/attention_auc.py, tuning frames of seed 1,
 reported on seed 0; 2026-12-13): the dilation only closes the holes between splatted voxels
@@ -12,6 +12,15 @@ old fixed 5 px bled the looked-at object's heat onto the table around it: PR-AUC
 and with per-point object labels each point of an object moves half way to the object's highest
 weight (an object is looked at as a whole, as seed 001 decides per object: 0.69 -> 0.76; all the
 way 0.78, but on box scenes of seeds 8-9 half way scored best: table camera 0.41 -> 0.45).
+
+Saliency (2026-12-14): with the spectral residual the full heatmap scored *below* gaze alone on
+the box scenes (PR-AUC 0.543 vs 0.567, seeds 0-4). The cause was the saliency, not the occlusion
+labels: on the grey image it lights the table's corners and edges and the boxes' rims, while a
+yellow or cyan box on the beige table, whose luminance is close to the table's, stays dark, so
+the attended object's interior ranked below heat spilt onto brighter edges. Colour contrast
+(:func:`colour_contrast_saliency`) lights each object over its whole surface: 0.426 -> 0.615 on
+seeds 7-8 (floor 0.1), 0.543 -> 0.638 reported on seeds 0-4 (eye view 0.432 -> 0.539), the
+rendered demo 0.642 -> 0.703 (tuning frames of seed 1: 0.690 -> 0.754).
 """
 
 from __future__ import annotations
@@ -90,30 +99,83 @@ def densify(sparse: np.ndarray, *, dilate_px: int = 5, blur_sigma_px: float = 6.
     return m / top if top > 0 else m
 
 
-def saliency_map(image_bgr: np.ndarray) -> np.ndarray:
-    """Bottom-up saliency in [0, 1] (H, W) float32; uniform if the image is unusable."""
-    if image_bgr is None or image_bgr.ndim != 3 or image_bgr.size == 0:
-        return np.ones(image_bgr.shape[:2] if image_bgr is not None and image_bgr.ndim >= 2 else (1, 1), np.float32)
-    sal = cv2.saliency.StaticSaliencySpectralResidual_create()
-    ok, m = sal.computeSaliency(image_bgr)
+def spectral_residual_saliency(image_bgr: np.ndarray) -> np.ndarray | None:
+    """OpenCV's spectral residual (Hou & Zhang 2007) on the grey image, blurred, in [0, 1]; None on failure.
+
+    Grey only: a yellow box on a beige table has little luminance contrast and comes out dark,
+    while the table's corners and edges are its brightest spots (box scenes of seeds 7-8)."""
+    ok, m = cv2.saliency.StaticSaliencySpectralResidual_create().computeSaliency(image_bgr)
     if not ok:
-        logger.warning("saliency failed on a %s image; using uniform saliency", image_bgr.shape)
-        return np.ones(image_bgr.shape[:2], np.float32)
+        return None
     m = cv2.GaussianBlur(m.astype(np.float32), (0, 0), 3.0)
     top = float(m.max())
     return m / top if top > 0 else np.ones_like(m)
 
 
+def colour_contrast_saliency(image_bgr: np.ndarray, *, downscale: int = 2) -> np.ndarray:
+    """Frequency-tuned saliency (Achanta et al. 2009): each pixel's Lab distance from the image's
+    mean colour after a slight blur, in [0, 1] (H, W) float32.
+
+    Toys on a table differ from the table's colour (hue or lightness) over their whole surface,
+    not only at their edges, so every object comes out about evenly salient; the spectral
+    residual instead ranks edges and corners first. On the box scenes (seeds 7-8, 96 rays) the
+    full heatmap's PR-AUC: spectral residual 0.426, this 0.594 (floor 0.3).
+    ``downscale``: computed on an area-averaged image this many times smaller (the average is
+    the blur) and resized back: 1.3 ms CPU at 640x400 instead of 4.5-6 ms at full size (1 px
+    Gaussian blur), the same PR-AUC to 0.001 on box scenes and the rendered demo."""
+    ch = image_bgr.shape[2] if image_bgr.ndim == 3 else 1
+    img = np.ascontiguousarray(image_bgr[:, :, :3]) if ch >= 3 else cv2.cvtColor(
+        np.ascontiguousarray(image_bgr.reshape(image_bgr.shape[:2])), cv2.COLOR_GRAY2BGR)
+    if img.dtype != np.uint8:
+        img = np.clip(img, 0, 255).astype(np.uint8)
+    h, w = img.shape[:2]
+    k = max(1, min(int(downscale), h // 8, w // 8))  # tiny images: full size
+    small = cv2.resize(img, (w // k, h // k), interpolation=cv2.INTER_AREA) if k > 1 else \
+        cv2.GaussianBlur(img, (0, 0), 1.0)
+    # OpenCV's 8-bit Lab (L x 2.55, a and b + 128): faster than float Lab, and lightness counting
+    # 2.55x the colour axes scored as well (box scenes seeds 7-8: 0.593 vs 0.591 in true Lab)
+    lab = cv2.cvtColor(small, cv2.COLOR_BGR2Lab).astype(np.float32)
+    diff = lab - np.asarray(cv2.mean(lab)[:3], np.float32)
+    # squared distance summed over the 3 channels by one matrix row (no (H, W, 3) reduction in numpy)
+    m = np.sqrt(cv2.transform(diff * diff, np.ones((1, 3), np.float32))).reshape(small.shape[:2])
+    if m.shape != (h, w):
+        m = cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR)
+    top = float(m.max())
+    return m / top if top > 0 else np.ones_like(m)
+
+
+SALIENCY_METHODS = ("contrast", "spectral")
+
+
+def saliency_map(image_bgr: np.ndarray, *, method: str = "contrast") -> np.ndarray:
+    """Bottom-up saliency in [0, 1] (H, W) float32; uniform if the image is unusable.
+
+    ``method``: "contrast" (:func:`colour_contrast_saliency`, the default) or "spectral"
+    (:func:`spectral_residual_saliency`, the first waves' map)."""
+    if method not in SALIENCY_METHODS:
+        raise ValueError(f"saliency method must be one of {SALIENCY_METHODS}, got {method!r}")
+    if image_bgr is None or image_bgr.ndim != 3 or image_bgr.size == 0:
+        return np.ones(image_bgr.shape[:2] if image_bgr is not None and image_bgr.ndim >= 2 else (1, 1), np.float32)
+    m = colour_contrast_saliency(image_bgr) if method == "contrast" else spectral_residual_saliency(image_bgr)
+    if m is None or not np.isfinite(m).all():
+        logger.warning("saliency failed on a %s image; using uniform saliency", image_bgr.shape)
+        return np.ones(image_bgr.shape[:2], np.float32)
+    return m.astype(np.float32, copy=False)
+
+
 def attention_heatmap(points_mm: np.ndarray, weights: np.ndarray, camera: CameraModel, T_table_cam: Pose, *,
                       image_bgr: np.ndarray | None = None, dilate_px: int | None = None, splat_mm: float = 5.0,
-                      blur_sigma_px: float = 6.0, saliency_floor: float = 0.3,
+                      blur_sigma_px: float = 6.0, saliency_floor: float = 0.1, saliency_method: str = "contrast",
                       labels: np.ndarray | None = None, object_share: float = 0.5) -> np.ndarray:
     """The full heatmap for one camera: projected, densified, times saliency when an image is given.
 
     ``dilate_px`` None: from the map's voxel size ``splat_mm`` (:func:`splat_radius_px`).
     ``labels`` (per point, -1 = none): each object's points move ``object_share`` of the way to the
     object's highest weight (:func:`object_max_weights`).
-    ``saliency_floor`` keeps a low-saliency but looked-at region from vanishing (saliency modulates).
+    ``saliency_floor`` keeps a low-saliency but looked-at region from vanishing (saliency modulates;
+    0.1, was 0.3 with the spectral residual: 0.3 / 0.2 / 0.1 / 0 gave PR-AUC 0.594 / 0.608 / 0.615 /
+    0.619 on box scenes of seeds 7-8 and 0.730 / 0.740 / 0.754 / 0.763 on demo seed 1; 0.1 keeps the hedge).
+    ``saliency_method``: see :func:`saliency_map`.
     """
     sparse, depth_mm = _project(points_mm, object_max_weights(weights, labels, share=object_share), camera,
                                 T_table_cam)
@@ -121,7 +183,7 @@ def attention_heatmap(points_mm: np.ndarray, weights: np.ndarray, camera: Camera
     dense = densify(sparse, dilate_px=radius, blur_sigma_px=blur_sigma_px)
     if image_bgr is None:
         return dense
-    sal = saliency_map(image_bgr)
+    sal = saliency_map(image_bgr, method=saliency_method)
     if sal.shape != dense.shape:
         sal = cv2.resize(sal, (dense.shape[1], dense.shape[0]))
     out = dense * (saliency_floor + (1 - saliency_floor) * sal)

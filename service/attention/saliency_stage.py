@@ -1,7 +1,8 @@
 """The table camera's bottom-up saliency as a stage of its own, at the table state's pace.
 
-Saliency (spectral residual on the table depth unit's colour frame, ~8-11 ms CPU with the
-frame's decoding) changes as slowly as the objects. Computed inside the attention stage it was
+Saliency (heatmap.saliency_map on the table depth unit's colour frame: colour contrast since
+2026-12-14, ~1.5 ms CPU at 640x400 plus the frame's decoding; the spectral residual it replaced
+took ~3.5 ms, ~8-11 ms with decoding) changes as slowly as the objects. Computed inside the attention stage it was
 that stage's 5 Hz tail (p95 18 ms against 5 ms at the median, bench/end_to_end.py's per-stage
 breakdown); as a stage it runs in the daemon's mapping thread with objects and map, and
 attention reads the newest map it published (``ctx.extras["saliency_map"]``: (map, FrameSet
