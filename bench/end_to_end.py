@@ -330,7 +330,7 @@ ABLATIONS: tuple[tuple[str, str, dict[str, Any]], ...] = (
     ("freeze_baseline", "no GC heap freeze", {"gc_freeze": False}),
     ("nice_mapping", "the mapping thread at nice +10 (a default dropped)", {"thread_nice": {"mapping": 10}}),
     ("mp_api_baseline", "the landmarker through mediapipe's public API", {"mp_direct": False}),
-    ("backlog2", "a synchronizer backlog of 2 FrameSets", {"sync_backlog": 2}),
+    ("backlog1_baseline", "a synchronizer backlog of 1 FrameSet (the previous default)", {"sync_backlog": 1}),
     ("map_before_baseline", "the mapping thread handed each FrameSet before attention", {"map_after_analysis": False}),
 )
 

@@ -148,14 +148,22 @@ class ReplayDevice(Device):
         self._indexes = [read_index(self.path / s.frames, expected_count=s.frame_count) for s in self._streams]
         # t0 and the lap length over all recorded streams keep devices replaying different
         # sensors of one session aligned, lap after lap
-        edges = [(int(ix.t_ns[0]), int(ix.t_ns[-1])) for ix in self._indexes if len(ix.t_ns)]
-        edges += [_edge_stamps(self.path / s.frames) for s in m.streams if s not in self._streams]
-        edges = [e for e in edges if e is not None]
+        own = dict(zip([s.info.sensor_id for s in self._streams], self._indexes))
+        edges = []  # (first, last, period) per stream with frames
+        for s in m.streams:
+            ix = own.get(s.info.sensor_id)
+            e = ((int(ix.t_ns[0]), int(ix.t_ns[-1])) if len(ix.t_ns) else None) if ix is not None \
+                else _edge_stamps(self.path / s.frames)
+            if e is not None:
+                edges.append((e[0], e[1], int(1e9 / s.info.fps)))
         if not edges:
             raise SessionFormatError(f"{self.path}: no frames recorded")
         self._t0 = min(e[0] for e in edges)
-        period_ns = int(1e9 / max(s.info.fps for s in m.streams))
-        self._lap_ns = max(e[1] for e in edges) - self._t0 + period_ns
+        # The longest stream's own span plus its period: each sensor's frames stay a period apart
+        # across the seam. (The spread of the sensors' phases added on top, as before, left every
+        # stream but the latest-starting one a gap of over a period there: one incomplete
+        # FrameSet per lap in bench/end_to_end.py's 20 s loop.)
+        self._lap_ns = max(last - first + period for first, last, period in edges)
         self._build_schedule()
         self._open_captures()
         self._depth_maps = [self._depth_map(s, len(ix.t_ns)) if self.depth_cache else None

@@ -61,10 +61,12 @@ PERCEPTION_LAST_STAGE = "selector"
 _THREADS = ("perception", "analysis")
 # Stages of the third thread (when present): slow-moving table state, updated at their own period.
 MAPPING_STAGES = ("objects", "map", "saliency", "map_labels")
-# One FrameSet of slack on each side of the perception thread: strictly-newest would drop a
-# FrameSet at every jitter past the period (a slow face frame, a slow analysis one); one place
-# more absorbs those for at most a period of latency each.
-SYNC_BACKLOG = 1
+# Slack on each side of the perception thread: strictly-newest would drop a FrameSet at every
+# jitter past the period (a slow face frame, a slow analysis one). Two FrameSets behind the
+# newest before older ones are superseded: in 600 s at 30 fps one place more superseded 36, two
+# superseded 2, with p95 latency within 1.11x (bench/end_to_end.py --backlog1-baseline); a
+# FrameSet waits at most two periods more, and only in those bursts.
+SYNC_BACKLOG = 2
 HANDOFF_DEPTH = 2
 # FrameSets are decided when the tracked face camera's frame arrives (the selector's choice is
 # the synchronizer's reference), not when all five free-running sensors are in: that wait was

@@ -193,3 +193,26 @@ def test_frames_a_replay_skips_show_as_the_sensors_drops(tmp_path):
         cap.stop()
     assert dev.skipped >= 10
     assert h.drops >= dev.skipped  # skipped at the source counts as dropped, not silently lost
+
+
+def test_a_looped_replay_keeps_every_sensor_a_period_apart_across_the_seam(tmp_path):
+    """Sensors with different phases (free-running devices): the lap is each stream's own span
+    plus a period, not the spread of the phases on top (that left every stream but the latest
+    starting one a gap near two periods per lap: one incomplete FrameSet per lap)."""
+    period = 33_333_333
+    streams = [StreamInfo("cam_a", "face_cam", 32, 24, 30.0), StreamInfo("cam_b", "face_cam", 32, 24, 30.0)]
+    offset = {"cam_a": 0, "cam_b": 27_000_000}  # cam_b runs 0.81 periods after cam_a
+    img = np.zeros((24, 32, 3), np.uint8)
+    with SessionWriter(tmp_path / "p", rig=default_rig(), streams=streams, codec="MJPG") as w:
+        for k in range(9):
+            for s in streams:
+                w.write(Frame(s.sensor_id, k, 1_000_000_000 + k * period + offset[s.sensor_id], img))
+    for sid in ("cam_a", "cam_b"):
+        dev = ReplayDevice(tmp_path / "p", realtime=False, loop=True, sensors=[sid])
+        dev.open()
+        try:
+            ts = [f.t_ns for _ in range(27) for f in dev.read(1.0)]  # three laps
+        finally:
+            dev.close()
+        assert len(ts) == 27
+        np.testing.assert_allclose(np.diff(ts), period, atol=2)  # seams included
