@@ -20,10 +20,13 @@ a short lock: it never blocks a capture thread.
 the reference sensor's frame for it arrives (the selector makes that the tracked face camera,
 :meth:`Synchronizer.set_reference`), and every other sensor contributes its frame nearest to the
 reference time among those already buffered within ``[t_ref - lookback, t_ref + tolerance]``
-(lookback default 1.5 periods). Waiting for all five free-running sensors costs the phase spread
+(lookback default 2 periods). Waiting for all five free-running sensors costs the phase spread
 of their frames (about two thirds of a period at the median) before the face is even looked
 at; here a depth or side-camera frame may be up to a period older instead, and may serve two
-consecutive FrameSets when its next frame is late (counted as ``reused_frames``).
+consecutive FrameSets when its next frame is late (counted as ``reused_frames``). Two periods,
+not 1.5: a sensor whose frame lands 0.6 periods after the reference's is otherwise missing
+whenever that frame is delivered ~20 ms late (12 incomplete FrameSets in 600 s of
+bench/end_to_end.py, each a side camera or depth unit, never the reference).
 """
 
 from __future__ import annotations
@@ -78,7 +81,7 @@ class Synchronizer:
         wait_for: ``"all"`` (wait until every sensor is settled) or ``"reference"`` (decide when
             the reference sensor's frame is there; see the module doc).
         lookback_ns: in ``"reference"`` mode, how much older than the reference time another
-            sensor's frame may be (default 1.5 periods).
+            sensor's frame may be (default 2 periods).
     """
 
     def __init__(self, sensor_ids: list[str], *, period_ns: int, tolerance_ns: int | None = None,
@@ -100,7 +103,7 @@ class Synchronizer:
         if wait_for not in ("all", "reference"):
             raise ValueError(f"wait_for must be 'all' or 'reference', got {wait_for!r}")
         self.wait_for = wait_for
-        self.lookback_ns = int(1.5 * period_ns if lookback_ns is None else lookback_ns)
+        self.lookback_ns = int(2 * period_ns if lookback_ns is None else lookback_ns)
         if self.lookback_ns < 0:
             raise ValueError(f"lookback_ns must be >= 0, got {lookback_ns}")
         streams = dict(streams or {})

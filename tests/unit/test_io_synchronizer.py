@@ -142,7 +142,7 @@ def test_reference_mode_decides_on_the_reference_frame_without_waiting_for_other
     sync.push(_f("a", 0, t))
     fs = sync.next(0.05)
     assert fs is not None and fs.t_ref_ns == t and not fs.missing and fs.frames["b"].seq == 1
-    # b's next frame is late: its last one serves this tick too (1.5 periods back at most), counted
+    # b's next frame is late: its last one serves this tick too (2 periods back at most), counted
     sync.push(_f("a", 1, t + P))
     fs = sync.next(0.05)
     assert fs is not None and not fs.missing and fs.frames["b"].seq == 1
@@ -188,3 +188,17 @@ def test_reference_mode_rejects_bad_options():
         Synchronizer(["a"], period_ns=P, wait_for="some")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="lookback_ns"):
         Synchronizer(["a"], period_ns=P, wait_for="reference", lookback_ns=-1)
+
+
+def test_reference_mode_reuses_a_side_frame_up_to_two_periods_old():
+    """A side camera whose frame lands 0.6 periods after the reference's, delivered late once:
+    its previous frame (1.6 periods old) still serves; 2.6 periods old does not."""
+    sync = Synchronizer(["a", "b"], period_ns=P, wait_for="reference")
+    t = time.monotonic_ns() + 10**10
+    sync.push(_f("b", 0, t - int(1.6 * P)))
+    sync.push(_f("a", 0, t))
+    fs = sync.next(0.05)
+    assert fs is not None and not fs.missing and fs.frames["b"].seq == 0
+    sync.push(_f("a", 1, t + P))  # 2.6 periods after b's frame
+    fs = sync.next(0.05)
+    assert fs is not None and fs.missing == ("b",)
