@@ -21,15 +21,21 @@ def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
              Box(2, (120.0, 90.0, 30.0), (60.0, 60.0, 60.0), (40, 200, 40))]
     scene = BoxScene(boxes, seed=3)
     _, depth, ids = scene.render(TOP.camera, TOP.T_table_sensor)
+    pts, lab = map_points_and_labels(boxes, depth)
+    return pts, lab, ids
+
+
+def map_points_and_labels(boxes: list[Box], depth_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The table camera's depth in a 5 mm voxel map: points above the table, labelled by box index."""
     vm = VoxelMap(voxel_mm=5.0)
-    vm.update(depth, TOP.camera, TOP.T_table_sensor, stride=1)
+    vm.update(depth_mm, TOP.camera, TOP.T_table_sensor, stride=1)
     pts = vm.points()
     pts = pts[pts[:, 2] > 8.0]
     lab = np.full(pts.shape[0], -1, dtype=np.int64)
     for k, b in enumerate(boxes):
         inside = np.all(np.abs(pts - np.asarray(b.centre_mm)) <= np.asarray(b.size_mm) / 2 + 10.0, axis=1)
         lab[inside] = k
-    return pts, lab, ids
+    return pts, lab
 
 
 def test_object_max_weights_spreads_an_objects_best_weight_and_keeps_unlabelled_points() -> None:

@@ -9,7 +9,7 @@ import pytest
 from gazetable.core.rig import default_rig
 from gazetable.drivers.twin.observation import Box, BoxScene
 from gazetable.service.attention.heatmap import attention_heatmap, colour_contrast_saliency, saliency_map
-from gazetable.service.attention.voxelmap import VoxelMap
+from tests.unit.test_attention_heatmap import map_points_and_labels
 
 TOP = default_rig().sensor("oak_table")
 YELLOW, BLUE = (30, 200, 230), (220, 60, 30)  # BGR; yellow's luminance is close to the beige table's
@@ -20,13 +20,7 @@ def _scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     boxes = [Box(1, (-120.0, -40.0, 40.0), (80.0, 80.0, 80.0), YELLOW),
              Box(2, (110.0, 80.0, 40.0), (80.0, 80.0, 80.0), BLUE)]
     img, depth, ids = BoxScene(boxes, seed=4).render(TOP.camera, TOP.T_table_sensor)
-    vm = VoxelMap(voxel_mm=5.0)
-    vm.update(depth, TOP.camera, TOP.T_table_sensor, stride=1)
-    pts = vm.points()
-    pts = pts[pts[:, 2] > 8.0]
-    lab = np.full(pts.shape[0], -1, dtype=np.int64)
-    for k, b in enumerate(boxes):
-        lab[np.all(np.abs(pts - np.asarray(b.centre_mm)) <= np.asarray(b.size_mm) / 2 + 10.0, axis=1)] = k
+    pts, lab = map_points_and_labels(boxes, depth)
     return img, ids, pts, lab
 
 
