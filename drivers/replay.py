@@ -152,8 +152,10 @@ class ReplayDevice(Device):
         edges = []  # (first, last, period) per stream with frames
         for s in m.streams:
             ix = own.get(s.info.sensor_id)
-            e = ((int(ix.t_ns[0]), int(ix.t_ns[-1])) if len(ix.t_ns) else None) if ix is not None \
-                else _edge_stamps(self.path / s.frames)
+            if ix is None:
+                e = _edge_stamps(self.path / s.frames)
+            else:
+                e = (int(ix.t_ns[0]), int(ix.t_ns[-1])) if len(ix.t_ns) else None
             if e is not None:
                 edges.append((e[0], e[1], int(1e9 / s.info.fps)))
         if not edges:

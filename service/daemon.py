@@ -73,9 +73,10 @@ HANDOFF_DEPTH = 2
 # 22 ms at the median before the face was looked at (README "Performance").
 SYNC_WAIT_FOR: Literal["all", "reference"] = "reference"
 # Nice increments by thread kind, none by default: capture threads niced delayed the tracked
-# camera's own frame (end-to-end p95 1.34x), and a niced mapping thread starved behind a live
-# twin rendering in the same process, so its objects lagged (the robot-trial latencies came out
-# two frames late under load). The mechanism stays for rigs where it pays.
+# camera's own frame (end-to-end p95 1.34x). The mapping thread at +10 was dropped for robot-trial
+# latencies two frames late under load, later traced to a scripted blink in that test, not to
+# the nice; it has not been re-measured since (bench/end_to_end.py --nice-mapping). The
+# mechanism stays for rigs where it pays.
 THREAD_NICE = {"capture": 0, "mapping": 0}
 # The heap after start-up (imported libraries, models, stages: millions of objects) is frozen out
 # of the cyclic GC: a full collection scanning it held the GIL for 60-200 ms, stopping every

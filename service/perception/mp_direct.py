@@ -4,8 +4,8 @@ mediapipe 1.2's Tasks API sends every C call of a landmarker (detect, then free 
 through that landmarker's own one-thread executor and turns the 478 landmarks into Python
 objects. Each hand-over between the two threads needs the GIL back, and with the analysis and
 mapping threads busy that wait is up to a switch interval (5 ms) per hand-over: in
-``bench/mp_direct.py`` a detect took p95 49 ms through the API against 29 ms called directly
-beside a busy Python thread (13 -> 11 ms without one), with identical landmarks.
+``bench/mp_direct.py`` a detect took p95 44 ms through the API against 28 ms called directly
+beside a busy Python thread (14 -> 13 ms without one), with identical landmarks.
 
 The executor exists to serialise calls into one landmarker; this module calls the same C entry
 points of the same instance, from the one thread that ever calls it (the perception thread; the
