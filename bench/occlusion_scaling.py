@@ -7,7 +7,9 @@ independent, so beyond ``--ref-full`` points it is run on a random subset of row
 whole S and its time scaled by N / rows (said in the output). Agreement is on those rows, at
 200k too (rows only, not timed). ``path`` says which method ``occluded_fast`` took: the exact
 candidate-pair version (few pairs) or the envelope buffer (occlusion_buffer.py: per-point passes
-in 16k-point chunks, a uint16 chamfer pyramid, workspace arrays reused between calls). Times are
+in 16k-point chunks, a uint16 chamfer pyramid, workspace arrays reused between calls; the per-point
+passes in C when the kernels are built, with an exact apex check). At 200k the same cloud is also
+run without the C kernels and without the apex check (the baselines, in this process). Times are
 this thread's CPU (OpenCV on one thread), best of the repeats, with the wall time and the load
 average beside them; ``first`` is the first call at that N (it grows the workspace: page faults).
 Goal: 200k points <= 5 ms; >= 100x the reference at 20k; agreement >= 99%.
@@ -27,6 +29,7 @@ import time  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from gazetable.service.attention import envelope, occlusion_buffer  # noqa: E402
 from gazetable.service.attention.visibility import (_EXACT_MAX_PAIRS, occluded_exact,  # noqa: E402
                                                     occluded_fast, occluded_reference, visible_mask)
 
@@ -105,7 +108,13 @@ def main() -> None:
         t_first = time.thread_time()
         occluded_fast(S, EYE, D, theta_deg=a.theta_deg)
         t_first = time.thread_time() - t_first
-        tf, fast = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
+        base: dict[str, tuple[float, np.ndarray]] = {}
+        if n == 200000:  # with the baselines, interleaved: this machine's speed drifts by up to 2x within minutes
+            runs = _interleaved(S, a.theta_deg, 9 if a.quick else 21)
+            tf, fast = runs.pop("fast")
+            base = runs
+        else:
+            tf, fast = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
         tw = time_wall(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
         exact = n <= 6000 and occluded_exact(S, EYE, D, theta_deg=a.theta_deg, max_pairs=_EXACT_MAX_PAIRS) is not None
         line = (f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU ({tw * 1e3:.2f} wall, first {t_first * 1e3:.2f}, load "
@@ -125,8 +134,12 @@ def main() -> None:
         else:
             idx = rng.choice(n, rows_200k, replace=False)
             tr = float("nan")
-            agree = float(np.mean(_rows_reference(S, idx, a.theta_deg) == fast[idx]))
+            ref_rows = _rows_reference(S, idx, a.theta_deg)
+            agree = float(np.mean(ref_rows == fast[idx]))
             line += f"  reference: {rows_200k} rows only (not timed, O(N^2))  agreement {agree:.4f}"
+            for name, (tb, hid) in base.items():
+                print(f"  baseline in this process, {name}: {tb * 1e3:.2f} ms CPU (ratio {tb / tf:.2f}x),"
+                      f" agreement {np.mean(ref_rows == hid[idx]):.4f}")
         agreements.append(agree)
         if np.isfinite(tr):
             line += f"  speedup {tr / tf:7.1f}x  agreement {agree:.4f}"
@@ -140,6 +153,30 @@ def main() -> None:
           f" agreement >= 0.99 ({out['agreement']})")
     print(json.dumps({"fast_ms_200k": out["fast_ms_200k"], "speedup_20k": out["speedup_20k"],
                       "agreement": out["agreement"]}))
+
+
+VARIANTS = {"fast": (True, True), "numpy passes": (False, False), "kernels, no apex check": (True, False)}
+
+
+def _interleaved(S: np.ndarray, theta_deg: float, rounds: int) -> dict[str, tuple[float, np.ndarray]]:
+    """Best CPU time and answer of each variant, timed in turns: the buffer as shipped ("fast"),
+    without the C kernels (numpy passes, cv2.transform and cv2.remap: the code before 2026-12-20),
+    and with the kernels but without the exact apex check."""
+    best: dict[str, tuple[float, np.ndarray]] = {}
+    native = envelope._kernels is not None
+    try:
+        for k, (nat, apex) in VARIANTS.items():  # grows each path's workspace arrays
+            envelope.NATIVE, occlusion_buffer.APEX_CHECK = nat and native, apex
+            occluded_fast(S, EYE, D, theta_deg=theta_deg)
+        for _ in range(rounds):
+            for k, (nat, apex) in VARIANTS.items():
+                envelope.NATIVE, occlusion_buffer.APEX_CHECK = nat and native, apex
+                t, hid = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=theta_deg), 1)
+                if t < best.get(k, (float("inf"), None))[0]:
+                    best[k] = (t, hid)
+    finally:
+        envelope.NATIVE, occlusion_buffer.APEX_CHECK = native, True
+    return best
 
 
 def _rows_reference(S: np.ndarray, idx: np.ndarray, theta_deg: float) -> np.ndarray:

@@ -14,6 +14,8 @@ F(c) = min_s a(s) + |c - w(s)| / tan(theta); a point q is hidden when F(w(q)) < 
   distance: errors are misses near cone edges, never a point hidden by too short a path.
 Arrays come from a per-thread :class:`Workspace`: the stage calls this every frame, and fresh
 multi-megabyte temporaries cost ~1100-3500 page faults (0.7-2.3 ms of system time) a call at 200k points.
+The splat runs in the C kernel of ``_kernels.c`` when it is built (``NATIVE``): the same float32
+arithmetic, bit-identical, without np.minimum.at's ~5 ns an element (4 calls per point).
 """
 
 from __future__ import annotations
@@ -24,7 +26,13 @@ import threading
 
 import numpy as np
 
+try:
+    from gazetable.service.attention import _kernels
+except ImportError:  # a source tree whose extension is not built: the numpy passes below (slower)
+    _kernels = None
+
 logger = logging.getLogger(__name__)
+NATIVE = _kernels is not None  # tests and benchmarks switch it off to run the numpy passes
 
 FAR_CODE = 65535  # uint16 ceiling; the "no occluder" code sits below it by the largest step cost
 BORDER = 2  # cells of "no occluder" around every grid: the 5x5 passes read 2 cells out
@@ -97,6 +105,9 @@ def _chamfer(F: np.ndarray, costs: tuple[int, int, int], passes: int, ws: Worksp
     they read is the far border, reset after every pass. Axis, diagonal and knight steps cost
     ``costs``; the diagonal and knight terms read the pass's starting values (Jacobi)."""
     rows, cols = F.shape
+    if NATIVE:  # the same passes in C (_kernels.c chamfer), bit for bit
+        _kernels.chamfer(F, rows, cols, *costs, passes, ws.get(tag + "old", rows * cols, np.uint16))
+        return
     flat = F.reshape(-1)
     size = rows * cols
     lo, hi = 2 * cols, (rows - 2) * cols
@@ -160,6 +171,9 @@ def splat(buf: np.ndarray, cols: int, y: np.ndarray, x: np.ndarray, a_code: np.n
     (y rows, x columns; float32, >= BORDER, floor + 1 inside) with depths ``a_code`` (float32
     codes >= 0), in chunks whose temporaries stay in L2 (~3x faster passes than whole arrays).
     ``step_code``: codes per cell across."""
+    if NATIVE:
+        _kernels.splat(buf, cols, y, x, a_code, float(np.float32(step_code)))
+        return
     n = a_code.shape[0]
     m = min(n, CHUNK)
     scratch = [ws.get(f"sp{k}", m, np.float32) for k in range(7)] + [ws.get("sp_idx", m, np.intp)]
@@ -175,12 +189,18 @@ def finish_envelope(buf: np.ndarray, shape: tuple[int, int], *, step_code: float
     np.minimum(buf, np.float32(far_code), out=buf)
     F = ws.get(tag + "F", shape, np.uint16)
     np.copyto(F.reshape(-1), buf, casting="unsafe")  # truncation: codes at most 1 below the value
+    finish_codes(F, step_code=step_code, reach_cells=reach_cells, far_code=far_code, ws=ws)
+    return F
+
+
+def finish_codes(F: np.ndarray, *, step_code: float, reach_cells: int, far_code: int, ws: Workspace) -> None:
+    """In place: the envelope from a grid of splatted codes (the C kernel's scale_splat writes them
+    directly; :func:`finish_envelope` converts a float buffer first): far borders, then the pyramid."""
     F[:BORDER] = far_code
     F[-BORDER:] = far_code
     F[:, :BORDER] = far_code
     F[:, -BORDER:] = far_code
     propagate(F, step_code=step_code, reach_cells=reach_cells, ws=ws)
-    return F
 
 
 def cone_envelope(y: np.ndarray, x: np.ndarray, a_code: np.ndarray, *, shape: tuple[int, int], step_code: float,

@@ -8,6 +8,7 @@ from functools import partial
 import numpy as np
 import pytest
 
+from gazetable.service.attention import envelope
 from gazetable.service.attention.visibility import (attended_points, gaussian_weights, occluded_exact,
                                                     occluded_fast, occluded_reference, visible_mask)
 
@@ -74,9 +75,12 @@ def _labelled_cloud(rng: np.random.Generator, n: int, voxel_mm: float = 4.0) -> 
     return np.concatenate(vox), labels
 
 
+@pytest.mark.parametrize("native", [True, False], ids=["kernels", "numpy"])
 @pytest.mark.parametrize("seed", [0, 2])
-def test_fast_agrees_with_reference(seed):
-    """Issue goal: >= 99 % on random clouds with occluders (measured 99.4-99.5 %)."""
+def test_fast_agrees_with_reference(seed, native, monkeypatch):
+    """Issue goal: >= 99 % on random clouds with occluders (measured 99.4-99.5 %), with the C
+    kernels and with the numpy passes."""
+    monkeypatch.setattr(envelope, "NATIVE", native)
     rng = np.random.default_rng(seed)
     pts = _cloud(rng, 60000)
     S = pts[visible_mask(pts, EYE, D, epsilon_deg=15)]
@@ -86,9 +90,11 @@ def test_fast_agrees_with_reference(seed):
     assert (ref == fast).mean() >= 0.99
 
 
+@pytest.mark.parametrize("native", [True, False], ids=["kernels", "numpy"])
 @pytest.mark.parametrize("seed", [0, 5])
-def test_labels_stop_self_occlusion_and_fast_agrees(seed):
+def test_labels_stop_self_occlusion_and_fast_agrees(seed, native, monkeypatch):
     """An object never hides itself; other boxes and the table still hide it (reference and fast)."""
+    monkeypatch.setattr(envelope, "NATIVE", native)
     rng = np.random.default_rng(seed)
     pts, lab = _labelled_cloud(rng, 60000)
     m = visible_mask(pts, EYE, D, epsilon_deg=15)

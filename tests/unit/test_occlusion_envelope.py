@@ -17,6 +17,12 @@ EYE = np.array([-650.0, 0.0, 300.0])
 D = np.array([900.0, 0.0, -300.0]) / np.linalg.norm([900.0, 0.0, -300.0])
 
 
+@pytest.fixture(autouse=True, params=[True, False], ids=["kernels", "numpy"])
+def _path(request, monkeypatch):
+    """Every test here on both paths: the C kernels and the numpy passes they replace."""
+    monkeypatch.setattr(E, "NATIVE", request.param)
+
+
 def _exact_grid(y: np.ndarray, x: np.ndarray, a: np.ndarray, shape: tuple[int, int], step: float) -> np.ndarray:
     gy, gx = np.mgrid[0:shape[0], 0:shape[1]]
     return np.min(a[None, None, :] + step * np.hypot(gy[..., None] - y, gx[..., None] - x), axis=2)
