@@ -8,7 +8,8 @@ rank of the true object. After each trial the found object is a confirmed fixati
 thing the learned prior learns from, together with the other nine objects of that table (the
 prior fits its weights as a choice model). Methods: random, gaze only, gaze + learned prior, and the
 Bayes ceiling (true preference and the twin's true sigma through the system's likelihood, which
-models the object's extent). Printed beside: the learned prior learning from the chosen objects
+models the object's extent as a spread of the aim point). Also in the same trials: the first
+likelihood (a flat core as wide as the object) with the prior's power 0.5 that went with it. Printed beside: the learned prior learning from the chosen objects
 alone (the third wave's learner, same trials: the baseline ratio), and the ceiling under the twin's
 exact generative model (the twin aims at the centroid: no extent), a diagnostic. Paper: about 4
 attempts with gaze only vs about 2 after 20 trials with the learned prior.
@@ -62,7 +63,12 @@ def pref_density(uv: np.ndarray, size_mm: np.ndarray) -> np.ndarray:
 # prior_chosen: the same prior learning from the chosen objects alone (EM weights; the third wave's
 # learner), the baseline; ceiling_exact: the true preference x the twin's exact generative model (aim
 # at the centroid, Gaussian yaw / pitch offsets: no object extent), a diagnostic beside the ceiling
-ARMS = ("random", "gaze", "prior", "prior_chosen", "ceiling", "ceiling_exact")
+# gaze_flat / prior_flat / ceiling_flat: the same arms with the first likelihood (the flat core of
+# the object's extent, posterior.gaze_likelihood(aim_spread=None)) and the prior's power 0.5 that
+# went with it (until 2026-12-20): the baseline of the likelihood change, in the same trials
+ARMS = ("random", "gaze", "prior", "prior_chosen", "ceiling", "ceiling_exact", "gaze_flat", "prior_flat",
+        "ceiling_flat")
+FLAT_EXPONENT = 0.5
 
 
 def draw_layout(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -102,8 +108,12 @@ def run_level(noise: NoiseModel, *, system_model: GazeErrorModel, rig_path: str 
             truth = int(rng.choice(10, p=p))
             ray = twin.gaze_at(centres[truth], 0)
             o, d = np.array(ray.origin_mm), np.array(ray.direction)
-            lik_true, lik_sys = (gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv))
-                                 for sh, sv in (m.sigma_deg(ray.head_yaw_deg) for m in (truth_model, system_model)))
+            lik_true, lik_sys = (gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv),
+                                                 aim_spread=m.aim_spread)
+                                 for m in (truth_model, system_model) for sh, sv in [m.sigma_deg(ray.head_yaw_deg)])
+            flat_true, flat_sys = (gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv),
+                                                   aim_spread=None)
+                                   for m in (truth_model, system_model) for sh, sv in [m.sigma_deg(ray.head_yaw_deg)])
             feats = np.array([features(tuple(uv[i]), float(size[i] * np.sqrt(3))) for i in range(10)])
             sh, sv = truth_model.sigma_deg(ray.head_yaw_deg)
             to = centres - o
@@ -116,6 +126,9 @@ def run_level(noise: NoiseModel, *, system_model: GazeErrorModel, rig_path: str 
             att["prior_chosen"][s, t] = rank_of(lik_sys * chosen_only.probabilities(feats), truth, ties)
             att["ceiling"][s, t] = rank_of(lik_true * p, truth, ties)
             att["ceiling_exact"][s, t] = rank_of(lik_exact * p, truth, ties)
+            att["gaze_flat"][s, t] = rank_of(flat_sys, truth, ties)
+            att["prior_flat"][s, t] = rank_of(flat_sys * prior.probabilities(feats, exponent=FLAT_EXPONENT), truth, ties)
+            att["ceiling_flat"][s, t] = rank_of(flat_true * p, truth, ties)
             # the found object, confirmed, with the rest of the table
             found = (tuple(uv[truth]), float(size[truth] * np.sqrt(3)))
             prior.learn(*found, others=[(tuple(uv[i]), float(size[i] * np.sqrt(3))) for i in range(10) if i != truth])
@@ -183,6 +196,13 @@ def main() -> None:
               f" {ft_late['prior'] / max(ft_late['ceiling'], 1e-9):.3f} vs {ft_late['prior_chosen'] / max(ft_late['ceiling'], 1e-9):.3f}")
         print(f"  ceiling with the twin's exact generative model (no object extent) {ft_exact:.3f}: the learned"
               f" prior reaches {ft_prior / max(ft_exact, 1e-9):.3f} of it (the system's likelihood keeps the extent)")
+        ft_flat = {k: float((att[k][:, -1] == 1).mean()) for k in ("gaze_flat", "prior_flat", "ceiling_flat")}
+        ft_gaze = float((att["gaze"][:, -1] == 1).mean())
+        print(f"  baseline, the flat-core likelihood (prior power {FLAT_EXPONENT:g}), same trials: first try gaze only"
+              f" {ft_flat['gaze_flat']:.3f} (now {ft_gaze:.3f}, ratio {ft_gaze / max(ft_flat['gaze_flat'], 1e-9):.3f}),"
+              f" learned prior {ft_flat['prior_flat']:.3f} (now {ft_prior:.3f}, ratio"
+              f" {ft_prior / max(ft_flat['prior_flat'], 1e-9):.3f}), ceiling {ft_flat['ceiling_flat']:.3f}; its ratio"
+              f" to its ceiling {ft_flat['prior_flat'] / max(ft_flat['ceiling_flat'], 1e-9):.3f}")
         print(f"  paper (seed 001 Fig. 5): ~4 attempts gaze only, ~2 after 20 trials with the prior;"
               f" ratio prior/ceiling first-try = {ratio:.3f} (baseline random first-try"
               f" {(att['random'][:, -1] == 1).mean():.3f})")

@@ -14,8 +14,9 @@ F(c) = min_s a(s) + |c - w(s)| / tan(theta); a point q is hidden when F(w(q)) < 
   distance: errors are misses near cone edges, never a point hidden by too short a path.
 Arrays come from a per-thread :class:`Workspace`: the stage calls this every frame, and fresh
 multi-megabyte temporaries cost ~1100-3500 page faults (0.7-2.3 ms of system time) a call at 200k points.
-The splat runs in the C kernel of ``_kernels.c`` when it is built (``NATIVE``): the same float32
-arithmetic, bit-identical, without np.minimum.at's ~5 ns an element (4 calls per point).
+The splat and the chamfer passes run in the C kernels of ``_kernels.c`` when they are built
+(``NATIVE``): the same arithmetic, bit for bit, without np.minimum.at's ~5 ns an element (4 calls
+a point) and with one sweep a chamfer pass instead of ~12 numpy passes.
 """
 
 from __future__ import annotations

@@ -1,9 +1,17 @@
 """The target posterior of seed 001 Eqs. (2)-(5) and the gaze error model (seed 002 Table II).
 
-P(target | gaze, saliency, S) is proportional to the gaze likelihood (angular offset of the
-target's extent from the ray, Gaussian with a sigma that grows with head yaw) x bottom-up
+P(target | gaze, saliency, S) is proportional to the gaze likelihood (the density of the ray's
+angular offset from the target, Gaussian with a sigma that grows with head yaw) x bottom-up
 saliency x the learned prior P(target | S). "elsewhere" has a flat likelihood equal to the
 Gaussian's density at ``elsewhere_sigmas`` sigmas, so a ray far from every target goes there.
+
+The target's extent: the child's aim point is spread over the target around its centre, per
+axis with a sd of ``aim_spread`` x its angular radius (0.5: a uniform disc's), which adds to the
+gaze error's variance. The likelihood is then a density for every target (the first model, a
+flat core as wide as the target with Gaussian flanks, gave a large object its peak density
+over its whole width: it drew the rays of its neighbours). bench/attention_trials.py, same
+trials, seed 002 noise, first try at trials 16-20 (seeds 101-104): gaze only 0.422 -> 0.487,
+gaze + learned prior 0.706 -> 0.750 (with the prior's exponent 1 instead of 0.5).
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ class GazeErrorModel:
     mae_h_deg: tuple[float, ...] = SEED002_MAE_H_DEG
     mae_v_deg: tuple[float, ...] = SEED002_MAE_V_DEG
     sigma_per_mae: float = 1.25
+    aim_spread: float | None = 0.5  # aim point's sd / the target's angular radius; None: the flat core
 
     def sigma_deg(self, head_yaw_deg: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(sigma_h, sigma_v) in degrees; linear interpolation, linear extrapolation beyond."""
@@ -60,9 +69,11 @@ class TargetSet:
 
 
 def gaze_likelihood(origin_mm: np.ndarray, direction: np.ndarray, centres_mm: np.ndarray, radii_mm: np.ndarray,
-                    *, sigma_h_deg: float, sigma_v_deg: float) -> np.ndarray:
-    """Density of the observed ray given each target: horizontal/vertical angular offsets beyond the
-    target's angular radius, under independent Gaussians (N,)."""
+                    *, sigma_h_deg: float, sigma_v_deg: float, aim_spread: float | None = 0.5) -> np.ndarray:
+    """Density of the observed ray given each target (N,): horizontal / vertical angular offsets
+    from the target's centre under independent Gaussians whose variances add (``aim_spread`` x the
+    target's angular radius)^2 (the module doc). ``aim_spread`` None: the offsets beyond the
+    angular radius under the gaze error alone (the flat-core model, kept as a baseline)."""
     d = normalize(np.asarray(direction, dtype=np.float64).reshape(3))
     to = np.asarray(centres_mm, dtype=np.float64).reshape(-1, 3) - np.asarray(origin_mm, dtype=np.float64).reshape(3)
     dist = np.linalg.norm(to, axis=1)
@@ -72,10 +83,15 @@ def gaze_likelihood(origin_mm: np.ndarray, direction: np.ndarray, centres_mm: np
     dyaw = np.degrees(np.angle(np.exp(1j * (yaw_t - yaw_r)))) * math.cos(pit_r)  # on-sphere horizontal offset
     dpit = np.degrees(pit_t - pit_r)
     ang_r = np.degrees(np.arctan2(np.asarray(radii_mm, dtype=np.float64), np.maximum(dist, 1.0)))
-    tot = np.hypot(dyaw, dpit)
-    shrink = np.where(tot > 0, np.maximum(tot - ang_r, 0.0) / np.maximum(tot, 1e-9), 0.0)
-    ex, ey = dyaw * shrink / sigma_h_deg, dpit * shrink / sigma_v_deg
-    lik = np.exp(-0.5 * (ex * ex + ey * ey)) / (2 * math.pi * sigma_h_deg * sigma_v_deg)
+    if aim_spread is None:
+        tot = np.hypot(dyaw, dpit)
+        shrink = np.where(tot > 0, np.maximum(tot - ang_r, 0.0) / np.maximum(tot, 1e-9), 0.0)
+        ex, ey = dyaw * shrink / sigma_h_deg, dpit * shrink / sigma_v_deg
+        lik = np.exp(-0.5 * (ex * ex + ey * ey)) / (2 * math.pi * sigma_h_deg * sigma_v_deg)
+    else:
+        spread2 = (aim_spread * ang_r) ** 2
+        vh, vv = sigma_h_deg ** 2 + spread2, sigma_v_deg ** 2 + spread2
+        lik = np.exp(-0.5 * (dyaw * dyaw / vh + dpit * dpit / vv)) / (2 * math.pi * np.sqrt(vh * vv))
     lik[(dist < 1.0) | ~np.isfinite(lik)] = 0.0
     return lik
 
@@ -101,7 +117,8 @@ def posterior(ray: GazeRay | None, targets: TargetSet, *, model: GazeErrorModel 
     if np.all(to_targets @ d <= 0):  # pointing away from every target (and the table)
         return fallback
     sh, sv = (float(s) for s in model.sigma_deg(ray.head_yaw_deg))
-    lik = gaze_likelihood(o, d, targets.centres_mm, targets.radii_mm, sigma_h_deg=sh, sigma_v_deg=sv)
+    lik = gaze_likelihood(o, d, targets.centres_mm, targets.radii_mm, sigma_h_deg=sh, sigma_v_deg=sv,
+                          aim_spread=model.aim_spread)
     # a ray from inside a target (e.g. the head) says nothing about it
     inside = np.linalg.norm(targets.centres_mm - o, axis=1) < targets.radii_mm
     lik[inside] = 0.0

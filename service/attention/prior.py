@@ -51,8 +51,12 @@ _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-siz
 # true preference raised to 0.5 scores 1.014-1.02 of the bench's ceiling: the system's likelihood
 # (flat over the object's extent) is not the twin's (aims at centroids), and the exponent partly
 # makes up for that, not only for over-confidence.
+# Fifth wave (2026-12-20): the gaze likelihood became a density (posterior.py: the aim point spread
+# over the object instead of a flat core), and with it the exponent that had made up for it is 1
+# (seeds 101-104, 150 sequences each, trials 16-20, seed 002 noise, prior / ceiling: exponent 0.5
+# 0.734 / 0.797, 0.75 0.746, 1 0.750, 1.25 0.746; the flat core with 0.5: 0.706 / 0.748).
 _REG = 2.0
-PRIOR_EXPONENT = 0.5
+PRIOR_EXPONENT = 1.0
 PRIOR_ALPHA = 10.0
 _MAX_OTHERS = 24  # other objects kept per confirmed sample (a table holds ~10)
 

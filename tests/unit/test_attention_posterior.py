@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
 from gazetable.core.types import ELSEWHERE, GazeRay
 from gazetable.drivers.twin.observation import NoiseModel
-from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, posterior
+from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, gaze_likelihood, posterior
 from gazetable.service.attention.prior import PRIOR_KEY, ObjectPrior, PriorBook, features, fit_gmm
 from gazetable.service.store import Store
 
@@ -112,7 +113,27 @@ def test_prior_exponent_softens_the_learned_density_but_keeps_its_order():
     for uv, size in (((-0.1, 0.25), 70.0), ((-0.1, 0.25), 80.0), ((0.25, -0.1), 200.0)):
         p.learn(uv, size)
     feats = np.stack([features((-0.1, 0.25), 75.0), features((0.25, -0.1), 200.0), features((0.0, 0.0), 120.0)])
-    plain, soft = p.probabilities(feats, exponent=1.0), p.probabilities(feats)
-    assert p.exponent < 1.0 and soft.sum() == pytest.approx(1.0)
+    plain, soft = p.probabilities(feats, exponent=1.0), p.probabilities(feats, exponent=0.5)
+    assert np.allclose(p.probabilities(feats), plain)  # the default power is 1 since the likelihood is a density
+    assert soft.sum() == pytest.approx(1.0)
     assert np.argsort(plain).tolist() == np.argsort(soft).tolist()
     assert soft.max() < plain.max() and soft.min() > plain.min()
+
+
+def test_likelihood_is_a_density_so_a_large_target_no_longer_draws_its_neighbours_rays():
+    """A ray at a small object beside a large one: the flat-core model gave the large one its peak
+    density across its whole width and took the ray; the aim-point spread keeps it with the small
+    one, and each target's likelihood integrates to ~1 over ray directions."""
+    o = np.zeros(3)
+    centres = np.array([[500.0, 0.0, 0.0], [500.0, 100.0, 0.0]])  # 11.3 deg apart
+    radii = np.array([25.0, 130.0])  # 2.9 and 14.6 deg
+    d = centres[0] / np.linalg.norm(centres[0])
+    flat = gaze_likelihood(o, d, centres, radii, sigma_h_deg=5.0, sigma_v_deg=7.0, aim_spread=None)
+    dens = gaze_likelihood(o, d, centres, radii, sigma_h_deg=5.0, sigma_v_deg=7.0)
+    assert flat[1] >= flat[0] and dens[0] > 2 * dens[1]
+    total = np.zeros(2)
+    for y in np.radians(np.arange(-50.0, 51.0)):  # 1 deg steps; each sample weighs cos(pitch) deg^2
+        for p in np.radians(np.arange(-50.0, 51.0)):
+            ray = np.array([math.cos(p) * math.cos(y), math.cos(p) * math.sin(y), math.sin(p)])
+            total += gaze_likelihood(o, ray, centres, radii, sigma_h_deg=5.0, sigma_v_deg=7.0) * math.cos(p)
+    assert np.allclose(total, 1.0, atol=0.05)
