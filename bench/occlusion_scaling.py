@@ -30,7 +30,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gazetable.service.attention import envelope, occlusion_buffer  # noqa: E402
-from gazetable.service.attention.visibility import (_EXACT_MAX_PAIRS, occluded_exact,  # noqa: E402
+from gazetable.service.attention.visibility import (exact_max_pairs_limit, occluded_exact,  # noqa: E402
                                                     occluded_fast, occluded_reference, visible_mask)
 
 EYE = np.array([-650.0, 0.0, 300.0])
@@ -116,7 +116,7 @@ def main() -> None:
         else:
             tf, fast = time_best(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
         tw = time_wall(lambda: occluded_fast(S, EYE, D, theta_deg=a.theta_deg), 3 if a.quick else 7)
-        exact = n <= 6000 and occluded_exact(S, EYE, D, theta_deg=a.theta_deg, max_pairs=_EXACT_MAX_PAIRS) is not None
+        exact = n <= 6000 and occluded_exact(S, EYE, D, theta_deg=a.theta_deg, max_pairs=exact_max_pairs_limit()) is not None
         line = (f"N={n:>6}: fast {tf * 1e3:8.2f} ms CPU ({tw * 1e3:.2f} wall, first {t_first * 1e3:.2f}, load "
                 f"{os.getloadavg()[0]:.1f}, {'exact' if exact else 'buffer'})  hidden {np.mean(fast):.3f}")
         if n <= ref_full:

@@ -473,9 +473,91 @@ static PyObject *chamfer(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* exact_hits(a, w1, w2, labels or None, key, cell_order, first, per, ny, i0, i1, tan_t, gap, out):
+ * visibility._exact_from_coords's pair test in C: for each point q in [i0, i1) of the a-sorted
+ * arrays (float64), its candidates are the points of the 3x3 cells around key[q] (cell_order,
+ * first, per: a counting sort of key over [0, i1)); out[q] = 1 when one of them hides it,
+ * da = a_q - a_s - gap > 0 and dw^2 < (tan_t da)^2 (and another label, unless q's is < 0): the
+ * reference's arithmetic in the same order (no FMA), so the same answer, without the numpy
+ * repeat / gather arrays of every candidate pair, and stopping at the first hit. */
+static PyObject *exact_hits(PyObject *self, PyObject *args) {
+    PyObject *oa, *o1, *o2, *ol, *ok, *oc, *of, *op, *oo;
+    Py_ssize_t ny, i0, i1;
+    double tan_t, gap;
+    if (!PyArg_ParseTuple(args, "OOOOOOOOnnnddO", &oa, &o1, &o2, &ol, &ok, &oc, &of, &op, &ny, &i0, &i1, &tan_t,
+                          &gap, &oo)) return NULL;
+    Py_buffer va, v1, v2, vl, vk, vc, vf, vp, vo;
+    int has_lab = ol != Py_None, got = 0;
+    if (get_buf(oa, &va, "a", "d", 8, 0)) return NULL;
+    got = 1;
+    if (get_buf(o1, &v1, "w1", "d", 8, 0)) goto done;
+    got = 2;
+    if (get_buf(o2, &v2, "w2", "d", 8, 0)) goto done;
+    got = 3;
+    if (has_lab && get_buf(ol, &vl, "labels", "l", 8, 0)) goto done;
+    got = 4;
+    if (get_buf(ok, &vk, "key", "l", 8, 0)) goto done;
+    got = 5;
+    if (get_buf(oc, &vc, "cell_order", "l", 8, 0)) goto done;
+    got = 6;
+    if (get_buf(of, &vf, "first", "l", 8, 0)) goto done;
+    got = 7;
+    if (get_buf(op, &vp, "per", "l", 8, 0)) goto done;
+    got = 8;
+    if (get_buf(oo, &vo, "out", "?", 1, 1)) goto done;
+    got = 9;
+    {
+        Py_ssize_t n = va.len / 8, cells = vf.len / 8;
+        if (v1.len != va.len || v2.len != va.len || (has_lab && vl.len != va.len) || vo.len != n || i0 < 0
+            || i1 > n || i0 > i1 || vk.len < 8 * i1 || vc.len != 8 * i1 || vp.len != vf.len || ny < 3) {
+            PyErr_SetString(PyExc_ValueError, "exact_hits: inconsistent array lengths or slab bounds");
+            goto done;
+        }
+        const double *a = (const double *)va.buf, *w1 = (const double *)v1.buf, *w2 = (const double *)v2.buf;
+        const long *lab = has_lab ? (const long *)vl.buf : NULL, *key = (const long *)vk.buf;
+        const long *order = (const long *)vc.buf, *first = (const long *)vf.buf, *per = (const long *)vp.buf;
+        unsigned char *out = (unsigned char *)vo.buf;
+        int bad = 0;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t q = i0; q < i1 && !bad; q++) {
+            int hit = 0;
+            for (int dx = -1; dx <= 1 && !hit; dx++) {
+                for (int dy = -1; dy <= 1 && !hit; dy++) {
+                    long k = key[q] + dx * ny + dy;
+                    if (k < 0 || k >= cells) { bad = 1; break; }
+                    for (long j = first[k], e = first[k] + per[k]; j < e; j++) {
+                        long sidx = order[j];
+                        double da = a[q] - a[sidx] - gap;
+                        double e1 = w1[q] - w1[sidx], e2 = w2[q] - w2[sidx];
+                        double dw2 = e1 * e1 + e2 * e2, r = tan_t * da;
+                        if (da > 0 && dw2 < r * r && (!lab || lab[q] < 0 || lab[q] != lab[sidx])) { hit = 1; break; }
+                    }
+                }
+            }
+            if (hit) out[q] = 1;
+        }
+        Py_END_ALLOW_THREADS
+        if (bad) PyErr_SetString(PyExc_IndexError, "exact_hits: a neighbour cell falls outside the cell table");
+    }
+done:
+    if (got > 0) PyBuffer_Release(&va);
+    if (got > 1) PyBuffer_Release(&v1);
+    if (got > 2) PyBuffer_Release(&v2);
+    if (got > 3 && has_lab) PyBuffer_Release(&vl);
+    if (got > 4) PyBuffer_Release(&vk);
+    if (got > 5) PyBuffer_Release(&vc);
+    if (got > 6) PyBuffer_Release(&vf);
+    if (got > 7) PyBuffer_Release(&vp);
+    if (got > 8) PyBuffer_Release(&vo);
+    if (PyErr_Occurred()) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef methods[] = {
     {"splat", splat, METH_VARARGS, "splat(buf, cols, y, x, a, step): min-scatter exact cone values at 4 corners"},
     {"chamfer", chamfer, METH_VARARGS, "chamfer(F, rows, cols, c1, c2, c5, passes, tmp): envelope._chamfer"},
+    {"exact_hits", exact_hits, METH_VARARGS, "exact_hits(a, w1, w2, labels, key, cell_order, first, per, ny, i0, i1,"
+     " tan_t, gap, out): the exact path's pair test"},
     {"project", project, METH_VARARGS, "project(points, m0..m11, a, y, x) -> extremes of a, y, x"},
     {"scale_splat", scale_splat, METH_VARARGS, "scale_splat(F|None, cols, y, x, a, step, sy, oy, sx, ox, sa, oa, far[, rec])"},
     {"bilinear_less", bilinear_less, METH_VARARGS,

@@ -14,7 +14,7 @@ Three implementations of the occlusion test:
   slab's own R). Identical results to the
   reference; its cost grows with the pairs, so it serves small or short-reach sets (the
   stage's cone holds ~100-1300 map points: ~1 ms, and the answer is exact).
-- :func:`occluded_fast`: :func:`occluded_exact` while the pairs stay few (_EXACT_MAX_PAIRS),
+- :func:`occluded_fast`: :func:`occluded_exact` while the pairs stay few (exact_max_pairs_limit),
   else an orthographic buffer across d holding the lower envelope of the
   occluders' cones, F(w) = min_s a(s) + |w - w(s)| / tan(theta) (occlusion_buffer.py and
   envelope.py: exact splats, a uint16 5x5 chamfer pyramid for the long reach); q is hidden when
@@ -35,12 +35,21 @@ import math
 
 import numpy as np
 
+from gazetable.service.attention import envelope
 from gazetable.service.attention.occlusion_buffer import occluded_buffer
 
 logger = logging.getLogger(__name__)
 
 _EXACT_MAX_POINTS = 6000  # above this the pair count alone is not worth estimating
-_EXACT_MAX_PAIRS = 150_000  # ~2-3 ms of pair arithmetic on this machine, about the buffer's cost at 5k-20k
+# candidate pairs up to which the exact version is taken: about the buffer's cost (~1-2.5 ms at
+# 1k-20k points): the numpy pair arrays ~15-20 ns a pair, the C kernel ~1.4 ns (2026-12-20)
+_EXACT_MAX_PAIRS = 150_000
+_EXACT_MAX_PAIRS_NATIVE = 600_000
+
+
+def exact_max_pairs_limit() -> int:
+    """The candidate-pair limit of the exact path for the code that runs (C kernels or numpy)."""
+    return _EXACT_MAX_PAIRS_NATIVE if envelope.NATIVE else _EXACT_MAX_PAIRS
 
 
 def _basis(d: np.ndarray) -> np.ndarray:
@@ -180,13 +189,18 @@ def _exact_from_coords(c: np.ndarray, *, theta_deg: float, gap_mm: float, labels
         nk = key[None, i0:] + np.array([dx * ny + dy for dx in (-1, 0, 1) for dy in (-1, 0, 1)])[:, None]
         cnt = per[nk].reshape(-1)  # candidates of every slab point in each of the 9 cells around it
         total += int(cnt.sum())
-        plans.append((i0, i1, key, per, nk, cnt))
+        plans.append((i0, i1, key, per, nk, cnt, ny))
     if max_pairs is not None and total > max_pairs:
         return None
-    for i0, i1, key, per, nk, cnt in plans:
+    native = np.zeros(n, dtype=bool) if envelope.NATIVE else None
+    for i0, i1, key, per, nk, cnt, ny in plans:
         m = int(cnt.sum())
         cell_order = np.argsort(key, kind="stable")
         first = np.cumsum(per) - per
+        if native is not None:  # the same pair test in C, without the arrays of every pair (_kernels.c)
+            envelope._kernels.exact_hits(a, w1, w2, lab, key, cell_order, first, per, ny, i0, i1, tan_t,
+                                         float(gap_mm), native)
+            continue
         q = np.repeat(np.tile(np.arange(i0, i1), 9), cnt)
         cum = np.cumsum(cnt) - cnt
         s = cell_order[np.repeat(first[nk].reshape(-1) - cum, cnt) + np.arange(m)]
@@ -197,28 +211,33 @@ def _exact_from_coords(c: np.ndarray, *, theta_deg: float, gap_mm: float, labels
             lq = lab[q]
             hit &= (lq < 0) | (lq != lab[s])
         hidden[order[q[hit]]] = True
+    if native is not None:
+        hidden[order[native]] = True
     return hidden
 
 
 def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarray, *,
                   theta_deg: float, cell_mm: float | None = None, gap_mm: float = 0.0,
-                  labels: np.ndarray | None = None, exact_max_pairs: int = _EXACT_MAX_PAIRS) -> np.ndarray:
-    """Fast occlusion: :func:`occluded_exact` up to ``exact_max_pairs`` candidate pairs (0: never),
-    else the cone envelope buffer of occlusion_buffer.py (bool (N,) hidden).
+                  labels: np.ndarray | None = None, exact_max_pairs: int | None = None) -> np.ndarray:
+    """Fast occlusion: :func:`occluded_exact` up to ``exact_max_pairs`` candidate pairs (0: never;
+    None: :func:`exact_max_pairs`), else the cone envelope buffer of occlusion_buffer.py (bool (N,) hidden).
 
     Same meaning as :func:`occluded_reference` (``gap_mm``, ``labels``). The buffer's cells are
     ``cell_mm`` wide (default 1 mm up to 50k points, where the cells dominate the cost anyway and
     sparse cones need them: agreement 99.3-99.7 % instead of 98.7-99.4 % at 1.5 mm; 1.5 mm above),
     coarser only when the cloud spans more than occlusion_buffer.MAX_CELLS - 2 cells across d.
-    Per-point passes go through OpenCV (cv2.transform for the coordinates, cv2.remap for the
-    bilinear read, which quantises the weights to 1/32 cell: ~0.3 mm along d) and numpy in
-    16k-point chunks on per-thread workspace arrays (see occlusion_buffer.py).
+    Per-point passes run in the C kernels of _kernels.c, or without them through OpenCV
+    (cv2.transform for the coordinates, cv2.remap for the bilinear read, which quantises the
+    weights to 1/32 cell: ~0.3 mm along d) and numpy in 16k-point chunks, on per-thread
+    workspace arrays (see occlusion_buffer.py).
     """
     pts = np.asarray(points_mm).reshape(-1, 3)
     n = pts.shape[0]
     if n == 0:
         return np.zeros(0, dtype=bool)
     lab = _check_labels(labels, n)
+    if exact_max_pairs is None:
+        exact_max_pairs = exact_max_pairs_limit()
     if n <= _EXACT_MAX_POINTS and exact_max_pairs > 0:
         exact = occluded_exact(pts, eye_mm, direction, theta_deg=theta_deg, gap_mm=gap_mm, labels=lab,
                                max_pairs=exact_max_pairs)
@@ -274,7 +293,7 @@ def attended_points(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.nda
         hidden = None
         if idx.size <= _EXACT_MAX_POINTS:
             hidden = _exact_from_coords(c[idx].astype(np.float64), theta_deg=theta_deg, gap_mm=gap_mm,
-                                        labels=sub_lab, max_pairs=_EXACT_MAX_PAIRS)
+                                        labels=sub_lab, max_pairs=exact_max_pairs_limit())
         if hidden is None:
             hidden = occluded_fast(pts[idx], eye_mm, direction, theta_deg=theta_deg, gap_mm=gap_mm,
                                    labels=sub_lab, exact_max_pairs=0)

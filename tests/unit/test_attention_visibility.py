@@ -123,9 +123,12 @@ def test_two_parallel_plates_same_label_do_not_occlude_each_other():
             fn(pts, EYE, D, theta_deg=5, labels=np.zeros(3, np.int64))
 
 
+@pytest.mark.parametrize("native", [True, False], ids=["kernels", "numpy"])
 @pytest.mark.parametrize("seed,theta_deg,gap_mm", [(0, 5.0, 0.0), (3, 2.0, 12.0)])
-def test_exact_decides_exactly_as_the_reference(seed, theta_deg, gap_mm):
-    """Candidate pairs only, the reference's arithmetic: the same answer point for point."""
+def test_exact_decides_exactly_as_the_reference(seed, theta_deg, gap_mm, native, monkeypatch):
+    """Candidate pairs only, the reference's arithmetic: the same answer point for point (the C
+    kernel's pair test and the numpy pair arrays)."""
+    monkeypatch.setattr(envelope, "NATIVE", native)
     rng = np.random.default_rng(seed)
     pts, lab = _labelled_cloud(rng, 40000, voxel_mm=15.0)  # a coarse map: ~2400 points in the cone
     m = visible_mask(pts, EYE, D, epsilon_deg=15)

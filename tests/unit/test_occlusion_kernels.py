@@ -137,6 +137,14 @@ def test_bad_arguments_name_what_is_wrong():
         K.bilinear_less(np.zeros((10, 10), np.uint16), 10, 10, nan, ok + 2, ok, 1.0, np.empty(8, bool))
     with pytest.raises(ValueError, match="points"):
         K.project(np.zeros((8, 3), np.float32), *([0.0] * 12), ok, ok, ok)
+    a, key = np.zeros(8), np.full(8, 4, np.int64)
+    table = (np.arange(8, dtype=np.int64), np.zeros(9, np.int64), np.zeros(9, np.int64))
+    with pytest.raises(ValueError, match="slab bounds"):
+        K.exact_hits(a, a, a, None, key, *table, 3, 0, 9, 0.1, 0.0, np.zeros(8, bool))  # i1 beyond the points
+    with pytest.raises(IndexError, match="cell table"):
+        K.exact_hits(a, a, a, None, key + 4, *table, 3, 0, 8, 0.1, 0.0, np.zeros(8, bool))
+    with pytest.raises(ValueError, match="labels"):
+        K.exact_hits(a, a, a, np.zeros(8, np.int32), key, *table, 3, 0, 8, 0.1, 0.0, np.zeros(8, bool))
 
 
 def _scene(rng: np.random.Generator, n: int, voxel_mm: float) -> np.ndarray:
