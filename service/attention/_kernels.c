@@ -1,13 +1,20 @@
-/* Per-point loops of the occlusion envelope buffer (envelope.py, occlusion_buffer.py) that numpy
- * has no single vectorised call for:
- *   splat(buf, cols, y, x, a, step): min-scatter of each point's exact cone value at the 4 cell
- *     centres around it (numpy's np.minimum.at costs ~5 ns an element on the build machine, 4
- *     calls per point; this loop does the whole splat at ~1 ns a corner);
- *   bilinear_less(F, rows, cols, x, y, a, thr, out): out = bilinear(F at x, y) < a - thr.
- * Same float32 arithmetic, in the same order, as the numpy versions (no FMA contraction: built
- * with -ffp-contract=off; -fno-math-errno lets sqrtf inline), so the splat is bit-identical to them. Both release the GIL: the
- * daemon's other stage threads keep running. Arguments go through the buffer protocol (numpy
- * arrays, no numpy headers at build time) and are checked; indices are bounds-checked. */
+/* The occlusion test's loops that numpy has no single vectorised call for (visibility.py,
+ * occlusion_buffer.py, envelope.py), as a CPython extension the install compiles:
+ *   project      the sightline coordinates of float64 points as float32 columns, with extremes;
+ *   scale_splat  cell coordinates and depth codes in place, then each point's exact cone value at
+ *                the 4 cell centres around it min-scattered into the uint16 grid, keeping each
+ *                cell's nearest point (apex record); np.minimum.at cost ~5 ns an element here,
+ *                4 calls a point;
+ *   splat        the same splat into a float32 buffer (the labelled path's per-label grids);
+ *   chamfer      envelope._chamfer's Jacobi passes;
+ *   bilinear_less  the bilinear read and compare, with the exact apex-record test;
+ *   exact_hits   visibility._exact_from_coords's pair test.
+ * The same arithmetic in the same order as the numpy versions (built with -ffp-contract=off: no
+ * FMA; -fno-math-errno lets sqrtf inline), so splat, grid and chamfer are bit for bit theirs and
+ * exact_hits gives the reference's answer. All release the GIL (the daemon's other stage threads
+ * keep running); arguments go through the buffer protocol (numpy arrays, no numpy headers at
+ * build time) and are checked, indices bounds-checked. SSE2 (x86-64's baseline) four points at
+ * a time where it helps; plain C elsewhere. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
