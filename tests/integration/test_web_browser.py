@@ -141,13 +141,15 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
                 await asyncio.sleep(0.1)
             href = str(await cdp.eval("location.href"))
             # Software WebGL on a busy machine is slow and viser fades the scene in: shoot until
-            # two screenshots a second apart agree.
+            # two screenshots a second apart agree and the scene is drawn (two blank pages before
+            # the first frame also agree: a CI run under load shot the empty background)
             img, prev = None, None
             for _ in range(40):
                 await asyncio.sleep(1.0)
                 shot = await cdp("Page.captureScreenshot", format="png")
                 img = cv2.imdecode(np.frombuffer(base64.b64decode(shot["data"]), np.uint8), cv2.IMREAD_COLOR)
-                if prev is not None and float(np.mean(np.abs(img.astype(int) - prev))) < 0.5:
+                drawn = float(np.mean(np.any(np.abs(img.astype(int) - img[0, 0].astype(int)) > 30, axis=2))) > 0.01
+                if prev is not None and drawn and float(np.mean(np.abs(img.astype(int) - prev))) < 0.5:
                     break
                 prev = img.astype(int)
             clients = dash.server.get_clients()
