@@ -24,10 +24,14 @@
 #include <emmintrin.h>
 #endif
 
+/* One argument's buffer, checked (format, item size, C order, writable); on failure the view
+ * holds nothing (obj NULL), so callers zero their views and release them all at the end
+ * (PyBuffer_Release does nothing for an empty view). */
 static int get_buf(PyObject *obj, Py_buffer *view, const char *name, const char *fmt, Py_ssize_t item,
                    int writable) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(obj, view, flags) != 0) {
+        view->obj = NULL;
         PyErr_Format(PyExc_ValueError, "%s: expected a C-contiguous%s array", name, writable ? " writable" : "");
         return -1;
     }
@@ -151,14 +155,11 @@ static PyObject *splat(PyObject *self, PyObject *args) {
     Py_ssize_t cols;
     float s;
     if (!PyArg_ParseTuple(args, "OnOOOf", &ob, &cols, &oy, &ox, &oa, &s)) return NULL;
-    Py_buffer vb, vy, vx, va;
-    if (get_buf(ob, &vb, "buf", "f", 4, 1)) return NULL;
-    if (get_buf(oy, &vy, "y", "f", 4, 0)) { PyBuffer_Release(&vb); return NULL; }
-    if (get_buf(ox, &vx, "x", "f", 4, 0)) { PyBuffer_Release(&vb); PyBuffer_Release(&vy); return NULL; }
-    if (get_buf(oa, &va, "a", "f", 4, 0)) {
-        PyBuffer_Release(&vb); PyBuffer_Release(&vy); PyBuffer_Release(&vx); return NULL;
-    }
-    Py_ssize_t n = va.len / 4, size = vb.len / 4, bad = -1;
+    Py_buffer vb = {0}, vy = {0}, vx = {0}, va = {0};
+    Py_ssize_t n, size, bad = -1;
+    if (get_buf(ob, &vb, "buf", "f", 4, 1) || get_buf(oy, &vy, "y", "f", 4, 0) || get_buf(ox, &vx, "x", "f", 4, 0)
+        || get_buf(oa, &va, "a", "f", 4, 0)) goto done;
+    n = va.len / 4, size = vb.len / 4;
     if (vy.len != va.len || vx.len != va.len || cols < 2 || size % cols || size / cols < 2 || size >= (1 << 24)) {
         PyErr_SetString(PyExc_ValueError, "splat: y, x and a must have one length; buf rows x cols >= 2x2, < 2^24");
     } else {
@@ -177,6 +178,7 @@ static PyObject *splat(PyObject *self, PyObject *args) {
             PyErr_Format(PyExc_IndexError, "splat: point %zd at (y %g, x %g) falls outside the %zd x %zd grid",
                          bad, (double)y[bad], (double)x[bad], rows, cols);
     }
+done:
     PyBuffer_Release(&vb); PyBuffer_Release(&vy); PyBuffer_Release(&vx); PyBuffer_Release(&va);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
@@ -267,24 +269,17 @@ static PyObject *bilinear_less(PyObject *self, PyObject *args) {
     float thr, step = 0.0f, thr_exact = 0.0f;
     if (!PyArg_ParseTuple(args, "OnnOOOfO|Off", &oF, &rows, &cols, &ox, &oy, &oa, &thr, &oo, &orec, &step,
                           &thr_exact)) return NULL;
-    Py_buffer vF, vx, vy, va, vo, vr;
+    Py_buffer vF = {0}, vx = {0}, vy = {0}, va = {0}, vo = {0}, vr = {0};
     int has_rec = orec != Py_None;
-    if (has_rec && get_buf(orec, &vr, "rec", "I", 4, 0)) return NULL;
+    Py_ssize_t n, bad = -1;
+    if ((has_rec && get_buf(orec, &vr, "rec", "I", 4, 0)) || get_buf(oF, &vF, "F", "H", 2, 0)
+        || get_buf(ox, &vx, "x", "f", 4, 0) || get_buf(oy, &vy, "y", "f", 4, 0) || get_buf(oa, &va, "a", "f", 4, 0)
+        || get_buf(oo, &vo, "out", "?", 1, 1)) goto done;
     if (has_rec && (vr.len != 4 * rows * cols || !(thr_exact > 0.0f))) {
-        PyBuffer_Release(&vr);
         PyErr_SetString(PyExc_ValueError, "bilinear_less: rec must hold a uint32 per cell of F; thr_exact > 0");
-        return NULL;
+        goto done;
     }
-    if (get_buf(oF, &vF, "F", "H", 2, 0)) goto fail0;
-    if (get_buf(ox, &vx, "x", "f", 4, 0)) { PyBuffer_Release(&vF); goto fail0; }
-    if (get_buf(oy, &vy, "y", "f", 4, 0)) { PyBuffer_Release(&vF); PyBuffer_Release(&vx); goto fail0; }
-    if (get_buf(oa, &va, "a", "f", 4, 0)) {
-        PyBuffer_Release(&vF); PyBuffer_Release(&vx); PyBuffer_Release(&vy); goto fail0;
-    }
-    if (get_buf(oo, &vo, "out", "?", 1, 1)) {
-        PyBuffer_Release(&vF); PyBuffer_Release(&vx); PyBuffer_Release(&vy); PyBuffer_Release(&va); goto fail0;
-    }
-    Py_ssize_t n = va.len / 4, bad = -1;
+    n = va.len / 4;
     if (vx.len != va.len || vy.len != va.len || vo.len != n || rows < 2 || cols < 2 || vF.len != rows * cols * 2
         || rows * cols >= (1 << 24)) {
         PyErr_SetString(PyExc_ValueError,
@@ -315,10 +310,9 @@ static PyObject *bilinear_less(PyObject *self, PyObject *args) {
             PyErr_Format(PyExc_IndexError, "bilinear_less: point %zd at (y %g, x %g) is outside the %zd x %zd grid",
                          bad, (double)y[bad], (double)x[bad], rows, cols);
     }
+done:
     PyBuffer_Release(&vF); PyBuffer_Release(&vx); PyBuffer_Release(&vy); PyBuffer_Release(&va);
-    PyBuffer_Release(&vo);
-fail0:
-    if (has_rec) PyBuffer_Release(&vr);
+    PyBuffer_Release(&vo); PyBuffer_Release(&vr);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
 }
@@ -331,16 +325,13 @@ static PyObject *project(PyObject *self, PyObject *args) {
     double m[12];
     if (!PyArg_ParseTuple(args, "OddddddddddddOOO", &op, &m[0], &m[1], &m[2], &m[3], &m[4], &m[5], &m[6], &m[7],
                           &m[8], &m[9], &m[10], &m[11], &oa, &oy, &ox)) return NULL;
-    Py_buffer vp, va, vy, vx;
-    if (get_buf(op, &vp, "points", "d", 8, 0)) return NULL;
-    if (get_buf(oa, &va, "a", "f", 4, 1)) { PyBuffer_Release(&vp); return NULL; }
-    if (get_buf(oy, &vy, "y", "f", 4, 1)) { PyBuffer_Release(&vp); PyBuffer_Release(&va); return NULL; }
-    if (get_buf(ox, &vx, "x", "f", 4, 1)) {
-        PyBuffer_Release(&vp); PyBuffer_Release(&va); PyBuffer_Release(&vy); return NULL;
-    }
-    Py_ssize_t n = va.len / 4;
+    Py_buffer vp = {0}, va = {0}, vy = {0}, vx = {0};
+    Py_ssize_t n;
     double lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
     int finite = 1;
+    if (get_buf(op, &vp, "points", "d", 8, 0) || get_buf(oa, &va, "a", "f", 4, 1) || get_buf(oy, &vy, "y", "f", 4, 1)
+        || get_buf(ox, &vx, "x", "f", 4, 1)) goto done;
+    n = va.len / 4;
     if (vp.len != n * 24 || vy.len != va.len || vx.len != va.len) {
         PyErr_SetString(PyExc_ValueError, "project: points must be (N, 3) float64 and a, y, x N float32");
     } else {
@@ -359,6 +350,7 @@ static PyObject *project(PyObject *self, PyObject *args) {
         }
         Py_END_ALLOW_THREADS
     }
+done:
     PyBuffer_Release(&vp); PyBuffer_Release(&va); PyBuffer_Release(&vy); PyBuffer_Release(&vx);
     if (PyErr_Occurred()) return NULL;
     if (!finite) for (int r = 0; r < 3; r++) lo[r] = hi[r] = NAN;
@@ -376,19 +368,17 @@ static PyObject *scale_splat(PyObject *self, PyObject *args) {
     float s, k[6], far;
     if (!PyArg_ParseTuple(args, "OnOOOffffffff|O", &ob, &cols, &oy, &ox, &oa, &s, &k[0], &k[1], &k[2], &k[3], &k[4],
                           &k[5], &far, &orec)) return NULL;
-    Py_buffer vb, vy, vx, va, vr;
+    Py_buffer vb = {0}, vy = {0}, vx = {0}, va = {0}, vr = {0};
     int has_buf = ob != Py_None, has_rec = orec != Py_None && ob != Py_None;
-    if (has_buf && get_buf(ob, &vb, "F", "H", 2, 1)) return NULL;
-    if (has_rec && get_buf(orec, &vr, "rec", "I", 4, 1)) { PyBuffer_Release(&vb); return NULL; }
+    Py_ssize_t n, size, bad = -1;
+    if ((has_buf && get_buf(ob, &vb, "F", "H", 2, 1)) || (has_rec && get_buf(orec, &vr, "rec", "I", 4, 1))
+        || get_buf(oy, &vy, "y", "f", 4, 1) || get_buf(ox, &vx, "x", "f", 4, 1) || get_buf(oa, &va, "a", "f", 4, 1))
+        goto done;
     if (has_rec && vr.len != 2 * vb.len) {
-        PyBuffer_Release(&vb); PyBuffer_Release(&vr);
         PyErr_SetString(PyExc_ValueError, "scale_splat: rec must hold a uint32 per cell of F");
-        return NULL;
+        goto done;
     }
-    if (get_buf(oy, &vy, "y", "f", 4, 1)) goto fail0;
-    if (get_buf(ox, &vx, "x", "f", 4, 1)) { PyBuffer_Release(&vy); goto fail0; }
-    if (get_buf(oa, &va, "a", "f", 4, 1)) { PyBuffer_Release(&vy); PyBuffer_Release(&vx); goto fail0; }
-    Py_ssize_t n = va.len / 4, size = has_buf ? vb.len / 2 : 0, bad = -1;
+    n = va.len / 4, size = has_buf ? vb.len / 2 : 0;
     if (vy.len != va.len || vx.len != va.len || (has_buf && (cols < 2 || size % cols || size / cols < 2
                                                               || size >= (1 << 24) || !(far >= 0.0f && far <= 65535.0f)))) {
         PyErr_SetString(PyExc_ValueError,
@@ -419,10 +409,8 @@ static PyObject *scale_splat(PyObject *self, PyObject *args) {
             PyErr_Format(PyExc_IndexError, "splat: point %zd at (y %g, x %g) falls outside the %zd x %zd grid",
                          bad, (double)y[bad], (double)x[bad], rows, cols);
     }
-    PyBuffer_Release(&vy); PyBuffer_Release(&vx); PyBuffer_Release(&va);
-fail0:
-    if (has_buf) PyBuffer_Release(&vb);
-    if (has_rec) PyBuffer_Release(&vr);
+done:
+    PyBuffer_Release(&vy); PyBuffer_Release(&vx); PyBuffer_Release(&va); PyBuffer_Release(&vb); PyBuffer_Release(&vr);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
 }
@@ -460,9 +448,8 @@ static PyObject *chamfer(PyObject *self, PyObject *args) {
     Py_ssize_t rows, cols;
     int c1, c2, c5, passes;
     if (!PyArg_ParseTuple(args, "OnniiiiO", &oF, &rows, &cols, &c1, &c2, &c5, &passes, &ot)) return NULL;
-    Py_buffer vF, vt;
-    if (get_buf(oF, &vF, "F", "H", 2, 1)) return NULL;
-    if (get_buf(ot, &vt, "tmp", "H", 2, 1)) { PyBuffer_Release(&vF); return NULL; }
+    Py_buffer vF = {0}, vt = {0};
+    if (get_buf(oF, &vF, "F", "H", 2, 1) || get_buf(ot, &vt, "tmp", "H", 2, 1)) goto done;
     if (rows < 5 || cols < 5 || vF.len != 2 * rows * cols || vt.len < vF.len || c1 < 0 || c2 < 0 || c5 < 0
         || c1 > 65535 || c2 > 65535 || c5 > 65535) {
         PyErr_SetString(PyExc_ValueError, "chamfer: F rows x cols >= 5x5, tmp at least as large, costs in 0..65535");
@@ -475,6 +462,7 @@ static PyObject *chamfer(PyObject *self, PyObject *args) {
         }
         Py_END_ALLOW_THREADS
     }
+done:
     PyBuffer_Release(&vF); PyBuffer_Release(&vt);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
@@ -493,26 +481,12 @@ static PyObject *exact_hits(PyObject *self, PyObject *args) {
     double tan_t, gap;
     if (!PyArg_ParseTuple(args, "OOOOOOOOnnnddO", &oa, &o1, &o2, &ol, &ok, &oc, &of, &op, &ny, &i0, &i1, &tan_t,
                           &gap, &oo)) return NULL;
-    Py_buffer va, v1, v2, vl, vk, vc, vf, vp, vo;
-    int has_lab = ol != Py_None, got = 0;
-    if (get_buf(oa, &va, "a", "d", 8, 0)) return NULL;
-    got = 1;
-    if (get_buf(o1, &v1, "w1", "d", 8, 0)) goto done;
-    got = 2;
-    if (get_buf(o2, &v2, "w2", "d", 8, 0)) goto done;
-    got = 3;
-    if (has_lab && get_buf(ol, &vl, "labels", "l", 8, 0)) goto done;
-    got = 4;
-    if (get_buf(ok, &vk, "key", "l", 8, 0)) goto done;
-    got = 5;
-    if (get_buf(oc, &vc, "cell_order", "l", 8, 0)) goto done;
-    got = 6;
-    if (get_buf(of, &vf, "first", "l", 8, 0)) goto done;
-    got = 7;
-    if (get_buf(op, &vp, "per", "l", 8, 0)) goto done;
-    got = 8;
-    if (get_buf(oo, &vo, "out", "?", 1, 1)) goto done;
-    got = 9;
+    Py_buffer va = {0}, v1 = {0}, v2 = {0}, vl = {0}, vk = {0}, vc = {0}, vf = {0}, vp = {0}, vo = {0};
+    int has_lab = ol != Py_None;
+    if (get_buf(oa, &va, "a", "d", 8, 0) || get_buf(o1, &v1, "w1", "d", 8, 0) || get_buf(o2, &v2, "w2", "d", 8, 0)
+        || (has_lab && get_buf(ol, &vl, "labels", "l", 8, 0)) || get_buf(ok, &vk, "key", "l", 8, 0)
+        || get_buf(oc, &vc, "cell_order", "l", 8, 0) || get_buf(of, &vf, "first", "l", 8, 0)
+        || get_buf(op, &vp, "per", "l", 8, 0) || get_buf(oo, &vo, "out", "?", 1, 1)) goto done;
     {
         Py_ssize_t n = va.len / 8, cells = vf.len / 8;
         if (v1.len != va.len || v2.len != va.len || (has_lab && vl.len != va.len) || vo.len != n || i0 < 0
@@ -547,15 +521,9 @@ static PyObject *exact_hits(PyObject *self, PyObject *args) {
         if (bad) PyErr_SetString(PyExc_IndexError, "exact_hits: a neighbour cell falls outside the cell table");
     }
 done:
-    if (got > 0) PyBuffer_Release(&va);
-    if (got > 1) PyBuffer_Release(&v1);
-    if (got > 2) PyBuffer_Release(&v2);
-    if (got > 3 && has_lab) PyBuffer_Release(&vl);
-    if (got > 4) PyBuffer_Release(&vk);
-    if (got > 5) PyBuffer_Release(&vc);
-    if (got > 6) PyBuffer_Release(&vf);
-    if (got > 7) PyBuffer_Release(&vp);
-    if (got > 8) PyBuffer_Release(&vo);
+    PyBuffer_Release(&va); PyBuffer_Release(&v1); PyBuffer_Release(&v2); PyBuffer_Release(&vl);
+    PyBuffer_Release(&vk); PyBuffer_Release(&vc); PyBuffer_Release(&vf); PyBuffer_Release(&vp);
+    PyBuffer_Release(&vo);
     if (PyErr_Occurred()) return NULL;
     Py_RETURN_NONE;
 }

@@ -61,17 +61,19 @@ def test_grid_side_pads_for_every_level():
             assert int(top) + 1 <= side - E.BORDER - 1  # floor + 1 of the largest coordinate is inside
 
 
-def _scene(rng: np.random.Generator, n: int) -> np.ndarray:
-    """A table top and four boxes, voxelised at 3 mm, the visible set of a 15 deg cone."""
+def box_scene(rng: np.random.Generator, n: int, *, boxes: int = 4, box_mm: tuple[float, float] = (40.0, 120.0),
+              voxel_mm: float = 3.0) -> np.ndarray:
+    """A table top and ``boxes`` boxes, voxelised at ``voxel_mm``, the visible set of a 15 deg cone."""
     parts = [np.c_[rng.uniform(-600, 600, n), rng.uniform(-400, 400, n), np.zeros(n)]]
-    for _ in range(4):
+    m = n // boxes
+    for _ in range(boxes):
         c = np.r_[rng.uniform(-300, 500), rng.uniform(-300, 300), 0.0]
-        s = rng.uniform(40, 120, 3)
-        p = rng.uniform(-0.5, 0.5, (n // 4, 3)) * s
-        f = rng.integers(0, 3, n // 4)
-        p[np.arange(n // 4), f] = np.sign(p[np.arange(n // 4), f]) * s[f] / 2
+        s = rng.uniform(*box_mm, 3)
+        p = rng.uniform(-0.5, 0.5, (m, 3)) * s
+        f = rng.integers(0, 3, m)
+        p[np.arange(m), f] = np.sign(p[np.arange(m), f]) * s[f] / 2
         parts.append(p + c + [0, 0, s[2] / 2])
-    pts = np.unique(np.round(np.concatenate(parts) / 3.0), axis=0) * 3.0
+    pts = np.unique(np.round(np.concatenate(parts) / voxel_mm), axis=0) * voxel_mm
     return pts[visible_mask(pts, EYE, D, epsilon_deg=15)]
 
 
@@ -79,7 +81,7 @@ def test_buffer_is_order_independent_across_chunks():
     """More points than a chunk and not a whole number of remap rows: permuting the input permutes
     the answer exactly (min-scatter and per-point reads do not depend on order)."""
     rng = np.random.default_rng(7)
-    S = _scene(rng, 30000)
+    S = box_scene(rng, 30000)
     S = S[:E.CHUNK + 1037] if len(S) > E.CHUNK + 1037 else S
     assert len(S) > E.CHUNK and len(S) % 1024
     perm = rng.permutation(len(S))
@@ -93,7 +95,7 @@ def test_reused_workspace_gives_the_same_answer_as_a_fresh_one():
     """The per-thread arrays grow and are sliced per call: a large cloud, then a small one, then
     the large one again answer as in a new thread (a fresh workspace)."""
     rng = np.random.default_rng(8)
-    big, small = _scene(rng, 40000), _scene(rng, 3000)
+    big, small = box_scene(rng, 40000), box_scene(rng, 3000)
     first = [BUFFER(c, EYE, D, theta_deg=5) for c in (big, small, big)]
     fresh: list[np.ndarray] = []
     th = threading.Thread(target=lambda: fresh.extend(BUFFER(c, EYE, D, theta_deg=5) for c in (small, big)))
@@ -105,7 +107,7 @@ def test_reused_workspace_gives_the_same_answer_as_a_fresh_one():
 
 def test_two_threads_at_once_answer_as_one():
     rng = np.random.default_rng(9)
-    clouds = [_scene(rng, 20000) for _ in range(2)]
+    clouds = [box_scene(rng, 20000) for _ in range(2)]
     serial = [BUFFER(c, EYE, D, theta_deg=5) for c in clouds]
     got: dict[int, list[np.ndarray]] = {0: [], 1: []}
 

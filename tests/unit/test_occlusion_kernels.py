@@ -9,11 +9,10 @@ import pytest
 
 from gazetable.service.attention import envelope as E
 from gazetable.service.attention import occlusion_buffer as OB
-from gazetable.service.attention.visibility import occluded_fast, visible_mask
+from gazetable.service.attention.visibility import occluded_fast
+from tests.unit.test_occlusion_envelope import EYE, D, box_scene
 
 K = E._kernels
-EYE = np.array([-650.0, 0.0, 300.0])
-D = np.array([900.0, 0.0, -300.0]) / np.linalg.norm([900.0, 0.0, -300.0])
 
 
 def test_the_kernels_are_built_by_the_install():
@@ -147,25 +146,12 @@ def test_bad_arguments_name_what_is_wrong():
         K.exact_hits(a, a, a, np.zeros(8, np.int32), key, *table, 3, 0, 8, 0.1, 0.0, np.zeros(8, bool))
 
 
-def _scene(rng: np.random.Generator, n: int, voxel_mm: float) -> np.ndarray:
-    parts = [np.c_[rng.uniform(-600, 600, n), rng.uniform(-400, 400, n), np.zeros(n)]]
-    for _ in range(6):
-        c = np.r_[rng.uniform(-300, 500), rng.uniform(-300, 300), 0.0]
-        s = rng.uniform(40, 140, 3)
-        p = rng.uniform(-0.5, 0.5, (n // 6, 3)) * s
-        f = rng.integers(0, 3, n // 6)
-        p[np.arange(n // 6), f] = np.sign(p[np.arange(n // 6), f]) * s[f] / 2
-        parts.append(p + c + [0, 0, s[2] / 2])
-    pts = np.unique(np.round(np.concatenate(parts) / voxel_mm), axis=0) * voxel_mm
-    return pts[visible_mask(pts, EYE, D, epsilon_deg=15)]
-
-
 def test_the_apex_check_only_adds_points_the_definition_hides(monkeypatch):
     """On a voxel lattice with a sightline along a lattice direction ((3, 0, -1)), lines of points
     lie straight behind each other; the exact apex test finds those the bilinear read misses,
     and every point it adds is hidden by the definition (reference rows)."""
     rng = np.random.default_rng(6)
-    S = _scene(rng, 150000, 1.6384)
+    S = box_scene(rng, 150000, boxes=6, box_mm=(40.0, 140.0), voxel_mm=1.6384)
     assert len(S) > 60000  # the 1.5 mm cells of a large cloud
     with_apex = occluded_fast(S, EYE, D, theta_deg=5)
     monkeypatch.setattr(OB, "APEX_CHECK", False)
