@@ -46,6 +46,23 @@ static int get_buf(PyObject *obj, Py_buffer *view, const char *name, const char 
     return 0;
 }
 
+/* Whether a point's cell and the cells right of and below it lie in the rows x cols grid, the
+ * bound every kernel checks before it touches a cell (NaN fails too; non-negative coordinates
+ * then truncate to their floor without a libm call). */
+static inline int inside(float y, float x, Py_ssize_t rows, Py_ssize_t cols) {
+    return y >= 0.0f && x >= 0.0f && y < (float)(rows - 1) && x < (float)(cols - 1);
+}
+
+#ifdef __SSE2__
+static inline int inside_four(__m128 vy, __m128 vx, Py_ssize_t rows, Py_ssize_t cols) {
+    __m128 zero = _mm_setzero_ps();
+    __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(vy, zero), _mm_cmpge_ps(vx, zero)),
+                           _mm_and_ps(_mm_cmplt_ps(vy, _mm_set1_ps((float)(rows - 1))),
+                                      _mm_cmplt_ps(vx, _mm_set1_ps((float)(cols - 1)))));
+    return _mm_movemask_ps(ok) == 0xF;
+}
+#endif
+
 /* Each cell's nearest point (its "apex" record, which bilinear_less tests exactly), packed in a
  * uint32 so that keeping the nearest is one unsigned minimum: the depth code rounded up (high
  * 16 bits), then the point's offset in the cell in 1/256 cell per axis (rounded down). Ties of
@@ -79,8 +96,7 @@ static inline void put(float *buf, uint16_t *codes, Py_ssize_t k, float v, float
 /* One point's splat; returns 0 when it falls outside the grid (rows x cols). */
 static inline int splat_one(float *buf, uint16_t *codes, float far, uint32_t *rec, Py_ssize_t rows, Py_ssize_t cols,
                             float y, float x, float a, float s) {
-    /* non-negative (NaN fails too): truncation is floor, without a libm call */
-    if (!(y >= 0.0f && x >= 0.0f && y < (float)(rows - 1) && x < (float)(cols - 1))) return 0;
+    if (!inside(y, x, rows, cols)) return 0;
     float fy = (float)(Py_ssize_t)y, fx = (float)(Py_ssize_t)x;
     float t = fy * (float)cols;
     t += fx;  /* envelope._splat's float32 index, exact below 2^24 cells */
@@ -102,11 +118,8 @@ static inline int splat_one(float *buf, uint16_t *codes, float far, uint32_t *re
  * point of the group is outside the grid (the caller redoes the group point by point). */
 static inline int splat_four(float *buf, uint16_t *codes, float far, uint32_t *rec, Py_ssize_t rows,
                              Py_ssize_t cols, const float *y, const float *x, const float *a, float s) {
-    __m128 vy = _mm_loadu_ps(y), vx = _mm_loadu_ps(x), zero = _mm_setzero_ps();
-    __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(vy, zero), _mm_cmpge_ps(vx, zero)),
-                           _mm_and_ps(_mm_cmplt_ps(vy, _mm_set1_ps((float)(rows - 1))),
-                                      _mm_cmplt_ps(vx, _mm_set1_ps((float)(cols - 1)))));
-    if (_mm_movemask_ps(ok) != 0xF) return 0;
+    __m128 vy = _mm_loadu_ps(y), vx = _mm_loadu_ps(x);
+    if (!inside_four(vy, vx, rows, cols)) return 0;
     __m128 fy = _mm_cvtepi32_ps(_mm_cvttps_epi32(vy)), fx = _mm_cvtepi32_ps(_mm_cvttps_epi32(vx));
     __m128i k = _mm_cvttps_epi32(_mm_add_ps(_mm_mul_ps(fy, _mm_set1_ps((float)cols)), fx));
     __m128 vs = _mm_set1_ps(s), va = _mm_loadu_ps(a);
@@ -205,7 +218,7 @@ static inline int apex_hides(const uint32_t *rec, Py_ssize_t k, float dy, float 
 /* One point: bilinear(F at x, y) < a - thr (1/0), or -1 when outside the grid. */
 static inline int bilinear_one(const uint16_t *F, Py_ssize_t rows, Py_ssize_t cols, float x, float y, float a,
                                float thr) {
-    if (!(y >= 0.0f && x >= 0.0f && y < (float)(rows - 1) && x < (float)(cols - 1))) return -1;
+    if (!inside(y, x, rows, cols)) return -1;
     Py_ssize_t iy = (Py_ssize_t)y, ix = (Py_ssize_t)x;  /* floor: non-negative */
     const uint16_t *f = F + iy * cols + ix;
     float wy = y - (float)iy, wx = x - (float)ix;
@@ -221,10 +234,7 @@ static inline int bilinear_four(const uint16_t *F, const uint32_t *rec, Py_ssize
                                 const float *x, const float *y, const float *a, float thr, float step,
                                 float thr_exact, unsigned char *out) {
     __m128 vy = _mm_loadu_ps(y), vx = _mm_loadu_ps(x), zero = _mm_setzero_ps();
-    __m128 ok = _mm_and_ps(_mm_and_ps(_mm_cmpge_ps(vy, zero), _mm_cmpge_ps(vx, zero)),
-                           _mm_and_ps(_mm_cmplt_ps(vy, _mm_set1_ps((float)(rows - 1))),
-                                      _mm_cmplt_ps(vx, _mm_set1_ps((float)(cols - 1)))));
-    if (_mm_movemask_ps(ok) != 0xF) return 0;
+    if (!inside_four(vy, vx, rows, cols)) return 0;
     __m128i iy = _mm_cvttps_epi32(vy), ix = _mm_cvttps_epi32(vx);
     int ry[4], rx[4];
     _mm_storeu_si128((__m128i *)ry, iy);

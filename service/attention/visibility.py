@@ -194,13 +194,13 @@ def _exact_from_coords(c: np.ndarray, *, theta_deg: float, gap_mm: float, labels
         return None
     native = np.zeros(n, dtype=bool) if envelope.NATIVE else None
     for i0, i1, key, per, nk, cnt, ny in plans:
-        m = int(cnt.sum())
         cell_order = np.argsort(key, kind="stable")
         first = np.cumsum(per) - per
         if native is not None:  # the same pair test in C, without the arrays of every pair (_kernels.c)
             envelope._kernels.exact_hits(a, w1, w2, lab, key, cell_order, first, per, ny, i0, i1, tan_t,
                                          float(gap_mm), native)
             continue
+        m = int(cnt.sum())
         q = np.repeat(np.tile(np.arange(i0, i1), 9), cnt)
         cum = np.cumsum(cnt) - cnt
         s = cell_order[np.repeat(first[nk].reshape(-1) - cum, cnt) + np.arange(m)]
@@ -220,7 +220,7 @@ def occluded_fast(points_mm: np.ndarray, eye_mm: np.ndarray, direction: np.ndarr
                   theta_deg: float, cell_mm: float | None = None, gap_mm: float = 0.0,
                   labels: np.ndarray | None = None, exact_max_pairs: int | None = None) -> np.ndarray:
     """Fast occlusion: :func:`occluded_exact` up to ``exact_max_pairs`` candidate pairs (0: never;
-    None: :func:`exact_max_pairs`), else the cone envelope buffer of occlusion_buffer.py (bool (N,) hidden).
+    None: :func:`exact_max_pairs_limit`), else the cone envelope buffer of occlusion_buffer.py (bool (N,) hidden).
 
     Same meaning as :func:`occluded_reference` (``gap_mm``, ``labels``). The buffer's cells are
     ``cell_mm`` wide (default 1 mm up to 50k points, where the cells dominate the cost anyway and
