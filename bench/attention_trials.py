@@ -108,12 +108,11 @@ def run_level(noise: NoiseModel, *, system_model: GazeErrorModel, rig_path: str 
             truth = int(rng.choice(10, p=p))
             ray = twin.gaze_at(centres[truth], 0)
             o, d = np.array(ray.origin_mm), np.array(ray.direction)
-            lik_true, lik_sys = (gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv),
-                                                 aim_spread=m.aim_spread)
-                                 for m in (truth_model, system_model) for sh, sv in [m.sigma_deg(ray.head_yaw_deg)])
-            flat_true, flat_sys = (gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv),
-                                                   aim_spread=None)
-                                   for m in (truth_model, system_model) for sh, sv in [m.sigma_deg(ray.head_yaw_deg)])
+            # per error model (the twin's truth, the system's): its likelihood and the flat-core baseline's
+            (lik_true, flat_true), (lik_sys, flat_sys) = (
+                [gaze_likelihood(o, d, centres, radii, sigma_h_deg=float(sh), sigma_v_deg=float(sv), aim_spread=spread)
+                 for spread in (m.aim_spread, None)]
+                for m in (truth_model, system_model) for sh, sv in [m.sigma_deg(ray.head_yaw_deg)])
             feats = np.array([features(tuple(uv[i]), float(size[i] * np.sqrt(3))) for i in range(10)])
             sh, sv = truth_model.sigma_deg(ray.head_yaw_deg)
             to = centres - o

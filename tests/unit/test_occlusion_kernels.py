@@ -44,7 +44,7 @@ def test_splat_is_bit_identical_to_the_numpy_splat(n, monkeypatch):
     assert (got < 1e9).sum() >= min(4, 4 * n) - 3
 
 
-def test_scale_splat_scales_like_numpy_writes_the_truncated_codes_and_keeps_each_cells_nearest_point():
+def test_scale_splat_scales_like_numpy_writes_the_truncated_codes_and_keeps_each_cells_nearest_point(monkeypatch):
     rng = np.random.default_rng(3)
     rows, cols, n, far = 60, 50, 5003, 50000
     y, x, a = (v * np.float32(2.0) for v in _points(rng, n, rows // 2, cols // 2))
@@ -57,11 +57,8 @@ def test_scale_splat_scales_like_numpy_writes_the_truncated_codes_and_keeps_each
     assert np.array_equal(as_, a * k[4] + k[5])
     # the grid is the numpy splat's float buffer, clipped to far and truncated (finish_envelope)
     buf = E.splat_buffer((rows, cols), E.Workspace(), "n").copy()
-    E.NATIVE, native = False, E.NATIVE
-    try:
-        E.splat(buf, cols, ys, xs, as_, step_code=20.0, ws=E.Workspace())
-    finally:
-        E.NATIVE = native
+    monkeypatch.setattr(E, "NATIVE", False)
+    E.splat(buf, cols, ys, xs, as_, step_code=20.0, ws=E.Workspace())
     assert np.array_equal(F.reshape(-1), np.minimum(buf, np.float32(far)).astype(np.uint16))
     # records: the depth code rounded up of each cell's nearest point, its offset in 1/256 cell
     cell = np.floor(ys).astype(np.int64) * cols + np.floor(xs).astype(np.int64)
