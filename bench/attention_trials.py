@@ -143,7 +143,7 @@ def ci95(x: np.ndarray) -> tuple[float, float]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="100 sequences (< 60 s)")
+    ap.add_argument("--quick", action="store_true", help="60 sequences (~30 s here; 100 took 48 s)")
     ap.add_argument("--sequences", type=int, default=2000)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--scenario", default="seed001_trials", help="only seed001_trials exists")
@@ -155,7 +155,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.scenario != "seed001_trials":
         raise SystemExit(f"--scenario {a.scenario!r}: only 'seed001_trials' is defined")
-    seqs = 100 if a.quick else a.sequences
+    seqs = 60 if a.quick else a.sequences
     seed002 = NoiseModel()
     own = NoiseModel.from_json(a.own_noise) if a.own_noise else OWN_MEASURED
     print(f"'_own' level: {own.name}: yaw {own.yaw_deg}, MAE h {own.mae_h_deg}, v {own.mae_v_deg} deg")

@@ -1,8 +1,9 @@
 """The learned per-child object prior P(target | S) of seed 001 Section 4 (Eqs. 4-5).
 
-S is a Gaussian mixture over object appearance (U, V colour and log size), trained by EM on
-confirmed fixations only (joint attention success, or a therapist's ``reward`` marker). With few
-samples the prior is shrunk toward uniform, so it starts uniform and earns its influence.
+S is a Gaussian mixture (diagonal covariances) over object appearance (U, V colour and log size),
+trained by EM on confirmed fixations only (joint attention success, or a therapist's ``reward``
+marker). With few samples the prior is shrunk toward uniform, so it starts uniform and earns its
+influence.
 
 The chosen objects are draws from pref(x) x (what the tables offered), so EM on them alone learns
 the preference times the layouts' density. Each confirmed sample therefore also keeps the other
@@ -26,7 +27,7 @@ logger = logging.getLogger(__name__)
 
 PRIOR_KEY = "object_prior"
 _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-size (~28 %)
-# covariance floor in scaled units, keeps EM stable on few samples, and the power the fitted density
+# covariance floor in scaled units (``_REG``), keeps EM stable on few samples, and the power the fitted density
 # enters the posterior with (with <= 20 confirmed samples the mixture's ratios between objects are
 # over-confident). Tuned on seeds 101-104 only (bench/attention_trials.py reports seeds 0-4), at seed
 # 002 noise, first try over trials 16-20 / ceiling on 101 / 102 / 103 / 104: floor 3 and exponent 1
@@ -55,7 +56,18 @@ _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-siz
 # over the object instead of a flat core), and with it the exponent that had made up for it is 1
 # (seeds 101-104, 150 sequences each, trials 16-20, seed 002 noise, prior / ceiling: exponent 0.5
 # 0.734 / 0.797, 0.75 0.746, 1 0.750, 1.25 0.746; the flat core with 0.5: 0.706 / 0.748).
-_REG = 2.0
+# Sixth wave (2026-12-20, seeds 101-108, 400 sequences each, trials 16-20, seed 002 noise, prior /
+# ceiling; one learner per config over the same cached trials): full covariances with floor 2 (the
+# fifth wave) 0.941; a floor per feature, colour 3 / log size 2: 0.949 (diagonal covariances, shipped:
+# three variances from the ~6 samples of a component instead of six entries; full 0.949 too); colour
+# 2.5 / 3 / 4 / 5 with size 2: 0.948 / 0.949 / 0.938 (101-104 only) / 0.922 (101-104); size 1 / 1.5 /
+# 2.5 with colour 3: 0.942 (101-104) / 0.949 / 0.945; alpha 5 / 20 with it 0.944 / 0.949. A learner
+# told the true component means (EM covariances) reaches 0.946 of the ceiling where this one reached
+# 0.903 (seeds 101-102, 100 sequences each), told the means and spreads 0.961: the rest is what 19
+# choices tell about where the components sit. Not better: 8 EM restarts picked by the EM or the
+# choice likelihood (0.900 vs 0.903 there), a particle (SMC) posterior over the mixture with a broad
+# prior (0.79: mixes poorly in 21 dimensions from 19 choices). Own level (101-104): 0.981 -> 0.982.
+_REG = np.array([3.0, 3.0, 2.0])  # variance floor per feature (U, V, log size) in scaled units
 PRIOR_EXPONENT = 1.0
 PRIOR_ALPHA = 10.0
 _MAX_OTHERS = 24  # other objects kept per confirmed sample (a table holds ~10)
@@ -84,11 +96,13 @@ def _logpdf(x: np.ndarray, mu: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return out
 
 
-def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: int = 0
-            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """EM for a full-covariance GMM: (weights (C,), means (C, D), covariances (C, D, D))."""
+def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: int = 0,
+            floor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """EM for a GMM with diagonal covariances plus a per-feature variance ``floor`` (default
+    ``_REG``, the appearance features'): (weights (C,), means (C, D), covariances (C, D, D))."""
     x = np.asarray(x, dtype=np.float64)
     n, dim = x.shape
+    reg = np.broadcast_to(np.asarray(_REG if floor is None else floor, dtype=np.float64), (dim,))
     k = max(1, min(components, n))
     rng = np.random.default_rng(seed)
     # farthest-point initialisation: a random sample, then each next the one farthest from the chosen
@@ -98,11 +112,11 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: i
         idx.append(int(np.argmax(d2)))
     mu = x[idx].copy()
     spread = float(np.mean(np.var(x, axis=0))) / k if n > 1 else 1.0
-    cov = np.repeat((np.eye(dim) * (spread + _REG))[None], k, axis=0)
+    var = np.repeat((spread + reg)[None], k, axis=0)
     w = np.full(k, 1.0 / k)
     prev = -np.inf
     for _ in range(iterations):
-        lp = _logpdf(x, mu, cov) + np.log(w)
+        lp = _logpdf(x, mu, _diag(var)) + np.log(w)
         m = lp.max(axis=1, keepdims=True)
         ll = float(np.sum(m[:, 0] + np.log(np.exp(lp - m).sum(axis=1))))
         r = np.exp(lp - m)
@@ -110,12 +124,16 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: i
         nk = r.sum(axis=0) + 1e-9
         w = nk / n
         mu = (r.T @ x) / nk[:, None]
-        diff = x[None] - mu[:, None]
-        cov = np.einsum("kn,kni,knj->kij", r.T, diff, diff) / nk[:, None, None] + np.eye(dim) * _REG
+        var = np.einsum("kn,kni->ki", r.T, (x[None] - mu[:, None]) ** 2) / nk[:, None] + reg
         if ll - prev < 1e-6 * abs(ll):
             break
         prev = ll
-    return w, mu, cov
+    return w, mu, _diag(var)
+
+
+def _diag(var: np.ndarray) -> np.ndarray:
+    """(C, D) variances -> (C, D, D) diagonal covariances."""
+    return var[:, :, None] * np.eye(var.shape[1])[None]
 
 
 def fit_choice_weights(chosen: np.ndarray, others: Sequence[np.ndarray], mu: np.ndarray, cov: np.ndarray,
