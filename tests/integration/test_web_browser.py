@@ -10,9 +10,11 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
+import os
 import re
 import shutil
 import subprocess
+import tempfile
 import time
 import types
 import urllib.request
@@ -33,6 +35,7 @@ from gazetable.web.dashboard.scene import TARGET_RGB
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 W, H = 800, 600
+_TMPDIRS: dict[int, str] = {}  # chromium pid -> its TMPDIR
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
          "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1",
          "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -81,20 +84,40 @@ class CDP:
 
 
 def _launch(user_dir: str) -> tuple[subprocess.Popen, str]:
+    # chromium puts its singleton socket in TMPDIR and leaves it there on SIGTERM: a directory of
+    # our own that _close removes (short: a unix socket path has ~108 bytes, pytest's tmp is longer)
+    tmp = tempfile.mkdtemp(prefix="gz-chromium-")
     proc = subprocess.Popen([CHROMIUM, *FLAGS, f"--user-data-dir={user_dir}", "about:blank"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "TMPDIR": tmp})
+    _TMPDIRS[proc.pid] = tmp
     deadline = time.monotonic() + 30.0
+    said: list[str] = []
     while time.monotonic() < deadline:
         line = proc.stderr.readline()
         if not line and proc.poll() is not None:
             break
+        if line.strip():
+            said.append(line.rstrip())
         m = re.search(r"DevTools listening on ws://127\.0\.0\.1:(\d+)/", line)
         if m:
             tabs = json.load(urllib.request.urlopen(f"http://127.0.0.1:{m.group(1)}/json", timeout=10))
             return proc, next(t["webSocketDebuggerUrl"] for t in tabs if t["type"] == "page")
-    proc.kill()
-    proc.wait()
-    pytest.skip("chromium did not start a DevTools endpoint (cannot run headless here)")
+    _close(proc)
+    # installed but not starting is a failure (a skip here once hid a broken launch), with its words
+    pytest.fail(f"{CHROMIUM} did not open a DevTools endpoint within 30 s (exit code {proc.returncode}); its stderr: "
+                + " | ".join(ln for ln in said if "dbus" not in ln)[-1500:])
+
+
+def _close(proc: subprocess.Popen) -> None:
+    """Stop the browser and remove its TMPDIR."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    shutil.rmtree(_TMPDIRS.pop(proc.pid, ""), ignore_errors=True)
 
 
 def _project(cam, point_mm: np.ndarray) -> tuple[int, int]:
@@ -159,8 +182,7 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
     try:
         img, href, cam = asyncio.run(drive())
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        _close(proc)
         stop()
         store.close()
     cv2.imwrite(str(tmp_path / "dashboard.png"), img)

@@ -17,7 +17,7 @@ import websockets
 from gazetable.cli.web_cmd import start_web
 from gazetable.core.rig import default_rig
 from gazetable.service.store import open_store
-from tests.integration.test_web_browser import CDP, CHROMIUM, _launch
+from tests.integration.test_web_browser import CDP, CHROMIUM, _close, _launch
 
 # src=/href= attributes, and quoted absolute or root-relative URLs inside the inline script.
 _ATTR_URL = re.compile(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", re.I)
@@ -126,8 +126,7 @@ def test_chromium_renders_swagger_ui_offline(server: types.SimpleNamespace, clie
     try:
         href, ops, title, loaded = asyncio.run(drive())
     finally:
-        proc.terminate()
-        proc.wait(timeout=10)
+        _close(proc)
     assert href == server.url + "docs", f"not back on /docs after login: {href}"
     assert ops >= 10, f"Swagger UI rendered {ops} operations (title {title!r})"
     assert "gazetable" in title
