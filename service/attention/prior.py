@@ -66,7 +66,10 @@ _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-siz
 # 0.903 (seeds 101-102, 100 sequences each), told the means and spreads 0.961: the rest is what 19
 # choices tell about where the components sit. Not better: 8 EM restarts picked by the EM or the
 # choice likelihood (0.900 vs 0.903 there), a particle (SMC) posterior over the mixture with a broad
-# prior (0.79: mixes poorly in 21 dimensions from 19 choices). Own level (101-104): 0.981 -> 0.982.
+# prior (0.79: mixes poorly in 21 dimensions from 19 choices), each component widened by its sample
+# count (a Student-t-like predictive, 0.940), EM on samples weighted by 1 / the density of what the
+# tables offered (0.935), a fixed broad background component (variance 16 / 49: 0.943 / 0.948).
+# Own level (101-104): 0.981 -> 0.982.
 _REG = np.array([3.0, 3.0, 2.0])  # variance floor per feature (U, V, log size) in scaled units
 PRIOR_EXPONENT = 1.0
 PRIOR_ALPHA = 10.0
