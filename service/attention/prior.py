@@ -99,13 +99,13 @@ def _logpdf(x: np.ndarray, mu: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return out
 
 
-def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: int = 0,
-            floor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """EM for a GMM with diagonal covariances plus a per-feature variance ``floor`` (default
-    ``_REG``, the appearance features'): (weights (C,), means (C, D), covariances (C, D, D))."""
+def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: int = 0
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """EM for a GMM over the appearance features (N, 3) with diagonal covariances plus the
+    per-feature variance floor ``_REG``: (weights (C,), means (C, 3), covariances (C, 3, 3))."""
     x = np.asarray(x, dtype=np.float64)
     n, dim = x.shape
-    reg = np.broadcast_to(np.asarray(_REG if floor is None else floor, dtype=np.float64), (dim,))
+    reg = _REG
     k = max(1, min(components, n))
     rng = np.random.default_rng(seed)
     # farthest-point initialisation: a random sample, then each next the one farthest from the chosen
