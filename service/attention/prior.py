@@ -71,6 +71,18 @@ _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-siz
 # tables offered (0.935), a fixed broad background component (variance 16 / 49: 0.943 / 0.948).
 # Own level (101-104): 0.981 -> 0.982.
 _REG = np.array([3.0, 3.0, 2.0])  # variance floor per feature (U, V, log size) in scaled units
+# Seventh wave (2026-12-20; seeds 101-108, 400 sequences each, trials 16-20, seed 002 noise): robust
+# (Student-t-weighted) means, nu 5: 0.949 -> 0.954 (own level 1101-1104: 0.984 -> 0.986). What the
+# rest is (seeds 101-102, 150 sequences, where this learner had 0.927): a learner told the true means
+# reaches 0.973 (the log-size means 0.952, the colour means 0.939), the true weights with the learned
+# shapes 0.922: the component means, from ~6 choices each, are what is left. Not better there: nu 1 /
+# 2 / 3 / 10 / 20, the t-weights on the variances too or on colour only, trimming, alpha 5 / 20,
+# undoing the size range's truncation in the M-step (0.905-0.935; the true shift of the means would
+# give +0.5 %), refitting the means by the choices' likelihood (0.900-0.928, 10x the CPU), a
+# Normal-inverse-gamma variance prior with Student-t predictives (0.870-0.903), averaging the choice
+# probabilities over a posterior grid of the weights (0.926; with the true shapes 0.964 -> 0.970) or
+# over two floors (0.900-0.918).
+_T_NU = 5.0  # degrees of freedom of the robust means
 PRIOR_EXPONENT = 1.0
 PRIOR_ALPHA = 10.0
 _MAX_OTHERS = 24  # other objects kept per confirmed sample (a table holds ~10)
@@ -99,10 +111,15 @@ def _logpdf(x: np.ndarray, mu: np.ndarray, cov: np.ndarray) -> np.ndarray:
     return out
 
 
-def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: int = 0
+def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 80, seed: int = 0
             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """EM for a GMM over the appearance features (N, 3) with diagonal covariances plus the
-    per-feature variance floor ``_REG``: (weights (C,), means (C, 3), covariances (C, 3, 3))."""
+    per-feature variance floor ``_REG``: (weights (C,), means (C, 3), covariances (C, 3, 3)).
+
+    The means are robust: each sample also weighs (nu + 3) / (nu + its squared Mahalanobis
+    distance) with nu = ``_T_NU``, as in a Student-t mixture's EM, so a stray pick (a colour
+    the child rarely takes, chosen from a table without a better one) that the component must
+    take cannot drag its mean; the variances and weights keep the plain responsibilities."""
     x = np.asarray(x, dtype=np.float64)
     n, dim = x.shape
     reg = _REG
@@ -118,7 +135,7 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: i
     var = np.repeat((spread + reg)[None], k, axis=0)
     w = np.full(k, 1.0 / k)
     prev = -np.inf
-    for _ in range(iterations):
+    for it in range(iterations):
         lp = _logpdf(x, mu, _diag(var)) + np.log(w)
         m = lp.max(axis=1, keepdims=True)
         ll = float(np.sum(m[:, 0] + np.log(np.exp(lp - m).sum(axis=1))))
@@ -126,9 +143,12 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 60, seed: i
         r /= r.sum(axis=1, keepdims=True)
         nk = r.sum(axis=0) + 1e-9
         w = nk / n
-        mu = (r.T @ x) / nk[:, None]
+        maha = np.sum((x[:, None] - mu[None]) ** 2 / var[None], axis=-1)  # (N, C), before the update
+        ru = r * ((_T_NU + dim) / (_T_NU + maha))
+        mu = (ru.T @ x) / (ru.sum(axis=0)[:, None] + 1e-9)
         var = np.einsum("kn,kni->ki", r.T, (x[None] - mu[:, None]) ** 2) / nk[:, None] + reg
-        if ll - prev < 1e-6 * abs(ll):
+        # the robust means make the step a fixed point, not a likelihood ascent: stop on no change
+        if abs(ll - prev) < 1e-6 * abs(ll) and it > 5:
             break
         prev = ll
     return w, mu, _diag(var)

@@ -120,3 +120,29 @@ def test_corrupt_stored_tables_are_reported_and_reset_without_touching_others(tm
         assert len(stored["samples"]) == len(stored["others"]) == 2
     finally:
         store.close()
+
+
+def test_a_stray_pick_does_not_drag_its_components_mean(monkeypatch):
+    """Two tight colour clusters of 7 picks and one stray 4.5 units (scaled) from the second: plain EM
+    moves that component's mean by ~stray / 8 (0.57); the robust (Student-t-weighted) means about a
+    third less (0.37: with the variance floor the stray is ~2.5 sd away, its weight about half a
+    clean pick's), and on the clean clusters both agree."""
+    import gazetable.service.attention.prior as P
+
+    rng = np.random.default_rng(4)
+    a = np.array([-2.0, 5.0, 19.0]) + rng.normal(0, 0.3, (7, 3))
+    b = np.array([5.0, -2.0, 23.0]) + rng.normal(0, 0.3, (7, 3))
+    stray = np.array([[5.0 - 4.5, -2.0, 23.0]])
+
+    def mean_near_b(xs: np.ndarray) -> np.ndarray:
+        _, mu, _ = fit_gmm(xs, components=2, seed=1)
+        return mu[np.argmin(np.sum((mu - b.mean(axis=0)) ** 2, axis=1))]
+
+    shift, clean = {}, {}
+    for name, nu in (("robust", P._T_NU), ("plain", 1e12)):  # 1e12: every weight 1, plain EM
+        monkeypatch.setattr(P, "_T_NU", nu)
+        clean[name] = mean_near_b(np.vstack([a, b]))
+        shift[name] = float(np.linalg.norm(mean_near_b(np.vstack([a, b, stray])) - clean[name]))
+    assert shift["plain"] > 0.4  # the second component takes the stray
+    assert shift["robust"] < 0.75 * shift["plain"]
+    assert np.linalg.norm(clean["robust"] - clean["plain"]) < 0.1
