@@ -1,9 +1,9 @@
 """The learned per-child object prior P(target | S) of seed 001 Section 4 (Eqs. 4-5).
 
 S is a Gaussian mixture (diagonal covariances) over object appearance (U, V colour and log size),
-trained by EM on confirmed fixations only (joint attention success, or a therapist's ``reward``
-marker). With few samples the prior is shrunk toward uniform, so it starts uniform and earns its
-influence.
+trained by EM (with robust, Student-t-weighted means) on confirmed fixations only (joint attention
+success, or a therapist's ``reward`` marker). With few samples the prior is shrunk toward uniform,
+so it starts uniform and earns its influence.
 
 The chosen objects are draws from pref(x) x (what the tables offered), so EM on them alone learns
 the preference times the layouts' density. Each confirmed sample therefore also keeps the other
