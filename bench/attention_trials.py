@@ -144,7 +144,7 @@ def ci95(x: np.ndarray) -> tuple[float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
-                    help="60 sequences (35 s here with the robust means; 100 took 48 s before them)")
+                    help="60 sequences (16 s here; 100 took 48 s with the earlier EM)")
     ap.add_argument("--sequences", type=int, default=2000)
     ap.add_argument("--trials", type=int, default=20)
     ap.add_argument("--scenario", default="seed001_trials", help="only seed001_trials exists")

@@ -122,7 +122,6 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 80, seed: i
     take cannot drag its mean; the variances and weights keep the plain responsibilities."""
     x = np.asarray(x, dtype=np.float64)
     n, dim = x.shape
-    reg = _REG
     k = max(1, min(components, n))
     rng = np.random.default_rng(seed)
     # farthest-point initialisation: a random sample, then each next the one farthest from the chosen
@@ -132,21 +131,23 @@ def fit_gmm(x: np.ndarray, *, components: int = 3, iterations: int = 80, seed: i
         idx.append(int(np.argmax(d2)))
     mu = x[idx].copy()
     spread = float(np.mean(np.var(x, axis=0))) / k if n > 1 else 1.0
-    var = np.repeat((spread + reg)[None], k, axis=0)
+    var = np.repeat((spread + _REG)[None], k, axis=0)
     w = np.full(k, 1.0 / k)
     prev = -np.inf
     for it in range(iterations):
-        lp = _logpdf(x, mu, _diag(var)) + np.log(w)
+        # diagonal covariances: the log density from the squared Mahalanobis distances, which the
+        # robust mean update below weighs with too
+        maha = np.sum((x[:, None] - mu[None]) ** 2 / var[None], axis=-1)  # (N, C)
+        lp = -0.5 * (maha + np.log(var).sum(axis=1) + dim * np.log(2 * np.pi)) + np.log(w)
         m = lp.max(axis=1, keepdims=True)
         ll = float(np.sum(m[:, 0] + np.log(np.exp(lp - m).sum(axis=1))))
         r = np.exp(lp - m)
         r /= r.sum(axis=1, keepdims=True)
         nk = r.sum(axis=0) + 1e-9
         w = nk / n
-        maha = np.sum((x[:, None] - mu[None]) ** 2 / var[None], axis=-1)  # (N, C), before the update
         ru = r * ((_T_NU + dim) / (_T_NU + maha))
         mu = (ru.T @ x) / (ru.sum(axis=0)[:, None] + 1e-9)
-        var = np.einsum("kn,kni->ki", r.T, (x[None] - mu[:, None]) ** 2) / nk[:, None] + reg
+        var = np.einsum("kn,kni->ki", r.T, (x[None] - mu[:, None]) ** 2) / nk[:, None] + _REG
         # the robust means make the step a fixed point, not a likelihood ascent: stop on no change
         if abs(ll - prev) < 1e-6 * abs(ll) and it > 5:
             break
