@@ -120,14 +120,23 @@ def test_liveliness_token_disappears_when_bus_closes(bus_port: int) -> None:
     assert events[-1] == ("gazetable/t3/alive", "SampleKind.DELETE")
 
 
+# attention is published with CongestionControl.DROP (a stale estimate must never block the stage):
+# Zenoh drops it when a link's queue is not drained within 1 ms, which a starved two-core VM missed
+# once in a fresh-clone run (2 of 3 arrived). This test is about routing, not that policy: both hops
+# wait up to 100 ms before dropping, and every message must still arrive.
+_DROP_WAIT = ("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "100000")
+
+
 def test_client_mode_through_router(bus_port: int) -> None:
     router_ep = f"tcp/127.0.0.1:{bus_port}"
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps([router_ep]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5(*_DROP_WAIT)
     with zenoh.open(conf):
-        with TableBus(BusConfig(table_id="t4", mode="client", connect=(router_ep,))) as bus:
+        with TableBus(BusConfig(table_id="t4", mode="client", connect=(router_ep,),
+                                extra_json5=dict([_DROP_WAIT]))) as bus:
             proc = start_listener("gazetable/t4/attention", router_ep, count=3, mode="client")
             assert bus.wait_for_subscribers("attention", timeout_s=10)
             for i in range(3):
