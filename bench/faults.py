@@ -13,8 +13,14 @@
    at 30 fps, a stand-in gaze stage storing one sample per FrameSet, the real store) is
    SIGKILLed after a few seconds; the figure is the host time between the kill and the last
    stored sample (max over repeats). Baseline: the store's commit interval (rows in flight).
+4. Stop on SIGTERM: the real ``gazetable replay`` process (the same session, looped, capture and
+   store only) gets SIGTERM aimed at one of its threads other than the main one (``tgkill``, as
+   the kernel may deliver a process-directed signal); the figure is SIGTERM to exit (p95).
+   Baseline: SIGTERM to its main thread. The deadline is 2 s; before 2026-12-20 the first case
+   waited until ``--seconds`` ran out (forever under systemd).
 
-Last line: JSON with ``reconnect_s_p95``, ``stall_detect_s_p95``, ``samples_lost_s_after_kill``.
+Last line: JSON with ``reconnect_s_p95``, ``stall_detect_s_p95``, ``samples_lost_s_after_kill``,
+``sigterm_stop_s_p95`` (to another thread) and ``sigterm_main_stop_s_p95``.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ os.environ["DEPTHAI_TELEMETRY"] = "0"
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
+import signal  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -168,6 +175,33 @@ def bench_kill(repeats: int, *, run_s: float, rig: Rig) -> list[float]:
     return out
 
 
+def bench_sigterm(repeats: int, *, rig: Rig, other_thread: bool) -> list[float]:
+    """Seconds from SIGTERM (to a non-main thread, or to the main one) to the process's exit."""
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        streams = [StreamInfo(sid, s.role, 160, 100, 30.0, has_depth=s.has_depth) for sid, s in rig.sensors.items()]
+        session = write_synthetic_session(Path(tmp) / "s", streams=streams, duration_s=2.0, rig=rig)
+        for k in range(repeats):
+            env = procs.child_env(GAZETABLE_DATA_DIR=str(Path(tmp) / f"data{k}"))
+            cmd = [sys.executable, "-m", "gazetable", "replay", str(session), "--loop", "--no-analysis"]
+            with procs.running(cmd, stderr=subprocess.PIPE, text=True, env=env) as proc:
+                procs.read_until(proc, "daemon running", timeout_s=60, keep_draining=True)
+                time.sleep(1.0)
+                t0 = time.monotonic()
+                if other_thread:
+                    procs.signal_thread(proc.pid, signal.SIGTERM)
+                else:
+                    proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(60)
+                except subprocess.TimeoutExpired:
+                    raise RuntimeError(f"gazetable replay ignored SIGTERM for 60 s (other thread: {other_thread})")
+                out.append(time.monotonic() - t0)
+                if proc.returncode != 0:
+                    raise RuntimeError(f"gazetable replay exited {proc.returncode} after SIGTERM")
+    return out
+
+
 def p95(xs: list[float]) -> float:
     return float(np.percentile(xs, 95)) if xs else float("nan")
 
@@ -188,6 +222,9 @@ def main() -> None:
     fast = bench_reconnect(n_fast, seed=args.seed + 1, backoff_max_s=0.05)
     stall = bench_stall(n_stall, seed=args.seed)
     lost = bench_kill(n_kill, run_s=run_s, rig=rig)
+    n_term = 1 if args.quick else 8
+    term_other = bench_sigterm(n_term, rig=rig, other_thread=True)
+    term_main = bench_sigterm(n_term, rig=rig, other_thread=False)
     commit_s = Store.__init__.__kwdefaults__["commit_interval_s"]
 
     print(f"reconnect after return : p50 {np.median(rec):.3f} s, p95 {p95(rec):.3f} s over {len(rec)} outages "
@@ -198,8 +235,13 @@ def main() -> None:
           f"(watchdog deadline {STALL_S:.1f} s: {p95(stall) / STALL_S:.2f}x)")
     print(f"samples lost to SIGKILL: {', '.join(f'{x:.3f}' for x in lost)} s (max {max(lost):.3f} s; "
           f"commit interval {commit_s:.2f} s: {max(lost) / commit_s:.1f}x; goal <= 1 s)")
+    print(f"stop on SIGTERM        : to another thread p95 {p95(term_other):.3f} s, to the main thread "
+          f"p95 {p95(term_main):.3f} s over {n_term} each ({p95(term_other) / max(p95(term_main), 1e-3):.2f}x; "
+          f"deadline 2.0 s)")
     print(json.dumps({"reconnect_s_p95": round(p95(rec), 3), "stall_detect_s_p95": round(p95(stall), 3),
-                      "samples_lost_s_after_kill": round(max(lost), 3)}))
+                      "samples_lost_s_after_kill": round(max(lost), 3),
+                      "sigterm_stop_s_p95": round(p95(term_other), 3),
+                      "sigterm_main_stop_s_p95": round(p95(term_main), 3)}))
 
 
 if __name__ == "__main__":

@@ -105,7 +105,13 @@ class RobotBus:
             self.alive.clear()
 
     def wait_alive(self, timeout_s: float) -> bool:
-        return self.alive.wait(timeout_s)
+        # In 0.1 s slices: a SIGTERM the kernel hands to a zenoh thread runs its Python handler
+        # only when the main thread next runs bytecode.
+        end = time.monotonic() + timeout_s
+        while not self.alive.wait(max(0.0, min(0.1, end - time.monotonic()))):
+            if time.monotonic() >= end:
+                return False
+        return True
 
     def publish(self, key: str, message: dict[str, Any]) -> None:
         self._pubs[key].put(json.dumps(message).encode("utf-8"))

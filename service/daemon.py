@@ -54,6 +54,7 @@ from gazetable.service.synchronizer import Synchronizer
 logger = logging.getLogger(__name__)
 
 _HEALTH_PERIOD_S = 0.5
+SIGNAL_POLL_S = 0.1  # the main thread's longest wait, so a signal taken by another thread acts within it
 # The perception thread runs the stages up to and including this one. Measured offline
 # (bench/e2e_demand.py) face + MediaPipe ~27 ms, gaze ~2.4, the analysis stages ~11-21 ms per
 # FrameSet: the gaze stage goes with the analysis half, which has the time.
@@ -223,8 +224,20 @@ class Daemon:
         self._stop_requested.set()
 
     def wait(self, timeout_s: float | None = None) -> bool:
-        """Block until a stop is requested; True if it was."""
-        return self._stop_requested.wait(timeout_s)
+        """Block until a stop is requested; True if it was.
+
+        In slices of :data:`SIGNAL_POLL_S`: the kernel may hand a process-directed SIGTERM to any
+        thread (zenoh's, MediaPipe's, a capture thread), and Python runs its handler only when
+        the main thread next runs bytecode, which one long lock wait would put off until it ends
+        (for ``timeout_s=None``, never; then systemd SIGKILLs the service).
+        """
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            left = SIGNAL_POLL_S if deadline is None else min(SIGNAL_POLL_S, deadline - time.monotonic())
+            if left <= 0:
+                return self._stop_requested.is_set()
+            if self._stop_requested.wait(left):
+                return True
 
     def stop(self) -> None:
         """Stop everything in reverse start order; every thread joined within ``stop_timeout_s``."""
@@ -240,7 +253,16 @@ class Daemon:
         self._loop_stop.set()
         for t in self._loops:
             t.join(max(0.05, deadline - time.monotonic()))
-        self.pipeline.close()
+        # A stage still inside a call is not closed under its thread (closing a MediaPipe graph
+        # mid-call can crash or hang); the process exit releases it.
+        slices = dict(zip(self._threads, (self._perception_stages, self._analysis_pre + self._analysis_post,
+                                          self._mapping_stages)))
+        stuck = [name for name, t in zip(self._threads, self._loops) if t.is_alive()]
+        left = [st for name in stuck for st in slices[name]]
+        if stuck:
+            logger.error("stage thread(s) %s still running after %.1f s: stages %s left open", stuck,
+                         self.stop_timeout_s, [st.name for st in left])
+        self.pipeline.close(skip=left)
         alive = [t.name for t in self.threads() if t.is_alive()]
         if alive:
             logger.error("threads still running after %.1f s: %s", self.stop_timeout_s, alive)

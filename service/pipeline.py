@@ -128,12 +128,16 @@ class Pipeline:
         """Per stage: calls, errors, mean CPU and wall ms, total CPU s, last error."""
         return {name: st.as_dict() for name, st in self.stats.items()}
 
-    def close(self) -> None:
-        """Close stages in reverse order; a failing close is logged, the others still run."""
+    def close(self, *, skip: Sequence[Stage] = ()) -> None:
+        """Close stages in reverse order, except those in ``skip`` (still being run by a thread);
+        a failing close is logged, the others still run."""
         if self._closed:
             return
         self._closed = True
+        left = {id(st) for st in skip}
         for stage in reversed(self.stages):
+            if id(stage) in left:
+                continue
             try:
                 stage.close()
             except Exception:  # noqa: BLE001

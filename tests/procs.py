@@ -110,3 +110,48 @@ def read_until(proc: subprocess.Popen[str], needle: str, *, timeout_s: float = 3
         why = "before it exited" if ended.is_set() else f"in {timeout_s:.0f} s"
         raise AssertionError(f"{needle!r} not seen {why}: {''.join(lines)}")
     return "".join(lines)
+
+
+def stacks_of(pid: int) -> str:
+    """Every thread's Python and native stack of a live process (py-spy from this venv), for a
+    failure message; a note instead when py-spy is missing or cannot attach."""
+    spy = os.path.join(os.path.dirname(sys.executable), "py-spy")
+    if not os.path.exists(spy):
+        return "(py-spy not installed: no stacks)"
+    try:
+        out = subprocess.run([spy, "dump", "--native", "--pid", str(pid)], capture_output=True, text=True,
+                             timeout=60)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"(py-spy dump failed: {exc})"
+    return out.stdout + out.stderr
+
+
+def communicate_or_diagnose(proc: subprocess.Popen[str], *, timeout_s: float, what: str) -> tuple[str, str]:
+    """``proc.communicate(timeout=timeout_s)``; past it, the stacks of every thread and the output
+    so far go into the AssertionError (after a SIGKILL), so a hang says where it hung."""
+    try:
+        return proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        stacks = stacks_of(proc.pid)
+        proc.kill()
+        out, err = proc.communicate()
+        raise AssertionError(f"{what}: pid {proc.pid} still running after {timeout_s:.0f} s; stacks:\n{stacks}\n"
+                             f"stderr (last 6000 characters):\n{(err or '')[-6000:]}") from None
+
+
+def signal_thread(pid: int, sig: int, *, not_main: bool = True) -> int:
+    """Send ``sig`` to one thread of process ``pid`` (the newest other than the main one), as the
+    kernel may do with a process-directed signal; returns that thread's id. glibc's ``tgkill``."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if not hasattr(libc, "tgkill"):
+        raise OSError("this libc has no tgkill (glibc >= 2.30)")
+    tids = sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
+    others = [t for t in tids if t != pid] if not_main else tids
+    if not others:
+        raise OSError(f"pid {pid} has no thread besides its main one")
+    tid = others[-1]
+    if libc.tgkill(pid, tid, sig) != 0:
+        raise OSError(ctypes.get_errno(), f"tgkill({pid}, {tid}, {sig}) failed")
+    return tid

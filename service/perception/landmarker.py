@@ -104,9 +104,12 @@ class CameraLandmarker:
         self._lm = spare
         self._prepare_spare(retire=old)
 
-    def close(self) -> None:
-        if self._spare_thread is not None:
-            self._spare_thread.join()
+    def close(self, timeout_s: float = 5.0) -> None:
+        if self._spare_thread is not None:  # a build takes ~1 s; a stuck one must not hold the stop
+            self._spare_thread.join(timeout_s)
+            if self._spare_thread.is_alive():
+                self._log.error("landmarker %s: spare build still running after %.1f s; left to the process exit",
+                                self.sensor_id, timeout_s)
             self._spare_thread = None
         with self._spare_lock:
             spare, self._spare = self._spare, None

@@ -23,6 +23,7 @@ from gazetable.core.types import FrameSet, GazeRay
 from gazetable.service.config import Config
 from gazetable.service.stage import FrameContext
 from gazetable.service.store import open_store
+from tests.procs import signal_thread
 
 ALL = {"face_right", "face_centre", "face_left", "oak_child", "oak_table"}
 
@@ -143,6 +144,31 @@ def test_signal_stops_within_two_seconds(five_sensor_session, tmp_path, sig):
     assert proc.returncode == 0, rest
     assert elapsed < 6.0, f"stop took {elapsed:.2f} s (limit 2 s, 3x margin)"
     assert "still running" not in rest and f"signal {sig.name}" in rest
+    with open_store(data, readonly=True) as r:
+        (s,) = r.list_sessions()
+        assert s["state"] == "finished"
+
+
+def test_sigterm_taken_by_another_thread_still_stops_within_two_seconds(five_sensor_session, tmp_path):
+    # The kernel may hand a process-directed SIGTERM to any thread; Python then runs the handler
+    # only when the main thread next runs bytecode. A main thread in one long wait (as before:
+    # until --seconds ran out, or forever under systemd) never did; the CI run on 2026-12-20 waited.
+    data = tmp_path / "data"
+    proc = _spawn(five_sensor_session, data)
+    try:
+        _wait_for(proc, "daemon running")
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        signal_thread(proc.pid, signal.SIGTERM)
+        rest = proc.communicate(timeout=60)[1]
+        elapsed = time.monotonic() - t0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, rest
+    assert elapsed < 6.0, f"stop took {elapsed:.2f} s (limit 2 s, 3x margin)"
+    assert "signal SIGTERM" in rest
     with open_store(data, readonly=True) as r:
         (s,) = r.list_sessions()
         assert s["state"] == "finished"

@@ -202,3 +202,29 @@ def test_a_hang_in_either_thread_stops_the_watchdog(tmp_path, monkeypatch, half)
         daemon.stop()
         sock.close()
     assert not [t for t in daemon.threads() if t.is_alive()]
+
+
+@pytest.mark.parametrize("half", ["selector", "attention"])
+def test_stop_leaves_a_stage_open_while_its_thread_is_still_inside_it(tmp_path, half):
+    # Closing a stage under its own thread (a MediaPipe graph mid-call) can crash or hang: stop()
+    # returns on time, closes the other thread's stages and leaves the stuck thread's open.
+    probes = {"selector": Probe("selector"), "attention": Probe("attention")}
+    daemon = _daemon(tmp_path, list(probes.values()), stop_timeout_s=0.5)
+    stage, other = probes[half], probes["attention" if half == "selector" else "selector"]
+    try:
+        daemon.start()
+        stage.hang.set()
+        assert stage.hung.wait(5)
+        t0 = time.monotonic()
+        daemon.stop()
+        took = time.monotonic() - t0
+        assert took < 3 * 0.5 + 1.0, took  # the join timeout, not the stuck call, bounds the stop
+        assert not stage.release.is_set()  # its close() (which would release it) was not called
+        assert other.release.is_set()  # the finished thread's stage was closed
+    finally:
+        stage.release.set()
+    name = "stage-perception" if half == "selector" else "stage-analysis"
+    for t in daemon.threads():
+        if t.name == name:
+            t.join(5)
+    assert not [t for t in daemon.threads() if t.is_alive()]
