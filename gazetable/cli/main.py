@@ -9,6 +9,7 @@ import sys
 import typer
 
 import gazetable.cli  # noqa: F401  (sets the depthai environment first)
+from gazetable.service import exit_guard
 
 app = typer.Typer(help="gazetable: where a child looks at a therapy intervention table.",
                   no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
@@ -48,7 +49,13 @@ def setup_logging(level: str = "INFO") -> None:
 
 
 def main() -> None:
+    """The console entry point (the process itself): service commands get an exit guard.
+
+    No stack dump on a signal (``faulthandler.register``): it reads the other threads' frames
+    while they run: in 4 of 13 tries here the service died mid-dump, and once it then ignored SIGTERM.
+    """
     setup_logging()
+    exit_guard.enable_for_process()
     app()
 
 

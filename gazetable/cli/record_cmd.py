@@ -18,6 +18,7 @@ import typer
 
 from gazetable.cli.compose import WiringError, build_devices, replay_config
 from gazetable.cli.run_cmd import _load, _setup_logging, serve
+from gazetable.service.exit_guard import process_guard
 from gazetable.core.rig import RigError
 from gazetable.drivers.base import Device, DeviceError, StreamInfo
 from gazetable.drivers.capture import CaptureThread, FrameQueue
@@ -102,4 +103,5 @@ def register(app: typer.Typer) -> None:
             typer.echo(f"gazetable replay: {session}: not a session folder (no manifest.json)", err=True)
             raise typer.Exit(2)
         cfg = replay_config(_load(config_file), session, realtime=not fast, loop=loop)
-        raise typer.Exit(serve(cfg, duration_s=seconds, with_bus=bus, with_analysis=not no_analysis))
+        raise typer.Exit(serve(cfg, duration_s=seconds, with_bus=bus, with_analysis=not no_analysis,
+                               guard=process_guard()))

@@ -16,6 +16,7 @@ from gazetable.cli.compose import WiringError, analysis_stages, make_daemon, rep
 from gazetable.core.rig import Rig, RigError
 from gazetable.service.config import Config, ConfigError, load_config
 from gazetable.service.daemon import Daemon
+from gazetable.service.exit_guard import ExitGuard, process_guard
 from gazetable.service.stage import Stage
 from gazetable.service.store import Store, StoreError, open_store
 
@@ -169,20 +170,33 @@ def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
 
 def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,
           with_bus: bool = False, with_analysis: bool = True, gaze: str = "perception",
-          gaze_noise: float = 1.0) -> int:
+          gaze_noise: float = 1.0, guard: ExitGuard | None = None) -> int:
     """Build the daemon from ``config`` (with the bus and web sides) and run it until a signal or ``duration_s``.
 
     ``gaze="observation"`` bypasses perception on a twin device (gaze from the twin's true eyes
     with ``gaze_noise`` x the seed-002 error; see :mod:`gazetable.cli.twin_gaze`). Cues from the
     bus reach every twin device (``handle_cue``). Resources are opened in dependency order
     (store, bus, dashboard, daemon, web) and released in reverse; a failure while building is
-    one line naming what failed, exit code 2.
+    one line naming what failed, exit code 2. With ``guard`` (the console entry point's,
+    :func:`process_guard`), the process is gone within its deadline of the stop request.
     """
+    code = _serve(config, guard, duration_s=duration_s, with_web=with_web, with_bus=with_bus,
+                  with_analysis=with_analysis, gaze=gaze, gaze_noise=gaze_noise)
+    if guard is not None:
+        guard.finished(code)
+    return code
+
+
+def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None, with_web: bool, with_bus: bool,
+           with_analysis: bool, gaze: str, gaze_noise: float) -> int:
+    def during(name: str, fn: Callable[[], object]) -> Callable[[], object]:
+        return guard.during(name, fn) if guard is not None else fn
+
     with contextlib.ExitStack() as stack:
         try:
             rig = config.load_rig()
             store = open_store(config.data_dir)
-            stack.callback(store.close)
+            stack.callback(during("store close", store.close))
             sinks: list[Stage] = []
             before: list[Stage] = []
             inbox = None
@@ -205,14 +219,15 @@ def serve(config: Config, *, duration_s: float | None = None, with_web: bool = F
 
                 bus = open_bus(config, store=store, inbox=inbox, cue_sinks=cue_sinks,
                                session_id=lambda: holder["d"].session_id if "d" in holder else None)
-                stack.callback(bus.close)
+                stack.callback(during("bus close", bus.close))
                 sinks.append(BusStage(bus))
             dashboard = None
             web_stops_dashboard = False
             if with_web:
                 dashboard, dash_sinks = dashboard_sinks(config, store=store, rig=rig)
                 # Until the web handle owns it (its stop() also stops the dashboard), stop it here.
-                stack.callback(lambda: None if web_stops_dashboard or dashboard is None else dashboard.stop())
+                stack.callback(during("dashboard stop", lambda: None if web_stops_dashboard or dashboard is None
+                                         else dashboard.stop()))
                 sinks += dash_sinks
             daemon = make_daemon(config, devices=devices, store=store, before=before, sinks=sinks, close_store=False)
             holder["d"] = daemon
@@ -221,18 +236,21 @@ def serve(config: Config, *, duration_s: float | None = None, with_web: bool = F
             if config.eventbox is not None:
                 box = open_eventbox(config, store=store, daemon=daemon, inbox=inbox,
                                     bus=bus if with_bus else None)
-                stack.callback(box.stop)
+                stack.callback(during("event box stop", box.stop))
             if with_web:
                 handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox)
                 if handle is not None:
                     web_stops_dashboard = True
-                    stack.callback(handle.stop)
+                    stack.callback(during("web stop", handle.stop))
         except (StoreError, RigError, WiringError, ValueError, OSError, RuntimeError) as exc:
             typer.echo(f"gazetable: {exc}", err=True)
             return 2
         except Exception as exc:  # noqa: BLE001 - e.g. zenoh cannot listen: one line, not a traceback
             typer.echo(f"gazetable: cannot start: {type(exc).__name__}: {exc}", err=True)
             return 2
+        if guard is not None:
+            guard.step("daemon stop")  # run() stops it (capture, stages, session end) first
+            guard.watch(daemon.wait)
         return daemon.run(duration_s=duration_s)
 
 
@@ -258,7 +276,8 @@ def register(app: typer.Typer) -> None:
         """Run the service: devices, capture, synchronizer, stages, store (and the web server)."""
         _setup_logging(log_level)
         raise typer.Exit(serve(_load(config_file), duration_s=seconds, with_web=not no_web, with_bus=True,
-                              with_analysis=not no_analysis, gaze=gaze, gaze_noise=gaze_noise))
+                              with_analysis=not no_analysis, gaze=gaze, gaze_noise=gaze_noise,
+                              guard=process_guard()))
 
     @app.command("demo")
     def demo(replay: Optional[Path] = typer.Option(None, "--replay", help="Replay this session folder instead of the twin."),
@@ -284,7 +303,8 @@ def register(app: typer.Typer) -> None:
             replay = _cached_twin(cfg, scenario=scenario, seed=seed)
         if replay is not None:
             cfg = replay_config(cfg, replay, loop=True)
-        raise typer.Exit(serve(cfg, duration_s=seconds, with_web=True, with_bus=True, with_analysis=not no_analysis))
+        raise typer.Exit(serve(cfg, duration_s=seconds, with_web=True, with_bus=True, with_analysis=not no_analysis,
+                               guard=process_guard()))
 
 
 def _cached_twin(cfg: Config, *, scenario: str, seed: int) -> Path:

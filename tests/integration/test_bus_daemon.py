@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from typing import Any
 
 import jsonschema
@@ -21,6 +22,7 @@ from gazetable.core.models import model_path
 from gazetable.service.bus import client_config
 from gazetable.service.bus.schemas import load_schema
 from tests.integration.bus_helpers import free_port, start_listener
+from tests.procs import communicate_or_diagnose
 
 MAX_RUN_S = 120.0
 WAIT_S = 45.0  # at most this long for all sensors' health, 10 attention, 1 episode
@@ -106,7 +108,7 @@ def daemon_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
             session = [json.loads(r.ok.payload.to_bytes())
                        for r in s.get("gazetable/twinbus/session", timeout=5.0) if r.ok is not None]
         daemon.send_signal(signal.SIGTERM)
-        _, derr = daemon.communicate(timeout=60)
+        _, derr = communicate_or_diagnose(daemon, timeout_s=60, what="gazetable run after SIGTERM")
         time.sleep(1.5)  # let the token's deletion reach the liveliness listener
         _stop(data)
         _stop(alive)
@@ -121,7 +123,10 @@ def daemon_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
 
 def test_messages_reach_other_process_and_validate(daemon_run: dict[str, Any]) -> None:
-    assert daemon_run["daemon_rc"] == 0, daemon_run["daemon_log"][-2000:]
+    assert daemon_run["daemon_rc"] == 0, daemon_run["daemon_log"][-6000:]
+    if "exit_guard" in daemon_run["daemon_log"]:  # every step done, a library's teardown stalled: on record
+        warnings.warn("gazetable run: the exit guard ended a stalled teardown:\n" + daemon_run["daemon_log"][-6000:],
+                      stacklevel=1)
     lines = daemon_run["lines"]
     keys = {ln["key"].split("/", 2)[2].split("/")[0] for ln in lines}
     assert {"health", "objects"} <= keys

@@ -40,6 +40,13 @@ def _ctx(i: int, t_ns: int) -> tuple[FrameSet, FrameContext]:
     return fs, ctx
 
 
+# attention is published with CongestionControl.DROP (a stale estimate must never block the stage):
+# Zenoh drops it when a link's queue is not drained within 1 ms, which a starved two-core VM missed
+# once in a fresh-clone run (2 of 3 arrived). Tests that count messages exactly are about routing,
+# not that policy: their buses (and router) wait up to 100 ms before dropping.
+_DROP_WAIT = ("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "100000")
+
+
 @pytest.fixture()
 def bus_port() -> int:
     return free_port()
@@ -47,7 +54,8 @@ def bus_port() -> int:
 
 def test_listener_in_other_process_gets_valid_messages(bus_port: int) -> None:
     cues: list[Cue] = []
-    with TableBus(BusConfig(table_id="t1", listen=(f"tcp/127.0.0.1:{bus_port}",)),
+    # the exact counts below: DROP-mode gaze/attention wait 100 ms, not 1 ms, on a starved VM (see _DROP_WAIT)
+    with TableBus(BusConfig(table_id="t1", listen=(f"tcp/127.0.0.1:{bus_port}",), extra_json5=dict([_DROP_WAIT])),
                   on_cue=cues.append) as bus:
         stage = BusStage(bus)
         # 5 gaze + 5 attention + 1 episode + 1 objects + 1 health (both change-only) = 13
@@ -118,13 +126,6 @@ def test_liveliness_token_disappears_when_bus_closes(bus_port: int) -> None:
         sub.undeclare()
     assert events[0] == ("gazetable/t3/alive", "SampleKind.PUT")
     assert events[-1] == ("gazetable/t3/alive", "SampleKind.DELETE")
-
-
-# attention is published with CongestionControl.DROP (a stale estimate must never block the stage):
-# Zenoh drops it when a link's queue is not drained within 1 ms, which a starved two-core VM missed
-# once in a fresh-clone run (2 of 3 arrived). This test is about routing, not that policy: both hops
-# wait up to 100 ms before dropping, and every message must still arrive.
-_DROP_WAIT = ("transport/link/tx/queue/congestion_control/drop/wait_before_drop", "100000")
 
 
 def test_client_mode_through_router(bus_port: int) -> None:

@@ -144,6 +144,7 @@ def test_signal_stops_within_two_seconds(five_sensor_session, tmp_path, sig):
     assert proc.returncode == 0, rest
     assert elapsed < 6.0, f"stop took {elapsed:.2f} s (limit 2 s, 3x margin)"
     assert "still running" not in rest and f"signal {sig.name}" in rest
+    assert "exit_guard" not in rest  # an orderly stop: the guard never had to end the process
     with open_store(data, readonly=True) as r:
         (s,) = r.list_sessions()
         assert s["state"] == "finished"
