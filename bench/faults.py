@@ -151,12 +151,17 @@ def bench_stall(repeats: int, *, seed: int) -> list[float]:
     return out
 
 
+def _session(tmp: Path, rig: Rig) -> Path:
+    """A 2 s synthetic session of every rig sensor (160x100 at 30 fps) for the daemon processes."""
+    streams = [StreamInfo(sid, s.role, 160, 100, 30.0, has_depth=s.has_depth) for sid, s in rig.sensors.items()]
+    return write_synthetic_session(tmp / "s", streams=streams, duration_s=2.0, rig=rig)
+
+
 def bench_kill(repeats: int, *, run_s: float, rig: Rig) -> list[float]:
     """Seconds of samples lost (kill time minus the last stored sample) per SIGKILL."""
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        streams = [StreamInfo(sid, s.role, 160, 100, 30.0, has_depth=s.has_depth) for sid, s in rig.sensors.items()]
-        session = write_synthetic_session(Path(tmp) / "s", streams=streams, duration_s=2.0, rig=rig)
+        session = _session(Path(tmp), rig)
         for k in range(repeats):
             data = Path(tmp) / f"data{k}"
             with procs.python_script(DAEMON, str(session), str(data), stdout=subprocess.PIPE,
@@ -179,8 +184,7 @@ def bench_sigterm(repeats: int, *, rig: Rig, other_thread: bool) -> list[float]:
     """Seconds from SIGTERM (to a non-main thread, or to the main one) to the process's exit."""
     out = []
     with tempfile.TemporaryDirectory() as tmp:
-        streams = [StreamInfo(sid, s.role, 160, 100, 30.0, has_depth=s.has_depth) for sid, s in rig.sensors.items()]
-        session = write_synthetic_session(Path(tmp) / "s", streams=streams, duration_s=2.0, rig=rig)
+        session = _session(Path(tmp), rig)
         for k in range(repeats):
             env = procs.child_env(GAZETABLE_DATA_DIR=str(Path(tmp) / f"data{k}"))
             cmd = [sys.executable, "-m", "gazetable", "replay", str(session), "--loop", "--no-analysis"]

@@ -3,7 +3,9 @@
 systemd SIGKILLs a service that outlives ``TimeoutStopSec`` and says only that it timed out.
 The guard fires first: it writes which shutdown step is stuck and every thread's stack (with
 :mod:`faulthandler`, which takes no Python locks, so it works while the stuck thread holds the
-logging lock or the GIL is being passed around), then exits.
+logging lock; it runs on the guard's own thread, holding the GIL, so the frames it reads hold
+still), then exits. A thread that holds the GIL and never lets go stops the guard too; then
+systemd's SIGKILL is what is left.
 
 Exit code: when every step finished (daemon stopped, session ended, store closed) and only the
 interpreter's own teardown stalls (a library's threads or finalisers), the run's own code, since
@@ -13,15 +15,11 @@ nothing was lost; when a step itself is stuck, :data:`EXIT_STOP_HUNG`.
 from __future__ import annotations
 
 import faulthandler
-import logging
 import os
 import sys
 import threading
-import time
 from collections.abc import Callable
 from typing import IO, Any
-
-logger = logging.getLogger(__name__)
 
 # Below the unit's TimeoutStopSec (30 s) so the dump reaches the journal before systemd's SIGKILL;
 # an orderly stop takes well under a second (threads are joined within 2 s, the web within 5 s).
@@ -62,7 +60,7 @@ class ExitGuard:
         self._lock = threading.Lock()
         self._step = "stop requested"
         self._code: int | None = None
-        self._armed_at: float | None = None
+        self._armed = False
         self._cancel = threading.Event()
         self.fired = False
 
@@ -78,9 +76,9 @@ class ExitGuard:
     def arm(self) -> None:
         """Start the countdown (once; later calls keep the first start)."""
         with self._lock:
-            if self._armed_at is not None:
+            if self._armed:
                 return
-            self._armed_at = time.monotonic()
+            self._armed = True
         threading.Thread(target=self._countdown, name="exit-guard", daemon=True).start()
 
     def cancel(self) -> None:

@@ -139,7 +139,7 @@ def communicate_or_diagnose(proc: subprocess.Popen[str], *, timeout_s: float, wh
                              f"stderr (last 6000 characters):\n{(err or '')[-6000:]}") from None
 
 
-def signal_thread(pid: int, sig: int, *, not_main: bool = True) -> int:
+def signal_thread(pid: int, sig: int) -> int:
     """Send ``sig`` to one thread of process ``pid`` (the newest other than the main one), as the
     kernel may do with a process-directed signal; returns that thread's id. glibc's ``tgkill``."""
     import ctypes
@@ -148,7 +148,7 @@ def signal_thread(pid: int, sig: int, *, not_main: bool = True) -> int:
     if not hasattr(libc, "tgkill"):
         raise OSError("this libc has no tgkill (glibc >= 2.30)")
     tids = sorted(int(t) for t in os.listdir(f"/proc/{pid}/task"))
-    others = [t for t in tids if t != pid] if not_main else tids
+    others = [t for t in tids if t != pid]
     if not others:
         raise OSError(f"pid {pid} has no thread besides its main one")
     tid = others[-1]

@@ -122,19 +122,26 @@ def _wait_for(proc: subprocess.Popen, needle: str, timeout_s: float = 30.0) -> l
     raise AssertionError(f"{needle!r} not seen in: {''.join(lines)}")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_signal_stops_within_two_seconds(five_sensor_session, tmp_path, sig):
+# to_thread: the kernel may hand a process-directed signal to any thread; Python then runs the
+# handler only when the main thread next runs bytecode. A main thread in one long wait (as before
+# 2026-12-20: until --seconds ran out, forever under systemd) never did: tgkill aims it at another.
+@pytest.mark.parametrize("sig,to_thread", [(signal.SIGTERM, False), (signal.SIGINT, False), (signal.SIGTERM, True)],
+                         ids=["SIGTERM", "SIGINT", "SIGTERM-to-another-thread"])
+def test_signal_stops_within_two_seconds(five_sensor_session, tmp_path, sig, to_thread):
     data = tmp_path / "data"
     proc = _spawn(five_sensor_session, data)
     try:
         _wait_for(proc, "daemon running")
         time.sleep(1.0)
-        if sig == signal.SIGTERM:  # a second daemon on the same data directory is refused, naming the first
+        if sig == signal.SIGTERM and not to_thread:  # a second daemon on the same data directory is refused
             second = _spawn(five_sensor_session, data)
             out = second.communicate(timeout=60)[1]
             assert second.returncode == 2 and f"in use by process {proc.pid}" in out, out
         t0 = time.monotonic()
-        proc.send_signal(sig)
+        if to_thread:
+            signal_thread(proc.pid, sig)
+        else:
+            proc.send_signal(sig)
         rest = proc.communicate(timeout=30)[1]
         elapsed = time.monotonic() - t0
     finally:
@@ -145,31 +152,6 @@ def test_signal_stops_within_two_seconds(five_sensor_session, tmp_path, sig):
     assert elapsed < 6.0, f"stop took {elapsed:.2f} s (limit 2 s, 3x margin)"
     assert "still running" not in rest and f"signal {sig.name}" in rest
     assert "exit_guard" not in rest  # an orderly stop: the guard never had to end the process
-    with open_store(data, readonly=True) as r:
-        (s,) = r.list_sessions()
-        assert s["state"] == "finished"
-
-
-def test_sigterm_taken_by_another_thread_still_stops_within_two_seconds(five_sensor_session, tmp_path):
-    # The kernel may hand a process-directed SIGTERM to any thread; Python then runs the handler
-    # only when the main thread next runs bytecode. A main thread in one long wait (as before:
-    # until --seconds ran out, or forever under systemd) never did; the CI run on 2026-12-20 waited.
-    data = tmp_path / "data"
-    proc = _spawn(five_sensor_session, data)
-    try:
-        _wait_for(proc, "daemon running")
-        time.sleep(1.0)
-        t0 = time.monotonic()
-        signal_thread(proc.pid, signal.SIGTERM)
-        rest = proc.communicate(timeout=60)[1]
-        elapsed = time.monotonic() - t0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-    assert proc.returncode == 0, rest
-    assert elapsed < 6.0, f"stop took {elapsed:.2f} s (limit 2 s, 3x margin)"
-    assert "signal SIGTERM" in rest
     with open_store(data, readonly=True) as r:
         (s,) = r.list_sessions()
         assert s["state"] == "finished"
