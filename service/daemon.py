@@ -23,7 +23,7 @@ Latency: the synchronizer decides a FrameSet when the tracked face camera's fram
 selector's choice is its reference; the other sensors give their newest frames), the
 selector's periodic checks of the other cameras run in the face stage's worker thread, MJPG
 frames are decoded only when a stage looks at them, the 5 Hz mapping thread runs at a lower
-priority, and the start-up heap is frozen out of the cyclic GC (README "Performance").
+priority, and the start-up heap is frozen out of the cyclic GC (docs/BENCHMARKS.md "Performance").
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ SYNC_BACKLOG = 2
 HANDOFF_DEPTH = 2
 # FrameSets are decided when the tracked face camera's frame arrives (the selector's choice is
 # the synchronizer's reference), not when all five free-running sensors are in: that wait was
-# 22 ms at the median before the face was looked at (README "Performance").
+# 22 ms at the median before the face was looked at (docs/BENCHMARKS.md "Performance").
 SYNC_WAIT_FOR: Literal["all", "reference"] = "reference"
 # Nice increments by thread kind, none by default: capture threads niced delayed the tracked
 # camera's own frame (end-to-end p95 1.34x). The mapping thread at +10 was dropped for robot-trial

@@ -7,7 +7,7 @@ keep that crop fixed while the face stays well inside it (VIDEO mode tracks in c
 coordinates), and map landmarks back to full-resolution pixels. Only the crop is converted to
 RGB. Blendshapes are off by default: eye closure comes from the lid landmarks (the face stage's
 eye aspect ratio), which on the twin's blinks flagged exactly the frames the blendshapes did,
-and the blendshape graph cost ~1 ms of CPU per call (README Performance).
+and the blendshape graph cost ~1 ms of CPU per call (docs/BENCHMARKS.md "Performance").
 """
 
 from __future__ import annotations
