@@ -112,6 +112,47 @@ def read_until(proc: subprocess.Popen[str], needle: str, *, timeout_s: float = 3
     return "".join(lines)
 
 
+class Output:
+    """Every line of a child's stdout and stderr, gathered by reader threads (the pipes never fill),
+    so a test can wait for a line and later search all that was said."""
+
+    def __init__(self, proc: subprocess.Popen[str]) -> None:
+        self.proc = proc
+        self._lines: list[str] = []
+        self._cond = threading.Condition()
+        for name in ("stdout", "stderr"):
+            pipe = getattr(proc, name)
+            if pipe is not None:
+                threading.Thread(target=self._pump, args=(pipe,), name=f"{name}-{proc.pid}", daemon=True).start()
+
+    def _pump(self, pipe: IO[str]) -> None:
+        for line in pipe:
+            with self._cond:
+                self._lines.append(line)
+                self._cond.notify_all()
+
+    def text(self) -> str:
+        with self._cond:
+            return "".join(self._lines)
+
+    def wait_for(self, needle: str, *, timeout_s: float = 30.0, after: int = 0) -> str:
+        """The first line holding ``needle`` (searching from character ``after`` of :meth:`text`)."""
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while True:
+                text = "".join(self._lines)
+                at = text.find(needle, after)
+                if at >= 0:
+                    start = text.rfind("\n", 0, at) + 1
+                    end = text.find("\n", at)
+                    return text[start:end if end >= 0 else len(text)]
+                left = deadline - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None:
+                    why = "before it exited" if self.proc.poll() is not None else f"in {timeout_s:.0f} s"
+                    raise AssertionError(f"{needle!r} not seen {why}: {text[-4000:]}")
+                self._cond.wait(min(left, 0.2))
+
+
 def stacks_of(pid: int) -> str:
     """Every thread's Python and native stack of a live process (py-spy from this venv), for a
     failure message; a note instead when py-spy is missing or cannot attach."""

@@ -22,7 +22,9 @@ from gazetable.core.rig import Rig
 from gazetable.web import apidocs
 from gazetable.web.auth import CSRF_COOKIE, SESSION_COOKIE, AuthGate, SessionManager
 from gazetable.web.models import Controls, HealthResponse, LoginRequest, LoginResponse, PasswordChange, StateOut
+from gazetable.web.refusals import RefusalLog
 from gazetable.web.storeview import StoreView
+from gazetable.web.upstream import Upstream
 from gazetable.web.users import UserDB, UserError
 
 logger = logging.getLogger(__name__)
@@ -48,7 +50,7 @@ def _safe_next(target: str) -> str:
     return target
 
 
-def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | None, users: UserDB,
+def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream | None, users: UserDB,
                rig: Rig, controls: Controls | None = None, sessions: SessionManager | None = None,
                cookie_secure: bool = False, recordings_dir: str | None = None,
                title: str = "gazetable") -> FastAPI:
@@ -57,7 +59,7 @@ def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | N
     Args:
         store: the service's ``Store`` (service/store); wrapped in a StoreView.
         state_provider: returns the live state dict (see StateOut); called per request.
-        viser_port: the dashboard's viser port on 127.0.0.1 (``server.get_port()``), or None.
+        upstream: the dashboard's viser server and its secret (``Dashboard.upstream``), or None.
         users: therapist accounts.
         rig: the rig in use (calibration status, report geometry).
         controls: hooks into the running pipeline.
@@ -178,7 +180,9 @@ def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | N
         return RedirectResponse("/dashboard/", status_code=303)
 
     app.include_router(routes.router)
-    if viser_port is not None:
-        proxy.mount_dashboard(app, viser_port=viser_port)
-    app.add_middleware(AuthGate, sessions=sessions)
+    app.state.dropped_messages = proxy.dropped_messages()
+    app.state.refused_websockets = RefusalLog("web")
+    if upstream is not None:
+        proxy.mount_dashboard(app, upstream=upstream, dropped=app.state.dropped_messages)
+    app.add_middleware(AuthGate, sessions=sessions, refusals=app.state.refused_websockets)
     return app

@@ -20,6 +20,8 @@ from http.cookies import SimpleCookie
 from typing import Any, Awaitable, Callable
 from urllib.parse import quote, urlsplit
 
+from gazetable.web.refusals import RefusalLog
+
 logger = logging.getLogger(__name__)
 
 SESSION_COOKIE = "gt_session"
@@ -127,10 +129,11 @@ class AuthGate:
     """ASGI middleware: public paths pass; everything else needs a session (and CSRF if unsafe)."""
 
     def __init__(self, app: ASGIApp, *, sessions: SessionManager,
-                 public_paths: frozenset[str] = PUBLIC_PATHS) -> None:
+                 public_paths: frozenset[str] = PUBLIC_PATHS, refusals: RefusalLog | None = None) -> None:
         self.app = app
         self.sessions = sessions
         self.public_paths = public_paths
+        self.refusals = refusals or RefusalLog("web")
 
     async def __call__(self, scope: Scope, receive: Callable[..., Awaitable[Any]],
                        send: Callable[..., Awaitable[Any]]) -> None:
@@ -145,8 +148,9 @@ class AuthGate:
         session = self.sessions.get(_cookies(scope).get(SESSION_COOKIE))
         if kind == "websocket":
             if session is None or not _same_origin(scope):
-                logger.info("refused WebSocket to %s (%s)", path,
-                            "no login" if session is None else "cross-origin")
+                peer = (scope.get("client") or ("?",))[0]
+                self.refusals.refuse(peer, "no login" if session is None else "cross-origin",
+                                     f"a WebSocket to {path}")
                 await send({"type": "websocket.close", "code": 4401})
                 return
         else:

@@ -1,10 +1,13 @@
 """A reverse proxy for the viser dashboard under ``/dashboard/``, behind the API's login.
 
-viser runs its own HTTP + WebSocket server on a loopback port. The browser only ever talks to
-the API: ``GET /dashboard/...`` is forwarded over HTTP, and the client's WebSocket (which viser
-opens at the page URL without the trailing slash, ``/dashboard``) is bridged frame by frame,
-passing the ``viser-v*`` subprotocol the client asked for. The AuthGate in front of the app
-checks both, so the dashboard has no unauthenticated door; viser's own port stays on 127.0.0.1.
+viser runs its own HTTP + WebSocket server on a loopback port that answers only requests with
+the per-start secret (:class:`~gazetable.web.upstream.Upstream`), which only this proxy adds.
+The browser only ever talks to the API: ``GET /dashboard/...`` is forwarded over HTTP, and the
+client's WebSocket (which viser opens at the page URL without the trailing slash, ``/dashboard``)
+is bridged frame by frame, passing the ``viser-v*`` subprotocol the client asked for. The
+AuthGate in front of the app checks the login and the Origin of both. From the browser to viser
+only the message types the dashboard uses pass (:data:`CLIENT_MESSAGES`, an allow-list); any
+other (``ShareUrlRequest`` first of all) is dropped, counted and logged once per peer and type.
 """
 
 from __future__ import annotations
@@ -13,25 +16,51 @@ import asyncio
 import logging
 
 import httpx
+import msgspec
 import websockets
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.responses import RedirectResponse, Response
 from starlette.websockets import WebSocketDisconnect
 from websockets.asyncio.client import connect as ws_connect
 
+from gazetable.web.refusals import RefusalLog
+from gazetable.web.upstream import UPSTREAM_HEADER, Upstream
+
 logger = logging.getLogger(__name__)
 
 DASHBOARD_PATH = "/dashboard"
-# Hop-by-hop headers are for one connection only (RFC 9110 7.6.1); never forward them.
+# What viser's client sends while the therapist looks around and uses the panels (camera moves;
+# text, checkbox, number, slider, dropdown and button changes). Nothing else reaches viser.
+CLIENT_MESSAGES = frozenset({"ViewerCameraMessage", "GuiUpdateMessage"})
+# Hop-by-hop headers are for one connection only (RFC 9110 7.6.1); never forward them. Neither the
+# browser's Origin and cookies nor anything claiming to be the upstream secret goes upstream.
 _HOP = frozenset({"connection", "keep-alive", "proxy-authenticate", "proxy-authorization", "te", "trailer",
-                  "transfer-encoding", "upgrade", "content-length", "content-encoding", "host", "cookie"})
+                  "transfer-encoding", "upgrade", "content-length", "content-encoding", "host", "cookie",
+                  "origin", UPSTREAM_HEADER})
 
 
-def mount_dashboard(app: FastAPI, *, viser_port: int, host: str = "127.0.0.1",
+def message_type(frame: bytes | str) -> str:
+    """The viser message type of a client frame, or a description of why it has none."""
+    if isinstance(frame, str):
+        return "text frame"
+    try:
+        decoded = msgspec.msgpack.decode(frame)
+    except msgspec.DecodeError:
+        return "undecodable frame"
+    kind = decoded.get("type") if isinstance(decoded, dict) else None
+    return kind if isinstance(kind, str) else "frame without a type"
+
+
+def dropped_messages() -> RefusalLog:
+    """Where the bridge counts the client messages it does not pass (by message type)."""
+    return RefusalLog("dashboard proxy", verb="dropped")
+
+
+def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog,
                     path: str = DASHBOARD_PATH) -> None:
-    """Add the proxy routes for a viser server at ``host:viser_port`` under ``path``."""
-    upstream_http = f"http://{host}:{viser_port}"
-    upstream_ws = f"ws://{host}:{viser_port}"
+    """Add the proxy routes for the viser server of ``upstream`` under ``path``."""
+    upstream_http = f"http://{upstream.host}:{upstream.port}"
+    upstream_ws = f"ws://{upstream.host}:{upstream.port}"
 
     @app.get(path, include_in_schema=False)
     def _slash() -> RedirectResponse:
@@ -39,7 +68,7 @@ def mount_dashboard(app: FastAPI, *, viser_port: int, host: str = "127.0.0.1",
 
     @app.get(path + "/{rest:path}", include_in_schema=False)
     async def _http(rest: str, request: Request) -> Response:
-        headers = {k: v for k, v in request.headers.items() if k.lower() not in _HOP}
+        headers = {k: v for k, v in request.headers.items() if k.lower() not in _HOP} | upstream.headers()
         try:
             # A client per request: the dashboard loads one page and a few files, then lives on the WebSocket.
             async with httpx.AsyncClient(base_url=upstream_http, timeout=10.0) as client:
@@ -53,31 +82,36 @@ def mount_dashboard(app: FastAPI, *, viser_port: int, host: str = "127.0.0.1",
     async def _bridge(websocket: WebSocket) -> None:
         wanted = [p for p in websocket.scope.get("subprotocols", []) if p.startswith("viser-v")]
         try:
-            upstream = await ws_connect(upstream_ws, subprotocols=wanted or None, max_size=None,
-                                        compression=None, open_timeout=5.0)
+            viser_ws = await ws_connect(upstream_ws, subprotocols=wanted or None, max_size=None,
+                                        compression=None, open_timeout=5.0, additional_headers=upstream.headers())
         except (OSError, websockets.exceptions.WebSocketException, asyncio.TimeoutError) as exc:
             logger.warning("dashboard WebSocket upstream %s unreachable: %s", upstream_ws, exc)
             await websocket.close(code=1011)
             return
-        async with upstream:
-            await websocket.accept(subprotocol=upstream.subprotocol)
+        peer = websocket.client.host if websocket.client else "?"
+        async with viser_ws:
+            await websocket.accept(subprotocol=viser_ws.subprotocol)
 
             async def down() -> None:  # viser -> browser
-                async for msg in upstream:
+                async for msg in viser_ws:
                     if isinstance(msg, bytes):
                         await websocket.send_bytes(msg)
                     else:
                         await websocket.send_text(msg)
 
-            async def up() -> None:  # browser -> viser
+            async def up() -> None:  # browser -> viser, allow-listed message types only
                 while True:
                     msg = await websocket.receive()
                     if msg["type"] == "websocket.disconnect":
                         return
-                    if msg.get("bytes") is not None:
-                        await upstream.send(msg["bytes"])
-                    elif msg.get("text") is not None:
-                        await upstream.send(msg["text"])
+                    frame = msg.get("bytes") if msg.get("bytes") is not None else msg.get("text")
+                    if frame is None:
+                        continue
+                    kind = message_type(frame)
+                    if kind in CLIENT_MESSAGES:
+                        await viser_ws.send(frame)
+                    else:
+                        dropped.refuse(peer, kind, "a client message")
 
             tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
             try:

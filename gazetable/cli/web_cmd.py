@@ -25,6 +25,7 @@ from gazetable.web.users import UserDB, UserError, ensure_first_account
 
 if TYPE_CHECKING:  # viser, matplotlib and uvicorn load only for the commands that use them
     from gazetable.web.dashboard import Dashboard
+    from gazetable.web.upstream import Upstream
 
 logger = logging.getLogger(__name__)
 
@@ -174,11 +175,11 @@ def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict
     if isinstance(state, Dashboard):
         dashboard: "Dashboard | None" = state
         provider = state.live.snapshot
-        viser_port: int | None = state.port
+        upstream: "Upstream | None" = state.upstream
         controls = _with_dashboard(controls or state.controls, state)
     else:
-        dashboard, provider, viser_port = None, state, None
-    app = create_app(store=store, state_provider=provider, viser_port=viser_port, users=users, rig=rig,
+        dashboard, provider, upstream = None, state, None
+    app = create_app(store=store, state_provider=provider, upstream=upstream, users=users, rig=rig,
                      controls=controls, recordings_dir=str(data_dir / RECORDINGS_DIR))
     host = app_config.web.host
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=app_config.web.port if port is None else port,

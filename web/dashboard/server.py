@@ -1,7 +1,8 @@
 """The Dashboard: a viser server on loopback with the scene, the therapist's panels and replay.
 
-It is reached only through the API's proxy (``/dashboard/``, behind the login); viser itself
-listens on 127.0.0.1 and may move to the next free port, so callers read :attr:`port`.
+It is reached only through the API's proxy (``/dashboard/``, behind the login): viser listens
+on 127.0.0.1 (moving to the next free port when taken) and answers only requests carrying the
+per-start secret of :attr:`upstream` (see :mod:`~gazetable.web.dashboard.guard`).
 Panels act through the same StoreView and Controls as the REST routes.
 """
 
@@ -13,10 +14,10 @@ import time
 from typing import Any
 
 import numpy as np
-import viser
 
 from gazetable.core.rig import Rig
 from gazetable.core.types import Marker
+from gazetable.web.dashboard.guard import start_viser
 from gazetable.web.dashboard.live import LiveFrame, LiveState
 from gazetable.web.dashboard.replay import ReplayPanel
 from gazetable.web.dashboard.scene import SceneView
@@ -53,7 +54,7 @@ class Dashboard:
         self._last_thumb = float("-inf")
         self._draw_lock = threading.Lock()
         self.replaying = False
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server, self.upstream, self.guard = start_viser(host=host, port=port)
         self.server.gui.configure_theme(control_width="medium", show_logo=False)
         pos, look = initial_camera_mm or ((-1500.0, -900.0, 1100.0), (0.0, 0.0, 0.0))
         self.server.initial_camera.position = np.asarray(pos, float) / 1000.0
@@ -61,7 +62,7 @@ class Dashboard:
         self.scene = SceneView(self.server, rig)
         self._build_panels()
         self.replay = ReplayPanel(self)
-        logger.info("dashboard (viser) on %s:%d", host, self.port)
+        logger.info("dashboard (viser) started on loopback, reachable through the API's /dashboard/ only")
 
     @property
     def port(self) -> int:

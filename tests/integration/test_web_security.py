@@ -1,0 +1,246 @@
+"""A running ``gazetable demo`` seen from outside: nothing but the logged-in proxy reaches viser.
+
+One demo process (a replayed five-sensor session) serves every check: its listening sockets are
+read from its own process table and each gets a viser handshake without a login; a page from
+another loopback origin in headless Chromium opens WebSockets to viser's port and to the proxy;
+a ``ShareUrlRequest`` goes through the logged-in proxy.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import contextlib
+import http.server
+import json
+import re
+import subprocess
+import sys
+import threading
+import time
+import types
+from typing import Iterator
+
+import httpx
+import pytest
+import websockets
+
+from tests.netprobe import (VISER_SUBPROTOCOL, Listener, camera_message, decode_viser_frame, handshake_bytes,
+                            listening_sockets, viser_message)
+from tests.procs import Output, child_env, free_port, running, stop
+
+PROBE_S = 2.0
+
+
+@pytest.fixture(scope="module")
+def demo(five_sensor_session, tmp_path_factory) -> Iterator[types.SimpleNamespace]:
+    root = tmp_path_factory.mktemp("secdemo")
+    web_port, zenoh_port = free_port(), free_port()
+    cfg = root / "gazetable.toml"
+    cfg.write_text(f'data_dir = "{root / "data"}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zenoh_port}"]\n'
+                   f'[web]\nport = {web_port}\n')
+    args = [sys.executable, "-m", "gazetable", "demo", "--replay", str(five_sensor_session), "--no-analysis",
+            "--config", str(cfg)]
+    with running(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env()) as proc:
+        out = Output(proc)
+        line = out.wait_for("one-time password", timeout_s=90)
+        password = re.search(r"one-time password (\S+)", line).group(1)
+        out.wait_for("daemon running", timeout_s=60)
+        yield types.SimpleNamespace(proc=proc, out=out, url=f"http://127.0.0.1:{web_port}/", web_port=web_port,
+                                    zenoh_port=zenoh_port, password=password, config=cfg)
+        assert stop(proc, timeout_s=30) == 0, out.text()[-3000:]
+
+
+@contextlib.contextmanager
+def _login(demo: types.SimpleNamespace, user: str = "therapist", password: str | None = None
+           ) -> Iterator[httpx.Client]:
+    with httpx.Client(base_url=demo.url, timeout=10.0) as c:
+        r = c.post("/login", json={"username": user, "password": password or demo.password})
+        assert r.status_code == 200, r.text
+        c.headers["X-CSRF-Token"] = r.json()["csrf_token"]
+        yield c
+
+
+def _viser_listener(demo: types.SimpleNamespace) -> Listener:
+    others = [s for s in listening_sockets(demo.proc.pid) if s.port not in (demo.web_port, demo.zenoh_port)]
+    assert len(others) == 1, f"expected viser's port beside the web and Zenoh ports, found {others}"
+    return others[0]
+
+
+def _proxy(demo: types.SimpleNamespace) -> Listener:
+    return Listener("tcp", "127.0.0.1", demo.web_port)
+
+
+def test_every_listening_socket_refuses_a_viser_handshake_without_login(demo):
+    sockets = listening_sockets(demo.proc.pid)
+    ports = {s.port for s in sockets}
+    assert {demo.web_port, demo.zenoh_port} <= ports and len(sockets) >= 3, sockets
+    assert all(s.host in ("127.0.0.1", "::1") for s in sockets if s.kind != "unix"), sockets
+
+    async def probe() -> dict[str, int]:
+        got = {}
+        for s in sockets:
+            for origin in (None, "http://127.0.0.1:1"):
+                got[f"{s} origin={origin}"] = await handshake_bytes(s, seconds=PROBE_S, origin=origin)
+        return got
+
+    got = asyncio.run(probe())
+    assert not any(got.values()), f"scene bytes without a login: {got}"
+    # the same probe does receive the scene through the proxy with a login (it can fail)
+    with _login(demo) as c:
+        cookie = c.cookies["gt_session"]
+    seen = asyncio.run(handshake_bytes(Listener("tcp", "127.0.0.1", demo.web_port), seconds=PROBE_S,
+                                       headers={"Cookie": f"gt_session={cookie}"}, path="/dashboard"))
+    assert seen > 1000
+    said = "viser port: refused a request (only the API's proxy may connect) from 127.0.0.1 (no upstream secret)"
+    demo.out.wait_for(said)
+    assert demo.out.text().count(said) == 1, "logged once per peer"
+
+
+def test_nothing_the_demo_says_names_viser_s_port(demo):
+    viser_port = _viser_listener(demo).port
+    text = demo.out.text()
+    assert str(viser_port) not in text, f"viser's port {viser_port} is advertised: {text[-3000:]}"
+    assert "ws://" not in text
+
+
+def _panel(frames: list[bytes]) -> dict[str, str]:
+    """uuid by label of the dashboard's text fields and buttons, from viser's own messages."""
+    uuids = {}
+    for f in frames:
+        for m in decode_viser_frame(f):
+            if m["type"] in ("GuiTextMessage", "GuiButtonMessage"):
+                uuids[m["props"]["label"]] = m["uuid"]
+    return uuids
+
+
+async def _through_proxy(demo, cookie: str, send: list[bytes], *, seconds: float) -> list[bytes]:
+    ws_url = demo.url.replace("http://", "ws://") + "dashboard"
+    frames = []
+    async with websockets.connect(ws_url, subprotocols=[VISER_SUBPROTOCOL], max_size=None,
+                                  additional_headers={"Cookie": f"gt_session={cookie}"}) as ws:
+        for m in send:
+            await ws.send(m)
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            try:
+                frames.append(await asyncio.wait_for(ws.recv(), left))
+            except asyncio.TimeoutError:
+                break
+    return frames
+
+
+def test_share_url_request_through_the_proxy_opens_no_tunnel(demo):
+    with _login(demo) as c:
+        cookie = c.cookies["gt_session"]
+    mark = len(demo.out.text())
+    frames = asyncio.run(_through_proxy(demo, cookie, [camera_message(), viser_message("ShareUrlRequest")],
+                                        seconds=PROBE_S))
+    assert frames, "the logged-in proxy gave no scene: the probe proves nothing"
+    demo.out.wait_for("dashboard proxy: dropped a client message from 127.0.0.1 (ShareUrlRequest)", after=mark)
+    later = demo.out.text()[mark:]
+    assert "Share URL" not in later and "share-URL" not in later, later  # viser never saw it
+    assert not any(m["type"] == "ShareUrlUpdated" for f in frames for m in decode_viser_frame(f))
+
+
+_ATTACK_PAGE = """<!doctype html><html><body><script>
+const frames = {frames}.map(b => Uint8Array.from(atob(b), c => c.charCodeAt(0)));
+window.results = {{}};
+function attack(name, url) {{
+  const r = window.results[name] = {{opened: false, bytes: 0, closed: false}};
+  const ws = new WebSocket(url, ["{proto}"]);
+  ws.binaryType = "arraybuffer";
+  ws.onopen = () => {{ r.opened = true; for (const f of frames) ws.send(f); }};
+  ws.onmessage = (e) => {{ r.bytes += e.data.byteLength || e.data.length || 0; }};
+  ws.onclose = () => {{ r.closed = true; }};
+}}
+attack("viser", "ws://127.0.0.1:{viser_port}/");
+attack("proxy", "ws://127.0.0.1:{web_port}/dashboard");
+</script></body></html>"""
+
+
+def _serve_page(html: str) -> tuple[http.server.ThreadingHTTPServer, str]:
+    class Page(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+            body = html.encode()
+            self.send_response(200)
+            self.send_header("content-type", "text/html")
+            self.send_header("content-length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *_: object) -> None:
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Page)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    return srv, f"http://127.0.0.1:{srv.server_address[1]}/"
+
+
+def _sessions_of(c: httpx.Client, code: str) -> list[dict]:
+    return c.get("/sessions", params={"child_code": code}).json()
+
+
+def test_page_of_another_origin_in_chromium_receives_nothing_and_presses_nothing(demo, tmp_path):
+    from tests.integration.test_web_browser import CDP, CHROMIUM, _close, _launch
+
+    if CHROMIUM is None:
+        pytest.skip("Debian chromium is not installed (apt-get install chromium)")
+    viser_port = _viser_listener(demo).port
+    with _login(demo) as c:
+        cookie = c.cookies["gt_session"]
+        assert c.post("/children", json={"code": "XO1"}).status_code in (201, 409)
+        for s in c.get("/sessions").json():
+            if s["state"] == "running":
+                assert c.post(f"/sessions/{s['session_id']}/stop").status_code == 200
+        panel = _panel(asyncio.run(_through_proxy(demo, cookie, [camera_message()], seconds=PROBE_S)))
+        press = [camera_message(), viser_message("GuiUpdateMessage", uuid=panel["Child code"], updates={"value": "XO1"}),
+                 viser_message("GuiUpdateMessage", uuid=panel["Start session"], updates={"value": True})]
+        # The same frames through the proxy with a login do start a session: the attack can fail.
+        asyncio.run(_through_proxy(demo, cookie, press, seconds=PROBE_S))
+        (control,) = _sessions_of(c, "XO1")
+        assert control["state"] == "running"
+        assert c.post(f"/sessions/{control['session_id']}/stop").status_code == 200
+
+        page = _ATTACK_PAGE.format(frames=json.dumps([base64.b64encode(f).decode() for f in press]),
+                                   proto=VISER_SUBPROTOCOL, viser_port=viser_port, web_port=demo.web_port)
+        srv, page_url = _serve_page(page)
+        proc, page_ws = _launch(str(tmp_path / "chromium-profile"))
+        mark = len(demo.out.text())
+
+        async def drive() -> dict:
+            async with websockets.connect(page_ws, max_size=None) as ws:
+                cdp = CDP(ws)
+                await cdp("Page.enable")
+                await cdp("Page.navigate", url=demo.url + "login")  # the browser logs in: it holds the cookie
+                for _ in range(100):
+                    if await cdp.eval("!!document.getElementById('password')"):
+                        break
+                    await asyncio.sleep(0.1)
+                await cdp.eval(f"document.getElementById('username').value='therapist';"
+                               f"document.getElementById('password').value={json.dumps(demo.password)};"
+                               f"document.getElementById('login').click();1")
+                for _ in range(100):
+                    if "/dashboard/" in str(await cdp.eval("location.href")):
+                        break
+                    await asyncio.sleep(0.1)
+                await cdp("Page.navigate", url=page_url)
+                for _ in range(150):
+                    res = await cdp.eval("JSON.stringify(window.results || {})")
+                    done = json.loads(res or "{}")
+                    if len(done) == 2 and all(r["closed"] for r in done.values()):
+                        break
+                    await asyncio.sleep(0.1)
+                await asyncio.sleep(PROBE_S)  # anything pressed would have started a session by now
+                return json.loads(await cdp.eval("JSON.stringify(window.results)"))
+
+        try:
+            results = asyncio.run(drive())
+        finally:
+            _close(proc)
+            srv.shutdown()
+        assert results == {"viser": {"opened": False, "bytes": 0, "closed": True},
+                           "proxy": {"opened": False, "bytes": 0, "closed": True}}, results
+        assert [s["state"] for s in _sessions_of(c, "XO1")] == ["finished"], "the page started a session"
+    said = demo.out.text()[mark:]
+    assert "web: refused a WebSocket to /dashboard from 127.0.0.1 (cross-origin)" in said, said  # cookie sent
