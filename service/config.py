@@ -8,8 +8,10 @@ config file's folder so a config can travel with its rig.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import re
+import ssl
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -103,6 +105,47 @@ class WebConfig(_Model):
 
     host: str = Field(default="127.0.0.1", description="Bind address (loopback unless the room network needs it).")
     port: int = Field(default=8080, ge=1, le=65535, description="TCP port of the web server.")
+    tls_cert: Path | None = Field(default=None, description="PEM certificate (chain) to serve HTTPS with.")
+    tls_key: Path | None = Field(default=None, description="PEM private key of tls_cert.")
+    behind_proxy: bool = Field(default=False, description="A TLS-terminating reverse proxy (nginx) sits in front: "
+                               "trust its X-Forwarded-For/-Proto and set Secure cookies.")
+    trusted_proxies: list[str] = Field(default_factory=lambda: ["127.0.0.1"], min_length=1,
+                                       description="Addresses (or networks) of that proxy; forwarded headers "
+                                       "from anyone else are ignored.")
+
+    @model_validator(mode="after")
+    def _tls(self) -> "WebConfig":
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("tls_cert and tls_key go together: set both or neither")
+        for entry in self.trusted_proxies:
+            try:
+                ipaddress.ip_network(entry, strict=False)
+            except ValueError:
+                raise ValueError(f"trusted_proxies: {entry!r} is not an IP address or network") from None
+        if not is_loopback(self.host) and self.tls_cert is None and not self.behind_proxy:
+            raise ValueError(f"host {self.host!r} is not loopback, so logins would cross the network in clear "
+                             "text: set tls_cert and tls_key, or behind_proxy = true when a TLS reverse "
+                             "proxy sits in front (docs/OPERATIONS.md)")
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
+
+    @property
+    def secure_cookies(self) -> bool:
+        """Cookies only over HTTPS: served here, or by the proxy in front."""
+        return self.tls or self.behind_proxy
+
+
+def is_loopback(host: str) -> bool:
+    """``localhost`` or a loopback address (127.0.0.0/8, ::1)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 class SessionOptions(_Model):
@@ -226,6 +269,11 @@ def _resolve_paths(data: dict[str, Any], base: Path) -> None:
     for dev in data.get("devices", []) if isinstance(data.get("devices"), list) else []:
         if isinstance(dev, dict) and "file" in dev:
             dev["file"] = fix(dev["file"])
+    web = data.get("web")
+    if isinstance(web, dict):
+        for key in ("tls_cert", "tls_key"):
+            if key in web:
+                web[key] = fix(web[key])
 
 
 def _parse(path: Path) -> tuple[Config | None, list[str]]:
@@ -244,11 +292,25 @@ def _parse(path: Path) -> tuple[Config | None, list[str]]:
         return None, _format_errors(exc, text)
 
 
+def tls_problem(web: WebConfig) -> str | None:
+    """Why ``web.tls_cert``/``tls_key`` cannot serve HTTPS (unreadable, not PEM, key not the
+    certificate's), or ``None``."""
+    if web.tls_cert is None or web.tls_key is None:
+        return None
+    try:
+        ssl.create_default_context(ssl.Purpose.CLIENT_AUTH).load_cert_chain(str(web.tls_cert), str(web.tls_key))
+    except OSError as exc:  # ssl.SSLError is an OSError too
+        what = getattr(exc, "strerror", None) or getattr(exc, "reason", None) or exc
+        return f"web.tls_cert/tls_key: cannot load {web.tls_cert} with {web.tls_key}: {what}"
+    return None
+
+
 def check_config(path: str | Path) -> list[str]:
     """Every problem of a config file, one line each with the field path and TOML line.
 
     Beyond the schema this loads the rig the config names and checks it holds every
-    configured sensor, since a mismatch would only show at start-up otherwise.
+    configured sensor, and loads the TLS certificate and key, since a mismatch would only show
+    at start-up otherwise.
     """
     p = Path(path)
     cfg, errors = _parse(p)
@@ -260,6 +322,10 @@ def check_config(path: str | Path) -> list[str]:
         text = p.read_text(encoding="utf-8")
         line = _key_lines(text).get(("rig",))
         errors.append(f"rig: {exc}" + (f" (line {line})" if line else ""))
+    tls = tls_problem(cfg.web)
+    if tls is not None:
+        line = _key_lines(p.read_text(encoding="utf-8")).get(("web", "tls_cert"))
+        errors.append(tls + (f" (line {line})" if line else ""))
     return errors
 
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any, Callable, Optional
 import typer
 
 from gazetable.core.rig import Rig
-from gazetable.service.config import ConfigError, load_config
+from gazetable.service.config import ConfigError, load_config, tls_problem
 from gazetable.service.store import StoreError, open_store
 from gazetable.web.models import Controls
 from gazetable.web.storeview import StoreView, StoreViewError
@@ -156,6 +156,25 @@ def _with_dashboard(controls: Controls, dash: "Dashboard") -> Controls:
                     on_object_label=controls.on_object_label)
 
 
+def serving_options(web: Any) -> tuple[dict[str, Any], bool, str]:
+    """uvicorn's TLS and forwarded-header options for ``[web]``, whether cookies are Secure, and the scheme.
+
+    X-Forwarded-For/-Proto count only with ``behind_proxy`` and only from ``trusted_proxies``
+    (uvicorn trusts 127.0.0.1 by default, which would let any local process pick its address).
+    """
+    cert, key = getattr(web, "tls_cert", None), getattr(web, "tls_key", None)
+    behind = bool(getattr(web, "behind_proxy", False))
+    options: dict[str, Any] = {"proxy_headers": behind}
+    if behind:
+        options["forwarded_allow_ips"] = ",".join(web.trusted_proxies)
+    if cert is not None:
+        problem = tls_problem(web)
+        if problem is not None:
+            raise RuntimeError(problem)
+        options.update(ssl_certfile=str(cert), ssl_keyfile=str(key))
+    return options, cert is not None or behind, "https" if cert is not None else "http"
+
+
 def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict[str, Any]]", rig: Rig, *,
               controls: Controls | None = None, port: int | None = None,
               announce: Callable[[str], None] = print) -> tuple[str, Callable[[], None]]:
@@ -179,11 +198,12 @@ def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict
         controls = _with_dashboard(controls or state.controls, state)
     else:
         dashboard, provider, upstream = None, state, None
+    options, secure, scheme = serving_options(app_config.web)
     app = create_app(store=store, state_provider=provider, upstream=upstream, users=users, rig=rig,
-                     controls=controls, recordings_dir=str(data_dir / RECORDINGS_DIR))
+                     controls=controls, recordings_dir=str(data_dir / RECORDINGS_DIR), cookie_secure=secure)
     host = app_config.web.host
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=app_config.web.port if port is None else port,
-                                           log_level="warning", lifespan="off", ws="websockets-sansio"))
+                                           log_level="warning", lifespan="off", ws="websockets-sansio", **options))
     thread = threading.Thread(target=server.run, name="web", daemon=True)
     thread.start()
     deadline = time.monotonic() + 10.0
@@ -196,7 +216,7 @@ def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict
         raise RuntimeError(f"web server could not listen on {host}:{app_config.web.port} "
                            "(port in use? set web.port in the config)")
     bound = server.servers[0].sockets[0].getsockname()[1]
-    url = f"http://{host}:{bound}/"
+    url = f"{scheme}://{host}:{bound}/"
     password = ensure_first_account(users)
     if password is not None:
         announce(f"gazetable: first run: log in at {url} as 'therapist' with one-time password {password}")
