@@ -129,3 +129,21 @@ def camera_message() -> bytes:
     return viser_message("ViewerCameraMessage", wxyz=(1.0, 0.0, 0.0, 0.0), position=(0.0, 0.0, 2.0), fov=1.0,
                          near=0.01, far=100.0, image_height=480, image_width=640, look_at=(0.0, 0.0, 0.0),
                          up_direction=(0.0, 0.0, 1.0))
+
+
+# Path parameters for calling every route of the OpenAPI document without touching real data.
+DUMMY_PARAMS = {"session_id": "999999", "code": "ZZ_NOBODY", "object_id": "no_such_object", "name": "no_such_user"}
+NEVER_SWEPT = {("POST", "/login"), ("POST", "/logout")}  # they would end the sweeping client's login
+
+
+def operations(openapi: dict[str, Any]) -> list[tuple[str, str, tuple[str, ...]]]:
+    """``(METHOD, path, tags)`` of every operation the API documents."""
+    return [(method.upper(), path, tuple(op.get("tags", ())))
+            for path, item in openapi["paths"].items() for method, op in item.items()]
+
+
+def call_with_dummies(client: Any, method: str, path: str) -> Any:
+    """One request to ``path`` with harmless parameters and an empty JSON body (so writes are 422s)."""
+    url = path.format(**{k: v for k, v in DUMMY_PARAMS.items() if "{" + k + "}" in path})
+    body = {"json": {}} if method in ("POST", "PUT", "PATCH") else {}
+    return client.request(method, url, **body)

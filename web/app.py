@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import html
 import logging
+import math
 from typing import Any, Callable
 from urllib.parse import parse_qs, quote, urlsplit
 
@@ -21,6 +22,7 @@ from starlette.concurrency import run_in_threadpool
 from gazetable.core.rig import Rig
 from gazetable.web import apidocs
 from gazetable.web.auth import CSRF_COOKIE, SESSION_COOKIE, AuthGate, SessionManager
+from gazetable.web.limits import LoginLimits
 from gazetable.web.models import Controls, HealthResponse, LoginRequest, LoginResponse, PasswordChange, StateOut
 from gazetable.web.refusals import RefusalLog
 from gazetable.web.storeview import StoreView
@@ -52,7 +54,7 @@ def _safe_next(target: str) -> str:
 
 def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream | None, users: UserDB,
                rig: Rig, controls: Controls | None = None, sessions: SessionManager | None = None,
-               cookie_secure: bool = False, recordings_dir: str | None = None,
+               limits: LoginLimits | None = None, cookie_secure: bool = False, recordings_dir: str | None = None,
                title: str = "gazetable") -> FastAPI:
     """Build the API.
 
@@ -64,15 +66,17 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
         rig: the rig in use (calibration status, report geometry).
         controls: hooks into the running pipeline.
         sessions: login sessions (a fresh manager by default).
+        limits: the failed-login lockout per user name and backoff per address (defaults by default).
         cookie_secure: set the Secure flag (behind an HTTPS terminator).
         recordings_dir: where session recordings live (erasure removes a child's folders there).
 
     Returns:
         The app; its login gate (pure ASGI middleware) covers HTTP and WebSocket routes alike.
     """
-    from gazetable.web import proxy, routes  # late: they import models from here
+    from gazetable.web import admin, proxy, routes  # late: they import models from here
 
-    sessions = sessions or SessionManager()
+    sessions = sessions or SessionManager(login_key=users.login_key)
+    limits = limits or LoginLimits()
     # docs_url/redoc_url off: FastAPI's pages load from a CDN; apidocs serves them locally.
     app = FastAPI(title=title, version="1", docs_url=None, redoc_url=None,
                   description="gazetable REST API. Log in with POST /login; send "
@@ -84,6 +88,7 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
     app.state.users = users
     app.state.rig = rig
     app.state.sessions = sessions
+    app.state.limits = limits
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -128,14 +133,22 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
             except ValueError as exc:
                 raise RequestValidationError(getattr(exc, "errors", lambda: [{"loc": ("body",), "msg": str(exc)}])())
             target = ""
+        address = request.client.host if request.client else "?"
+        wait = limits.retry_after_s(creds.username, address)
+        if wait is not None:
+            why = (f"too many failed logins from this address; try again in {math.ceil(wait[1])} s"
+                   if wait[0] == "address backoff" else
+                   f"too many failed logins for this user name; try again in {math.ceil(wait[1])} s")
+            if is_form:
+                return RedirectResponse(f"/login?error={quote(why)}&next={quote(target)}", status_code=303)
+            raise HTTPException(status_code=429, detail=why, headers={"Retry-After": str(math.ceil(wait[1]))})
         # argon2 takes ~0.1 s of CPU on purpose: off the event loop, so the dashboard keeps streaming.
-        if sessions.locked_out(creds.username) or not await run_in_threadpool(users.verify, creds.username,
-                                                                              creds.password):
-            sessions.record_failure(creds.username)
-            logger.info("failed login for %r", creds.username)
+        if not await run_in_threadpool(users.verify, creds.username, creds.password):
+            limits.failed(creds.username, address)
             if is_form:
                 return RedirectResponse(f"/login?error=wrong+user+or+password&next={quote(target)}", status_code=303)
             raise HTTPException(status_code=401, detail="wrong user or password")
+        limits.succeeded(creds.username)
         token, csrf = sessions.create(creds.username)
         resp: Response = (RedirectResponse(target, status_code=303) if is_form
                           else JSONResponse(LoginResponse(user=creds.username, csrf_token=csrf,
@@ -155,19 +168,32 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
 
     @app.get("/me", tags=["auth"])
     def me(request: Request) -> dict[str, str]:
-        return {"user": request.scope["state"]["user"]}
-
-    @app.post("/me/password", tags=["auth"])
-    def change_password(request: Request, body: PasswordChange) -> dict[str, str]:
-        """Replace the password (the first-run one-time password especially)."""
         user = request.scope["state"]["user"]
+        return {"user": user, "role": users.role(user) or ""}
+
+    @app.post("/me/password", tags=["auth"],
+              responses={403: {"description": "wrong current password"}, 429: {"description": "too many tries"}})
+    def change_password(request: Request, body: PasswordChange) -> dict[str, str]:
+        """Replace the password (the first-run one-time password especially); every other login
+        of this account ends."""
+        user = request.scope["state"]["user"]
+        address = request.client.host if request.client else "?"
+        wait = limits.retry_after_s(user, address)
+        if wait is not None:
+            raise HTTPException(status_code=429, detail=f"too many wrong passwords; try again in {math.ceil(wait[1])} s",
+                                headers={"Retry-After": str(math.ceil(wait[1]))})
         if not users.verify(user, body.current):
+            limits.failed(user, address)
             raise HTTPException(status_code=403, detail="current: wrong password")
         try:
             users.set_password(user, body.new)
         except UserError as exc:
-            raise HTTPException(status_code=422, detail=str(exc)) from None
-        return {"detail": "password changed"}
+            raise HTTPException(status_code=422, detail=f"new: {exc}") from None
+        token = request.cookies.get(SESSION_COOKIE)
+        sessions.renew_key(token)
+        ended = sessions.drop_user(user, keep=token)
+        logger.info("password of %s changed; %d other login(s) ended", user, ended)
+        return {"detail": f"password changed; {ended} other login(s) ended"}
 
     @app.get("/state", response_model=StateOut, tags=["live"])
     def state() -> StateOut:
@@ -180,9 +206,11 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
         return RedirectResponse("/dashboard/", status_code=303)
 
     app.include_router(routes.router)
+    app.include_router(admin.router)
     app.state.dropped_messages = proxy.dropped_messages()
     app.state.refused_websockets = RefusalLog("web")
     if upstream is not None:
-        proxy.mount_dashboard(app, upstream=upstream, dropped=app.state.dropped_messages)
+        proxy.mount_dashboard(app, upstream=upstream, dropped=app.state.dropped_messages,
+                              login_alive=lambda token: sessions.get(token) is not None)
     app.add_middleware(AuthGate, sessions=sessions, refusals=app.state.refused_websockets)
     return app

@@ -29,7 +29,6 @@ CSRF_COOKIE = "gt_csrf"
 CSRF_HEADER = b"x-csrf-token"
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 PUBLIC_PATHS = frozenset({"/login", "/health"})
-MAX_TRACKED_NAMES = 10_000
 
 Scope = dict[str, Any]
 ASGIApp = Callable[[Scope, Callable[..., Awaitable[Any]], Callable[..., Awaitable[Any]]], Awaitable[None]]
@@ -40,61 +39,70 @@ class LoginSession:
     user: str
     csrf: str
     expires_s: float
+    key: str | None = None
 
 
 class SessionManager:
-    """Server-side login sessions with an idle timeout, plus a simple per-user lockout."""
+    """Server-side login sessions with an idle timeout.
 
-    def __init__(self, *, idle_timeout_s: float = 8 * 3600.0, max_failures: int = 5,
-                 lockout_s: float = 60.0) -> None:
+    With ``login_key`` (``UserDB.login_key``: changes with the account's password, ``None``
+    once the account is gone) a login ends as soon as its account's password changes or the
+    account is removed, whichever process (API or CLI) did it.
+    """
+
+    def __init__(self, *, idle_timeout_s: float = 8 * 3600.0,
+                 login_key: Callable[[str], str | None] | None = None) -> None:
         self.idle_timeout_s = idle_timeout_s
-        self.max_failures = max_failures
-        self.lockout_s = lockout_s
+        self.login_key = login_key
         self._sessions: dict[str, LoginSession] = {}
-        self._failures: dict[str, list[float]] = {}
         self._lock = threading.Lock()
+
+    def _key(self, user: str) -> str | None:
+        return self.login_key(user) if self.login_key is not None else None
 
     def create(self, user: str) -> tuple[str, str]:
         token, csrf = secrets.token_urlsafe(32), secrets.token_urlsafe(32)
+        key = self._key(user)
         now = time.monotonic()
         with self._lock:
             for old in [k for k, s in self._sessions.items() if s.expires_s < now]:
                 del self._sessions[old]
-            self._sessions[token] = LoginSession(user, csrf, time.monotonic() + self.idle_timeout_s)
-            self._failures.pop(user, None)
+            self._sessions[token] = LoginSession(user, csrf, time.monotonic() + self.idle_timeout_s, key)
         return token, csrf
 
-    def get(self, token: str | None) -> LoginSession | None:
+    def get(self, token: str | None, *, touch: bool = True) -> LoginSession | None:
+        """The live login of ``token`` (``touch``: it counts as activity), else ``None``."""
         if not token:
             return None
         now = time.monotonic()
         with self._lock:
             s = self._sessions.get(token)
-            if s is None:
-                return None
-            if s.expires_s < now:
-                del self._sessions[token]
-                return None
+        if s is None:
+            return None
+        if s.expires_s < now or (self.login_key is not None and (s.key is None or self._key(s.user) != s.key)):
+            self.drop(token)
+            return None
+        if touch:
             s.expires_s = now + self.idle_timeout_s
-            return s
+        return s
+
+    def renew_key(self, token: str | None) -> None:
+        """After the account's own password change: this login stays valid."""
+        s = self._sessions.get(token or "")
+        if s is not None:
+            s.key = self._key(s.user)
 
     def drop(self, token: str | None) -> None:
         with self._lock:
             self._sessions.pop(token or "", None)
 
-    def locked_out(self, user: str) -> bool:
-        now = time.monotonic()
+    def drop_user(self, user: str, *, keep: str | None = None) -> int:
+        """End every login of ``user`` but the one with token ``keep``; returns how many ended."""
         with self._lock:
-            recent = [t for t in self._failures.get(user, []) if now - t < self.lockout_s]
-            self._failures[user] = recent
-            return len(recent) >= self.max_failures
-
-    def record_failure(self, user: str) -> None:
-        with self._lock:
-            if len(self._failures) > MAX_TRACKED_NAMES:  # random names must not grow memory without bound
-                now = time.monotonic()
-                self._failures = {k: v for k, v in self._failures.items() if v and now - v[-1] < self.lockout_s}
-            self._failures.setdefault(user, []).append(time.monotonic())
+            gone = [k for k, s in self._sessions.items() if s.user == user and k != keep]
+            for k in gone:
+                del self._sessions[k]
+        return len(gone)
 
 
 def _cookies(scope: Scope) -> dict[str, str]:
@@ -164,7 +172,7 @@ class AuthGate:
                                           "CSRF token missing or wrong: send the gt_csrf cookie's value "
                                           "in the X-CSRF-Token header")
                     return
-        scope.setdefault("state", {})["user"] = session.user
+        scope.setdefault("state", {}).update(user=session.user, login=_cookies(scope).get(SESSION_COOKIE))
         await self.app(scope, receive, send)
 
     @staticmethod

@@ -32,7 +32,7 @@ class LoginResponse(_Strict):
 
 class PasswordChange(_Strict):
     current: str = Field(min_length=1, max_length=1024)
-    new: str = Field(min_length=10, max_length=1024, description="At least 10 characters.")
+    new: str = Field(min_length=12, max_length=1024, description="At least 12 characters, not the user name.")
 
 
 class HealthResponse(_Strict):
@@ -123,6 +123,31 @@ class StateOut(_Strict):
     map_target: str | None = None
     health: dict[str, dict[str, Any]] = Field(default_factory=dict)
     objects: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class UserOut(_Strict):
+    name: str
+    role: Literal["therapist", "admin"]
+    one_time: bool = Field(description="Still on a one-time password (first login or an admin's reset).")
+    created_s: float = Field(description="Unix time the account was made.")
+
+
+class UserCreate(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{2,64}$", description="Account name.")
+    role: Literal["therapist", "admin"] = "therapist"
+    password: str | None = Field(default=None, min_length=12, max_length=1024,
+                                 description="At least 12 characters, not the name; omitted: a one-time password "
+                                 "is made and returned once.")
+
+
+class RoleChange(_Strict):
+    role: Literal["therapist", "admin"]
+
+
+class OneTimePassword(_Strict):
+    name: str
+    one_time_password: str | None = Field(description="Shown once; the account must change it after logging in.")
+    logins_ended: int = 0
 
 
 @dataclass(slots=True)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from typing import Callable
 
 import httpx
 import msgspec
@@ -56,9 +57,13 @@ def dropped_messages() -> RefusalLog:
     return RefusalLog("dashboard proxy", verb="dropped")
 
 
-def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog,
-                    path: str = DASHBOARD_PATH) -> None:
-    """Add the proxy routes for the viser server of ``upstream`` under ``path``."""
+def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog, login_alive: Callable[[str], bool],
+                    path: str = DASHBOARD_PATH, recheck_s: float = 1.0) -> None:
+    """Add the proxy routes for the viser server of ``upstream`` under ``path``.
+
+    A bridged WebSocket ends within ``recheck_s`` of its login ending (logout, password change,
+    account removed): ``login_alive(token)`` is asked that often.
+    """
     upstream_http = f"http://{upstream.host}:{upstream.port}"
     upstream_ws = f"ws://{upstream.host}:{upstream.port}"
 
@@ -113,7 +118,14 @@ def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog,
                     else:
                         dropped.refuse(peer, kind, "a client message")
 
-            tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+            async def watch() -> None:  # the login behind this socket may end while it is open
+                token = websocket.scope.get("state", {}).get("login") or ""
+                while login_alive(token):
+                    await asyncio.sleep(recheck_s)
+                logger.info("dashboard WebSocket of %s closed: the login ended",
+                            websocket.scope.get("state", {}).get("user"))
+
+            tasks = [asyncio.create_task(down()), asyncio.create_task(up()), asyncio.create_task(watch())]
             try:
                 done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
                 for t in pending:

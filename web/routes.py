@@ -12,10 +12,11 @@ import logging
 import time
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, HTTPException, Path, Query, Request
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request
 from fastapi.responses import HTMLResponse, Response
 
 from gazetable.core.types import Marker
+from gazetable.web.admin import ADMIN_TAG, require_admin
 from gazetable.web.models import (CalibrationStatus, ChildCreate, ChildOut, EraseRequest, EraseResponse, MarkerIn,
                                   MarkerOut, ObjectLabel, ObjectOut, SessionDetail, SessionOut, SessionStart)
 from gazetable.web.storeview import StoreView, StoreViewError
@@ -51,9 +52,10 @@ def create_child(request: Request, body: ChildCreate) -> ChildOut:
     return ChildOut.model_validate(_call(_view(request).create_child, body.code, note=body.note))
 
 
-@router.post("/children/{code}/erase", response_model=EraseResponse, tags=["children"])
+@router.post("/children/{code}/erase", response_model=EraseResponse, tags=["children", ADMIN_TAG],
+             dependencies=[Depends(require_admin)], responses={403: {"description": "admin role needed"}})
 def erase_child(request: Request, code: str, body: EraseRequest) -> EraseResponse:
-    """Remove every row and file of one child. ``confirm`` must repeat the code."""
+    """Remove every row and file of one child (admins only). ``confirm`` must repeat the code."""
     if body.confirm != code:
         raise HTTPException(status_code=422, detail=f"confirm: must equal the child's code {code!r} to erase")
     erased = _call(_view(request).erase_child, code)

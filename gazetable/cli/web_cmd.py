@@ -1,18 +1,20 @@
 """Web-side commands and the web server's start-up for the composition root.
 
-``gazetable user add NAME``, ``gazetable child erase CODE``, ``gazetable report SESSION --out F``;
+``gazetable user add|list|role|remove|reset``, ``gazetable child erase CODE``,
+``gazetable report SESSION --out F``;
 ``make_dashboard`` and ``start_web`` run the viser dashboard and uvicorn (in a thread) next to
 the daemon's pipeline. Bound to 127.0.0.1 unless the config says otherwise.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
 import threading
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Optional
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Optional
 
 import typer
 
@@ -21,7 +23,7 @@ from gazetable.service.config import ConfigError, load_config, tls_problem
 from gazetable.service.store import StoreError, open_store
 from gazetable.web.models import Controls
 from gazetable.web.storeview import StoreView, StoreViewError
-from gazetable.web.users import UserDB, UserError, ensure_first_account
+from gazetable.web.users import UserDB, UserError, ensure_first_account, new_password
 
 if TYPE_CHECKING:  # viser, matplotlib and uvicorn load only for the commands that use them
     from gazetable.web.dashboard import Dashboard
@@ -32,7 +34,7 @@ logger = logging.getLogger(__name__)
 USERS_DB = "users.db"
 RECORDINGS_DIR = "recordings"
 
-user_app = typer.Typer(help="Therapist accounts.", no_args_is_help=True)
+user_app = typer.Typer(help="Accounts and their roles (therapist, admin).", no_args_is_help=True)
 child_app = typer.Typer(help="Children (pseudonymous codes).", no_args_is_help=True)
 ConfigOpt = typer.Option(None, "--config", "-c", help="Service config (TOML); default: the embedded one.")
 
@@ -45,24 +47,71 @@ def _data_dir(config: Optional[Path]) -> Path:
         raise typer.Exit(2) from None
 
 
-@user_app.command("add")
-def user_add(name: str = typer.Argument(..., help="Account name (2-64 letters, digits, '_', '.', '-')."),
-             config: Optional[Path] = ConfigOpt,
-             password_stdin: bool = typer.Option(False, "--password-stdin", help="Read the password from stdin.")) -> None:
-    """Create a therapist account (the password is asked twice, or read from stdin)."""
-    if password_stdin:
-        password = sys.stdin.readline().rstrip("\n")
-    else:
-        password = typer.prompt("Password", hide_input=True, confirmation_prompt=True)
-    db = UserDB(_data_dir(config) / USERS_DB)
+@contextlib.contextmanager
+def _user_db(config: Optional[Path]) -> Iterator[UserDB]:
+    """The accounts database; a UserError becomes one line and exit code 1."""
     try:
-        db.add(name, password)
+        db = UserDB(_data_dir(config) / USERS_DB)
+    except UserError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    try:
+        yield db
     except UserError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     finally:
         db.close()
-    typer.echo(f"account {name!r} created")
+
+
+@user_app.command("add")
+def user_add(name: str = typer.Argument(..., help="Account name (2-64 letters, digits, '_', '.', '-')."),
+             config: Optional[Path] = ConfigOpt,
+             role: str = typer.Option("therapist", "--role", help="therapist or admin."),
+             password_stdin: bool = typer.Option(False, "--password-stdin", help="Read the password from stdin.")) -> None:
+    """Create an account (the password is asked twice, or read from stdin)."""
+    if password_stdin:
+        password = sys.stdin.readline().rstrip("\n")
+    else:
+        password = typer.prompt("Password", hide_input=True, confirmation_prompt=True)
+    with _user_db(config) as db:
+        db.add(name, password, role=role)
+    typer.echo(f"account {name!r} ({role}) created")
+
+
+@user_app.command("list")
+def user_list(config: Optional[Path] = ConfigOpt) -> None:
+    """Every account with its role (and whether it still has a one-time password)."""
+    with _user_db(config) as db:
+        for u in db.list():
+            typer.echo(f"{u.name}\t{u.role}" + ("\tone-time password" if u.one_time else ""))
+
+
+@user_app.command("role")
+def user_role(name: str = typer.Argument(..., help="Account name."),
+              role: str = typer.Argument(..., help="therapist or admin."),
+              config: Optional[Path] = ConfigOpt) -> None:
+    """Make an account a therapist or an admin (the last admin stays one)."""
+    with _user_db(config) as db:
+        db.set_role(name, role)
+    typer.echo(f"account {name!r} is now {role}")
+
+
+@user_app.command("remove")
+def user_remove(name: str = typer.Argument(..., help="Account name."), config: Optional[Path] = ConfigOpt) -> None:
+    """Delete an account (not the last admin); a running service ends its logins at their next request."""
+    with _user_db(config) as db:
+        db.remove(name)
+    typer.echo(f"account {name!r} removed")
+
+
+@user_app.command("reset")
+def user_reset(name: str = typer.Argument(..., help="Account name."), config: Optional[Path] = ConfigOpt) -> None:
+    """Give an account a new one-time password (printed once); its logins end."""
+    password = new_password()
+    with _user_db(config) as db:
+        db.set_password(name, password, one_time=True)
+    typer.echo(f"account {name!r}: one-time password {password} (change it after logging in)")
 
 
 @child_app.command("erase")
@@ -219,7 +268,7 @@ def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict
     url = f"{scheme}://{host}:{bound}/"
     password = ensure_first_account(users)
     if password is not None:
-        announce(f"gazetable: first run: log in at {url} as 'therapist' with one-time password {password}")
+        announce(f"gazetable: first run: log in at {url} as 'therapist' (admin) with one-time password {password}")
     else:
         announce(f"gazetable: dashboard and API at {url}")
 

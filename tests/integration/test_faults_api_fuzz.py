@@ -3,8 +3,9 @@
 The server is the product's own wiring (``gazetable.cli.run_cmd.start_web``) in front of a real
 daemon replaying a small recorded session into a real store, so session start/stop, markers and
 labels reach the daemon's hooks as in the service. The fuzzer sends the session cookie and the
-CSRF token, so its requests get past the login and exercise the handlers; ``/logout`` and
-``/me/password`` are left out because they would end that login and turn the rest into 401s.
+CSRF token, so its requests get past the login and exercise the handlers (as an admin, so the
+admin routes too); ``/logout``, ``/me/password`` and an account's password reset or removal are
+left out because they could end that login and turn the rest into 401s.
 """
 
 from __future__ import annotations
@@ -30,7 +31,8 @@ from tests.procs import free_port
 
 USER, PASSWORD = "fuzzer", "fuzz-password-123"
 EXAMPLES_PER_OPERATION = 60  # 17 operations x 60 examples: well under a minute on this machine
-SKIP = {("POST", "/logout"), ("POST", "/me/password")}
+SKIP = {("POST", "/logout"), ("POST", "/me/password"), ("POST", "/users/{name}/password"),
+        ("DELETE", "/users/{name}")}
 
 
 def small_session(path: Path, *, duration_s: float = 2.0) -> Path:
@@ -46,7 +48,7 @@ def api(tmp_path_factory):
     data = root / "data"
     data.mkdir()
     users = UserDB(data / USERS_DB)
-    users.add(USER, PASSWORD)  # not one-time: no forced password change before the API opens up
+    users.add(USER, PASSWORD, role="admin")  # not one-time: no forced password change before the API opens up
     users.close()
     cfg = replay_config(Config(data_dir=data, web=WebConfig(port=free_port())), small_session(root / "s"), loop=True)
     store = open_store(data)

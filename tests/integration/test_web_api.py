@@ -78,7 +78,7 @@ def test_login_gives_must_change_and_password_change_works(server):
         r = c.post("/me/password", json={"current": "wrong-one", "new": "a-new-password-1"},
                    headers={"X-CSRF-Token": csrf})
         assert r.status_code == 403
-        assert c.get("/me").json() == {"user": "therapist"}
+        assert c.get("/me").json() == {"user": "therapist", "role": "admin"}
 
 
 def test_csrf_enforced(server):

@@ -36,7 +36,7 @@ def test_user_add_then_login_works(cfg):
                            input="a long password\n")
     assert r.exit_code == 1 and "already exists" in r.output
     r = CliRunner().invoke(app, ["user", "add", "bob", "--config", str(path), "--password-stdin"], input="short\n")
-    assert r.exit_code == 1 and "at least 10" in r.output
+    assert r.exit_code == 1 and "at least 12" in r.output
 
 
 def test_child_erase_needs_confirmation_and_spares_others(cfg):

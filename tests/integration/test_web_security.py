@@ -244,3 +244,90 @@ def test_page_of_another_origin_in_chromium_receives_nothing_and_presses_nothing
         assert [s["state"] for s in _sessions_of(c, "XO1")] == ["finished"], "the page started a session"
     said = demo.out.text()[mark:]
     assert "web: refused a WebSocket to /dashboard from 127.0.0.1 (cross-origin)" in said, said  # cookie sent
+
+
+ANA = ("ana", "ana's own long password")
+
+
+@pytest.fixture(scope="module")
+def ana(demo) -> tuple[str, str]:
+    """A therapist account, made by the first-run admin through the API."""
+    with _login(demo) as admin:
+        r = admin.post("/users", json={"name": ANA[0], "password": ANA[1]})
+        assert r.status_code == 201, r.text
+        assert r.json()["one_time_password"] is None
+        assert admin.post("/users", json={"name": ANA[0]}).status_code == 409
+    return ANA
+
+
+def test_every_admin_route_refuses_a_therapist_and_admits_an_admin(demo, ana):
+    from tests.netprobe import NEVER_SWEPT, call_with_dummies, operations
+
+    with _login(demo) as admin, _login(demo, *ana) as therapist:
+        assert therapist.get("/me").json() == {"user": "ana", "role": "therapist"}
+        ops = [op for op in operations(admin.get("/openapi.json").json()) if op[:2] not in NEVER_SWEPT]
+        admin_ops = {(m, p) for m, p, tags in ops if "admin" in tags}
+        assert {("POST", "/children/{code}/erase"), ("GET", "/users"), ("POST", "/users"),
+                ("PUT", "/users/{name}/role"), ("POST", "/users/{name}/password"), ("DELETE", "/users/{name}"),
+                ("GET", "/export")} <= admin_ops
+        refused = {}
+        for method, path, _ in ops:
+            r = call_with_dummies(therapist, method, path)
+            refused[(method, path)] = r.status_code == 403 and "admin role needed" in r.json().get("detail", "")
+            if (method, path) in admin_ops:
+                assert r.json()["detail"] == "admin role needed ('ana' is a therapist)", (method, path, r.text)
+            ra = call_with_dummies(admin, method, path)
+            assert ra.status_code != 403, (method, path, ra.text)
+        assert {k for k, v in refused.items() if v} == admin_ops  # no more, no fewer
+        assert therapist.get("/me").status_code == 200  # the sweep left the therapist logged in
+
+
+def test_password_change_ends_the_other_logins_and_their_dashboard(demo, ana):
+    with _login(demo, *ana) as here, _login(demo, *ana) as there:
+        cookie = there.cookies["gt_session"]
+
+        async def change_while_open() -> float:
+            ws_url = demo.url.replace("http://", "ws://") + "dashboard"
+            async with websockets.connect(ws_url, subprotocols=[VISER_SUBPROTOCOL], max_size=None,
+                                          additional_headers={"Cookie": f"gt_session={cookie}"}) as ws:
+                await ws.send(camera_message())
+                await asyncio.wait_for(ws.recv(), 10.0)
+                r = await asyncio.to_thread(here.post, "/me/password", json={"current": ana[1], "new": "ana"})
+                assert r.status_code == 422, r.text  # too short
+                r = await asyncio.to_thread(here.post, "/me/password",
+                                            json={"current": ana[1], "new": "Ana" + " " * 9})
+                assert r.status_code == 422 and "must not be the user name" in r.json()["detail"], r.text
+                r = await asyncio.to_thread(here.post, "/me/password", json={"current": ana[1], "new": ana[1] + "!"})
+                assert r.status_code == 200, r.text
+                assert int(re.search(r"(\d+) other login", r.json()["detail"]).group(1)) >= 1  # `there` at least
+                t0 = time.monotonic()
+                with pytest.raises(websockets.exceptions.ConnectionClosed):
+                    while True:  # recheck every 1 s; 3 s is the 3x margin
+                        await asyncio.wait_for(ws.recv(), 3.0)
+                return time.monotonic() - t0
+
+        closed_after_s = asyncio.run(change_while_open())
+        assert closed_after_s < 3.0
+        assert there.get("/me").status_code == 401
+        assert here.get("/me").json()["user"] == "ana"  # the login that changed it stays
+        r = here.post("/me/password", json={"current": ana[1] + "!", "new": ana[1]})
+        assert r.status_code == 200, r.text
+
+
+def test_a_burst_from_one_address_is_slowed_and_the_right_password_still_works(demo, ana):
+    """Last in this module: it leaves 127.0.0.1 with failed logins on record."""
+    statuses = []
+    with httpx.Client(base_url=demo.url, timeout=10.0) as c:
+        for i in range(12):  # X-Forwarded-For is not trusted without behind_proxy: one address throughout
+            r = c.post("/login", json={"username": f"guess{i}", "password": "wrong password!"},
+                       headers={"X-Forwarded-For": f"10.1.1.{i}"})
+            statuses.append(r.status_code)
+        assert statuses == [401] * 10 + [429, 429], statuses
+        retry_s = int(r.headers["retry-after"])
+        assert 1 <= retry_s <= 2 and "from this address" in r.json()["detail"]
+        assert c.post("/login", json={"username": ana[0], "password": ana[1]}).status_code == 429
+        time.sleep(retry_s)
+        r = c.post("/login", json={"username": ana[0], "password": ana[1]})
+        assert r.status_code == 200, r.text
+    demo.out.wait_for("login: 10 failed logins from 127.0.0.1 within 300 s (10 user name(s))")
+    assert demo.out.text().count("login: refused a login as") == 1  # once per address and reason

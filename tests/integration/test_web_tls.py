@@ -85,3 +85,27 @@ def test_config_check_refuses_clear_text_off_loopback(tmp_path, cert_files):
     assert code == 1 and "'nginx' is not an IP address" in out, out
     code, out = _check(tmp_path, 'host = "::1"\n')
     assert code == 0, out
+
+
+@pytest.mark.parametrize("trusted,slowed", [(["127.0.0.1"], False), (["10.0.0.2"], True)])
+def test_forwarded_for_counts_only_from_the_trusted_proxy(tmp_path, trusted, slowed):
+    store = open_store(tmp_path / "data")
+    cfg = types.SimpleNamespace(data_dir=tmp_path / "data",
+                                web=WebConfig(behind_proxy=True, trusted_proxies=trusted))
+    lines: list[str] = []
+    url, stop = start_web(cfg, store, lambda: {}, default_rig(), port=0, announce=lines.append)
+    try:
+        with httpx.Client(base_url=url, timeout=10.0) as c:
+            codes = [c.post("/login", json={"username": f"guess{i}", "password": "wrong password!"},
+                            headers={"X-Forwarded-For": f"192.0.2.{i}"}).status_code for i in range(11)]
+            # 10 failures from one address are free, the 11th waits: distinct forwarded addresses
+            # are distinct clients only when the proxy they came through is trusted.
+            assert codes == [401] * 10 + [429 if slowed else 401], codes
+            if not slowed:  # behind the proxy the cookies are Secure (it serves HTTPS)
+                password = re.search(r"one-time password (\S+)", lines[0]).group(1)
+                r = c.post("/login", json={"username": "therapist", "password": password},
+                           headers={"X-Forwarded-For": "192.0.2.200", "X-Forwarded-Proto": "https"})
+                assert r.status_code == 200 and all("; Secure" in h for h in r.headers.get_list("set-cookie"))
+    finally:
+        stop()
+        store.close()
