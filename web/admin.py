@@ -1,4 +1,4 @@
-"""Admin-only routes: accounts, the export of everything; and the role check every admin route uses.
+"""Admin-only routes: accounts, the export of everything, the audit log; the role check they use.
 
 A therapist (or anyone whose account is gone) calling one gets 403 naming the role needed.
 Every admin route carries the ``admin`` tag, so the OpenAPI document lists exactly them (the
@@ -7,14 +7,17 @@ tests and bench/security.py call each as a therapist).
 
 from __future__ import annotations
 
+import html
 import json
 import logging
 from collections.abc import Iterator
+from typing import Any
 
-from fastapi import APIRouter, Depends, HTTPException, Request
-from fastapi.responses import StreamingResponse
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi.responses import HTMLResponse, StreamingResponse
 
-from gazetable.web.models import OneTimePassword, RoleChange, UserCreate, UserOut
+from gazetable.service.store.audit import parse_since
+from gazetable.web.models import AuditRow, OneTimePassword, RoleChange, UserCreate, UserOut
 from gazetable.web.storeview import StoreView
 from gazetable.web.users import UserDB, UserError, new_password
 
@@ -41,6 +44,12 @@ def _users(request: Request) -> UserDB:
     return request.app.state.users
 
 
+def _audit_account(request: Request, detail: str) -> None:
+    who = request.scope["state"]["user"]
+    request.app.state.view.store.add_audit(who=who, action="account_changed", detail=detail)
+    logger.info("%s by %s", detail, who)
+
+
 def _user_error(exc: UserError) -> HTTPException:
     text = str(exc)
     return HTTPException(status_code=404 if text.startswith("no user") else
@@ -61,7 +70,7 @@ def add_user(request: Request, body: UserCreate) -> OneTimePassword:
         _users(request).add(body.name, password, role=body.role, one_time=body.password is None)
     except UserError as exc:
         raise _user_error(exc) from None
-    logger.info("account %s (%s) created by %s", body.name, body.role, request.scope["state"]["user"])
+    _audit_account(request, f"account {body.name} ({body.role}) created")
     return OneTimePassword(name=body.name, one_time_password=None if body.password else password)
 
 
@@ -71,7 +80,7 @@ def set_role(request: Request, name: str, body: RoleChange) -> UserOut:
         _users(request).set_role(name, body.role)
     except UserError as exc:
         raise _user_error(exc) from None
-    logger.info("account %s made %s by %s", name, body.role, request.scope["state"]["user"])
+    _audit_account(request, f"account {name} made {body.role}")
     return next(UserOut(name=u.name, role=u.role, one_time=u.one_time, created_s=u.created_s)  # type: ignore[arg-type]
                 for u in _users(request).list() if u.name == name)
 
@@ -85,7 +94,7 @@ def reset_password(request: Request, name: str) -> OneTimePassword:
     except UserError as exc:
         raise _user_error(exc) from None
     ended = request.app.state.sessions.drop_user(name)
-    logger.info("password of %s reset by %s; %d login(s) ended", name, request.scope["state"]["user"], ended)
+    _audit_account(request, f"password of {name} reset; {ended} login(s) ended")
     return OneTimePassword(name=name, one_time_password=password, logins_ended=ended)
 
 
@@ -97,7 +106,7 @@ def remove_user(request: Request, name: str) -> OneTimePassword:
     except UserError as exc:
         raise _user_error(exc) from None
     ended = request.app.state.sessions.drop_user(name)
-    logger.info("account %s removed by %s; %d login(s) ended", name, request.scope["state"]["user"], ended)
+    _audit_account(request, f"account {name} removed; {ended} login(s) ended")
     return OneTimePassword(name=name, one_time_password=None, logins_ended=ended)
 
 
@@ -113,5 +122,56 @@ def export_all_chunks(view: StoreView) -> Iterator[str]:
 def export_all(request: Request) -> StreamingResponse:
     """Every child and session (gaze, attention, episodes, markers, cues, labels) as JSON."""
     view: StoreView = request.app.state.view
+    view.store.add_audit(who=request.scope["state"]["user"], action="exported_all",
+                         detail=f"{len(view.list_children())} children, {len(view.list_sessions())} sessions")
     return StreamingResponse(export_all_chunks(view), media_type="application/json",
                              headers={"content-disposition": 'attachment; filename="gazetable_export.json"'})
+
+
+@router.get("/admin/security", response_model=dict[str, dict[str, int]])
+def security_counts(request: Request) -> dict[str, dict[str, int]]:
+    """Refused connections, dropped dashboard messages and refused logins since start, by reason."""
+    return {what: dict(log.counts) for what, log in request.app.state.refusal_logs.items()}
+
+
+def _audit_rows(request: Request, child: str | None, since: str | None, limit: int) -> list[dict[str, Any]]:
+    try:
+        since_s = parse_since(since) if since else None
+    except ValueError as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+    return request.app.state.view.store.audit_log(child_code=child or None, since_s=since_s, limit=limit)
+
+
+@router.get("/audit", response_model=list[AuditRow])
+def audit_log(request: Request, child: str | None = Query(default=None, max_length=32, description="Child code."),
+              since: str | None = Query(default=None, max_length=40, description="YYYY-MM-DD or ISO date-time."),
+              limit: int = Query(default=1000, ge=1, le=100_000, description="The newest this many rows.")
+              ) -> list[AuditRow]:
+    """Who viewed, exported, erased or calibrated what, and when (oldest first)."""
+    return [AuditRow.model_validate(r) for r in _audit_rows(request, child, since, limit)]
+
+
+_AUDIT_PAGE = """<!doctype html><html><head><meta charset="utf-8"><title>gazetable audit log</title>
+<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}td,th{{border:1px solid #ccc;
+padding:.2em .5em;text-align:left}}.err{{color:#b00}}</style></head><body><h1>Audit log</h1>
+<form method="get" action="/admin/audit"><label>Child <input name="child" value="{child}"></label>
+<label>Since <input name="since" value="{since}" placeholder="YYYY-MM-DD"></label>
+<button type="submit">Show</button></form><p class="err">{error}</p><p>{count} row(s), newest {limit} at most.</p>
+<table id="audit"><tr><th>when</th><th>who</th><th>what</th><th>child</th><th>session</th><th>detail</th></tr>
+{rows}</table></body></html>"""
+
+
+@router.get("/admin/audit", response_class=HTMLResponse)
+def audit_page(request: Request, child: str = Query(default="", max_length=32),
+               since: str = Query(default="", max_length=40)) -> HTMLResponse:
+    """The audit log as a page, filtered by child code and start date."""
+    error, found = "", []
+    try:
+        found = _audit_rows(request, child, since, 1000)
+    except HTTPException as exc:
+        error = str(exc.detail)
+    cells = ("at", "who", "action", "child_code", "session_id", "detail")
+    rows = "\n".join("<tr>" + "".join(f"<td>{html.escape('' if r[c] is None else str(r[c]))}</td>" for c in cells)
+                     + "</tr>" for r in found)
+    return HTMLResponse(_AUDIT_PAGE.format(child=html.escape(child), since=html.escape(since),
+                                           error=html.escape(error), count=len(found), limit=1000, rows=rows))

@@ -207,10 +207,14 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
 
     app.include_router(routes.router)
     app.include_router(admin.router)
-    app.state.dropped_messages = proxy.dropped_messages()
-    app.state.refused_websockets = RefusalLog("web")
+    dropped, refused_ws = proxy.dropped_messages(), RefusalLog("web")
+    # Every refusal count by where it happened (the admin's GET /admin/security reads them).
+    app.state.refusal_logs = {log.what: log for log in (refused_ws, dropped, limits.refused)}
+    if upstream is not None and upstream.refused is not None:
+        app.state.refusal_logs[upstream.refused.what] = upstream.refused
+    app.state.viewers = proxy.Viewers()
     if upstream is not None:
-        proxy.mount_dashboard(app, upstream=upstream, dropped=app.state.dropped_messages,
+        proxy.mount_dashboard(app, upstream=upstream, dropped=dropped, viewers=app.state.viewers,
                               login_alive=lambda token: sessions.get(token) is not None)
-    app.add_middleware(AuthGate, sessions=sessions, refusals=app.state.refused_websockets)
+    app.add_middleware(AuthGate, sessions=sessions, refusals=refused_ws)
     return app

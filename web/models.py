@@ -150,6 +150,17 @@ class OneTimePassword(_Strict):
     logins_ended: int = 0
 
 
+class AuditRow(_Strict):
+    id: int
+    at: str = Field(description="Local time with UTC offset.")
+    who: str = Field(description="Account name, or local:<os user> for a command on the table PC.")
+    action: str = Field(description="viewed_session, viewed_report, exported, exported_all, erased, calibrated, "
+                        "account_changed.")
+    child_code: str | None = None
+    session_id: int | None = None
+    detail: str = ""
+
+
 @dataclass(slots=True)
 class Controls:
     """Hooks into the running pipeline, shared by the API and the dashboard's panels.

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import threading
+from collections import Counter
 from typing import Callable
 
 import httpx
@@ -52,13 +54,38 @@ def message_type(frame: bytes | str) -> str:
     return kind if isinstance(kind, str) else "frame without a type"
 
 
+class Viewers:
+    """Who has the dashboard open now (account names, one count per bridged WebSocket).
+
+    viser does not say which browser pressed a button, so the dashboard's replay writes its
+    audit row in the name of everyone who has it open at that moment."""
+
+    def __init__(self) -> None:
+        self._open: Counter[str] = Counter()
+        self._lock = threading.Lock()
+
+    def opened(self, user: str) -> None:
+        with self._lock:
+            self._open[user] += 1
+
+    def closed(self, user: str) -> None:
+        with self._lock:
+            self._open[user] -= 1
+            if self._open[user] <= 0:
+                del self._open[user]
+
+    def names(self) -> list[str]:
+        with self._lock:
+            return sorted(self._open)
+
+
 def dropped_messages() -> RefusalLog:
     """Where the bridge counts the client messages it does not pass (by message type)."""
     return RefusalLog("dashboard proxy", verb="dropped")
 
 
 def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog, login_alive: Callable[[str], bool],
-                    path: str = DASHBOARD_PATH, recheck_s: float = 1.0) -> None:
+                    viewers: Viewers, path: str = DASHBOARD_PATH, recheck_s: float = 1.0) -> None:
     """Add the proxy routes for the viser server of ``upstream`` under ``path``.
 
     A bridged WebSocket ends within ``recheck_s`` of its login ending (logout, password change,
@@ -94,6 +121,7 @@ def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog, lo
             await websocket.close(code=1011)
             return
         peer = websocket.client.host if websocket.client else "?"
+        user = str(websocket.scope.get("state", {}).get("user"))
         async with viser_ws:
             await websocket.accept(subprotocol=viser_ws.subprotocol)
 
@@ -122,9 +150,9 @@ def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog, lo
                 token = websocket.scope.get("state", {}).get("login") or ""
                 while login_alive(token):
                     await asyncio.sleep(recheck_s)
-                logger.info("dashboard WebSocket of %s closed: the login ended",
-                            websocket.scope.get("state", {}).get("user"))
+                logger.info("dashboard WebSocket of %s closed: the login ended", user)
 
+            viewers.opened(user)
             tasks = [asyncio.create_task(down()), asyncio.create_task(up()), asyncio.create_task(watch())]
             try:
                 done, pending = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
@@ -136,6 +164,7 @@ def mount_dashboard(app: FastAPI, *, upstream: Upstream, dropped: RefusalLog, lo
                                                                  websockets.exceptions.ConnectionClosed)):
                         logger.warning("dashboard WebSocket bridge ended: %r", exc)
             finally:
+                viewers.closed(user)
                 try:
                     await websocket.close()
                 except (RuntimeError, WebSocketDisconnect):  # already closed by the browser

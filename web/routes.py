@@ -33,6 +33,10 @@ def _view(request: Request) -> StoreView:
     return request.app.state.view
 
 
+def _who(request: Request) -> str:
+    return str(request.scope["state"]["user"])
+
+
 def _call(fn: Any, *args: Any, **kwargs: Any) -> Any:
     """Turn the view's 'not found' / 'conflict' errors into HTTP answers with their message."""
     try:
@@ -58,8 +62,8 @@ def erase_child(request: Request, code: str, body: EraseRequest) -> EraseRespons
     """Remove every row and file of one child (admins only). ``confirm`` must repeat the code."""
     if body.confirm != code:
         raise HTTPException(status_code=422, detail=f"confirm: must equal the child's code {code!r} to erase")
-    erased = _call(_view(request).erase_child, code)
-    logger.info("child %s erased by %s: %s", code, request.scope["state"].get("user"), erased)
+    erased = _call(_view(request).erase_child, code, who=_who(request))
+    logger.info("child %s erased by %s: %s", code, _who(request), erased)
     return EraseResponse(code=code, erased=erased)
 
 
@@ -91,7 +95,10 @@ def stop_session(request: Request, session_id: SessionId) -> SessionOut:
 
 @router.get("/sessions/{session_id}", response_model=SessionDetail, tags=["sessions"])
 def session_detail(request: Request, session_id: SessionId) -> SessionDetail:
-    return SessionDetail.model_validate(_call(_view(request).session_detail, session_id))
+    """A session's counts, episodes and markers (the view is in the audit log)."""
+    out = SessionDetail.model_validate(_call(_view(request).session_detail, session_id))
+    _view(request).audit(_who(request), "viewed_session", session_id=session_id, child_code=out.child_code)
+    return out
 
 
 @router.post("/sessions/{session_id}/markers", response_model=MarkerOut, status_code=201, tags=["markers"])
@@ -149,14 +156,23 @@ def session_report(request: Request, session_id: SessionId) -> HTMLResponse:
     from gazetable.web.report import render_report
 
     data = _call(_view(request).report_data, session_id)
-    return HTMLResponse(render_report(data))
+    page = HTMLResponse(render_report(data))
+    _view(request).audit(_who(request), "viewed_report", session_id=session_id)
+    return page
 
 
 @router.get("/sessions/{session_id}/export", tags=["reports"])
 def export_session(request: Request, session_id: SessionId,
                    format: Literal["csv", "json", "dream"] = Query(default="csv")) -> Response:
-    """Gaze samples with the attention decision per frame (CSV or JSON), or a DREAM 1.1 document."""
+    """Gaze samples with the attention decision per frame (CSV or JSON), or a DREAM 1.1 document
+    (the export is in the audit log)."""
     view = _view(request)
+    out = _export(request, view, session_id, format)
+    view.audit(_who(request), "exported", session_id=session_id, detail=format)
+    return out
+
+
+def _export(request: Request, view: StoreView, session_id: int, format: str) -> Response:
     if format == "dream":
         from gazetable.drivers.dream import build_dream, dream_transform
 

@@ -80,8 +80,9 @@ class StoreView:
             self.store.set_child_param(code, "note", json.dumps(note))
         return next(c for c in self.list_children() if c["code"] == code)
 
-    def erase_child(self, code: str) -> dict[str, int]:
-        """Every row of the child (the store) and every recording folder of their sessions."""
+    def erase_child(self, code: str, *, who: str) -> dict[str, int]:
+        """Every row of the child (the store) and every recording folder of their sessions; the
+        erasure's audit row (counts only) commits with the rows."""
         if not self._child_exists(code):
             raise StoreViewError(f"no child {code!r} in the store")
         sessions = self.store.list_sessions(child_code=code)
@@ -89,23 +90,28 @@ class StoreView:
         if running:
             raise StoreViewError(f"child {code!r} has session {running[0]} running; stop it before erasing",
                                  status=409)
-        session_ids = [session_out(s)["session_id"] for s in sessions]
-        erased = dict(self.store.erase_child(code))
-        erased["recording_files"] = self._erase_recordings(session_ids)
+        folders = self._recordings([session_out(s)["session_id"] for s in sessions])
+        files = sum(1 for f in folders for p in f.rglob("*") if p.is_file())
+        erased = dict(self.store.erase_child(code, who=who, detail=f"recording files {files}" if files else ""))
+        for folder in folders:
+            shutil.rmtree(folder)
+            logger.info("erased recording %s", folder)
+        erased["recording_files"] = files
         return erased
 
-    def _erase_recordings(self, session_ids: list[int]) -> int:
+    def _recordings(self, session_ids: list[int]) -> list[Path]:
         if self.recordings_dir is None:
-            return 0
-        removed = 0
-        for sid in session_ids:
-            for pattern in RECORDING_NAMES:
-                folder = self.recordings_dir / pattern.format(id=sid)
-                if folder.is_dir():
-                    removed += sum(1 for p in folder.rglob("*") if p.is_file())
-                    shutil.rmtree(folder)
-                    logger.info("erased recording %s", folder)
-        return removed
+            return []
+        return [self.recordings_dir / pattern.format(id=sid) for sid in session_ids for pattern in RECORDING_NAMES
+                if (self.recordings_dir / pattern.format(id=sid)).is_dir()]
+
+    def audit(self, who: str, action: str, *, session_id: int | None = None, child_code: str | None = None,
+              detail: str = "") -> None:
+        """An access to a child's data, in the store's audit log (the session's child when not given)."""
+        if child_code is None and session_id is not None:
+            row = self.store.session(session_id)
+            child_code = row.get("child_code") if row else None
+        self.store.add_audit(who=who, action=action, child_code=child_code, session_id=session_id, detail=detail)
 
     # -- sessions ------------------------------------------------------------------------------
     def list_sessions(self, *, child_code: str | None = None) -> list[dict[str, Any]]:

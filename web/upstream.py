@@ -9,16 +9,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from gazetable.web.refusals import RefusalLog
+
 UPSTREAM_HEADER = "x-gazetable-upstream"
 
 
 @dataclass(frozen=True, slots=True)
 class Upstream:
-    """The viser server on ``host:port``, reachable with ``secret`` (never shown or logged)."""
+    """The viser server on ``host:port``, reachable with ``secret`` (never shown or logged);
+    ``refused`` counts what its port turned away."""
 
     port: int
     secret: str = field(repr=False)
     host: str = "127.0.0.1"
+    refused: RefusalLog | None = field(default=None, compare=False)
 
     def headers(self) -> dict[str, str]:
         return {UPSTREAM_HEADER: self.secret}

@@ -325,6 +325,9 @@ def gaze_cmd(child: str = typer.Option(..., "--child", help="The child's pseudon
                 d = compare_fits(GazeModelParams.from_dict(json.loads(prev)), p)
                 console.print(f"previous fit differs by {d:.2f} deg on average")
             db.set_child_param(child, "gaze_model", json.dumps({**p.to_dict(), "date": _dt.date.today().isoformat()}))
+            from gazetable.service.store.audit import local_who
+            db.add_audit(who=local_who(), action="calibrated", child_code=child,
+                         detail=f"gaze model, residual {result.residual_deg:.2f} deg")
             db.flush()
         finally:
             db.close()

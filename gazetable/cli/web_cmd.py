@@ -1,7 +1,7 @@
 """Web-side commands and the web server's start-up for the composition root.
 
 ``gazetable user add|list|role|remove|reset``, ``gazetable child erase CODE``,
-``gazetable report SESSION --out F``;
+``gazetable report SESSION --out F``, ``gazetable audit [--child CODE] [--since DATE]``;
 ``make_dashboard`` and ``start_web`` run the viser dashboard and uvicorn (in a thread) next to
 the daemon's pipeline. Bound to 127.0.0.1 unless the config says otherwise.
 """
@@ -21,6 +21,7 @@ import typer
 from gazetable.core.rig import Rig
 from gazetable.service.config import ConfigError, load_config, tls_problem
 from gazetable.service.store import StoreError, open_store
+from gazetable.service.store.audit import local_who, parse_since
 from gazetable.web.models import Controls
 from gazetable.web.storeview import StoreView, StoreViewError
 from gazetable.web.users import UserDB, UserError, ensure_first_account, new_password
@@ -136,7 +137,7 @@ def child_erase(code: str = typer.Argument(..., help="The child's pseudonymous c
             if typer.prompt("Type the code again to confirm") != code:
                 typer.echo("not confirmed; nothing erased")
                 raise typer.Exit(1)
-        erased = view.erase_child(code)
+        erased = view.erase_child(code, who=local_who())
     finally:
         store.close()
     typer.echo(f"erased child {code!r}: " + ", ".join(f"{k} {v}" for k, v in erased.items() if v))
@@ -145,34 +146,66 @@ def child_erase(code: str = typer.Argument(..., help="The child's pseudonymous c
 def report(session: int = typer.Argument(..., help="Session id."),
            out: Path = typer.Option(..., "--out", "-o", help="HTML file to write."),
            config: Optional[Path] = ConfigOpt) -> None:
-    """Write a session's HTML report (plots embedded)."""
+    """Write a session's HTML report (plots embedded); the view goes into the audit log."""
     from gazetable.web.report import render_report
 
-    data_dir = _data_dir(config)
+    with _reading_store(config) as store:
+        view = StoreView(store)
+        try:
+            data = view.report_data(session)
+        except StoreViewError as exc:
+            typer.echo(f"error: {exc} ({store.path})", err=True)
+            raise typer.Exit(1) from None
+        try:
+            out.write_text(render_report(data), encoding="utf-8")
+        except OSError as exc:
+            typer.echo(f"error: cannot write {out}: {exc.strerror or exc}", err=True)
+            raise typer.Exit(1) from None
+        view.audit(local_who(), "viewed_report", session_id=session, detail=f"gazetable report --out {out.name}")
+    typer.echo(f"report of session {session} written to {out}")
+
+
+@contextlib.contextmanager
+def _reading_store(config: Optional[Path]) -> Iterator[Any]:
+    """The store read-only (it works beside the running service); errors are one line, exit 1."""
     try:
-        store = open_store(data_dir, readonly=True)
+        store = open_store(_data_dir(config), readonly=True)
     except StoreError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     try:
-        data = StoreView(store).report_data(session)
-    except StoreViewError as exc:
-        typer.echo(f"error: {exc} ({store.path})", err=True)
+        yield store
+    except StoreError as exc:
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     finally:
         store.close()
+
+
+def audit(child: Optional[str] = typer.Option(None, "--child", help="Only this child's code."),
+          since: Optional[str] = typer.Option(None, "--since", help="From this date (YYYY-MM-DD, local) or ISO time."),
+          config: Optional[Path] = ConfigOpt) -> None:
+    """Who viewed, exported, erased or calibrated what, and when (oldest first, tab-separated)."""
     try:
-        out.write_text(render_report(data), encoding="utf-8")
-    except OSError as exc:
-        typer.echo(f"error: cannot write {out}: {exc.strerror or exc}", err=True)
-        raise typer.Exit(1) from None
-    typer.echo(f"report of session {session} written to {out}")
+        since_s = parse_since(since) if since else None
+    except ValueError as exc:
+        typer.echo(f"error: --{exc}", err=True)
+        raise typer.Exit(2) from None
+    with _reading_store(config) as store:
+        rows = store.audit_log(child_code=child, since_s=since_s)
+    for r in rows:
+        typer.echo("\t".join("-" if r[k] is None else str(r[k])
+                              for k in ("at", "who", "action", "child_code", "session_id", "detail")))
+    if not rows:
+        typer.echo("no audit rows" + (f" for child {child!r}" if child else "") + (f" since {since}" if since else ""),
+                   err=True)
 
 
 def register(app: typer.Typer) -> None:
     app.add_typer(user_app, name="user")
     app.add_typer(child_app, name="child")
     app.command("report")(report)
+    app.command("audit")(audit)
 
 
 # -- running the web side next to the daemon -----------------------------------------------------
@@ -250,6 +283,8 @@ def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict
     options, secure, scheme = serving_options(app_config.web)
     app = create_app(store=store, state_provider=provider, upstream=upstream, users=users, rig=rig,
                      controls=controls, recordings_dir=str(data_dir / RECORDINGS_DIR), cookie_secure=secure)
+    if dashboard is not None:
+        dashboard.viewers = app.state.viewers.names  # the replay's audit rows name who has it open
     host = app_config.web.host
     server = uvicorn.Server(uvicorn.Config(app, host=host, port=app_config.web.port if port is None else port,
                                            log_level="warning", lifespan="off", ws="websockets-sansio", **options))

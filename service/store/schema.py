@@ -130,7 +130,29 @@ CREATE TABLE cues (
 CREATE INDEX cues_by_session ON cues (session_id, t_ns);
 """
 
-MIGRATIONS: tuple[str, ...] = (_V1,)
+# The audit log of access to children's data: who, when, what. Append-only (triggers refuse
+# UPDATE and DELETE). No foreign keys: a row outlives the session or child it names (erasure
+# leaves its own row, which carries the pseudonymous code and row counts, no data of the child).
+_V2_AUDIT = """
+CREATE TABLE audit (
+    id INTEGER PRIMARY KEY,
+    t_s REAL NOT NULL,                    -- Unix time (filtering)
+    at TEXT NOT NULL,                     -- the same, local ISO time with offset (reading)
+    who TEXT NOT NULL,                    -- an account name, or local:<os user> for a command
+    action TEXT NOT NULL,
+    child_code TEXT,
+    session_id INTEGER,
+    detail TEXT NOT NULL DEFAULT ''
+);
+CREATE INDEX audit_by_time ON audit (t_s);
+CREATE INDEX audit_by_child ON audit (child_code, t_s);
+CREATE TRIGGER audit_no_update BEFORE UPDATE ON audit
+BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+CREATE TRIGGER audit_no_delete BEFORE DELETE ON audit
+BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+"""
+
+MIGRATIONS: tuple[str, ...] = (_V1, _V2_AUDIT)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 

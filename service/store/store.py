@@ -10,6 +10,7 @@ web layer never waits for the writer (WAL lets both proceed).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import json
 import logging
@@ -21,7 +22,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from gazetable.core.types import AttentionEstimate, Cue, Episode, GazeRay, Marker, TableObject
-from gazetable.service.store import queries
+from gazetable.service.store import audit, queries
 from gazetable.service.store.lock import DataDirLock, StoreError
 from gazetable.service.store.schema import SchemaError, migrate, schema_version, SCHEMA_VERSION
 from gazetable.service.store.writer import StoreWriter, describe, is_fatal
@@ -235,16 +236,51 @@ class Store:
         self.writer.call(lambda conn: conn.execute(
             "INSERT OR REPLACE INTO child_params VALUES (?,?,?,?)", (child_id, key, value_json, _now_iso())))
 
-    def add_calibration(self, *, rig: dict[str, Any], rms_px: dict[str, float], note: str = "") -> int:
+    def add_calibration(self, *, rig: dict[str, Any], rms_px: dict[str, float], note: str = "",
+                        who: str | None = None) -> int:
+        """Keep a rig calibration, with its audit row (``who``: the caller's account; by default
+        the OS user running this process)."""
         def op(conn: sqlite3.Connection) -> int:
             cur = conn.execute("INSERT INTO calibrations (created, rig_json, rms_json, note) VALUES (?,?,?,?)",
                                (_now_iso(), json.dumps(rig, default=str), json.dumps(rms_px), note))
-            return int(cur.lastrowid)
+            cid = int(cur.lastrowid)
+            audit.insert(conn, who=who or audit.local_who(), action="calibrated",
+                         detail=f"rig calibration {cid}: {', '.join(sorted(rms_px))}")
+            return cid
         return self.writer.call(op)
 
-    def erase_child(self, code: str) -> dict[str, int]:
-        """Remove a child and every row of theirs; returns rows removed per table."""
-        return self.writer.call(lambda conn: queries.erase_child(conn, code))
+    def erase_child(self, code: str, *, who: str, detail: str = "") -> dict[str, int]:
+        """Remove a child and every row of theirs; returns rows removed per table. The audit row
+        of the erasure (``who``, the counts and ``detail``, no data of the child) commits with it."""
+        def op(conn: sqlite3.Connection) -> dict[str, int]:
+            removed = queries.erase_child(conn, code)
+            counts = ", ".join(f"{k} {v}" for k, v in removed.items() if v)
+            audit.insert(conn, who=who, action="erased", child_code=code,
+                         detail="; ".join(x for x in (counts, detail) if x))
+            return removed
+        return self.writer.call(op)
+
+    def add_audit(self, *, who: str, action: str, child_code: str | None = None, session_id: int | None = None,
+                  detail: str = "") -> int:
+        """Record an access to children's data (durable when this returns); see :mod:`.audit`.
+
+        A read-only store (a command beside the running service) writes the row on a connection
+        of its own; SQLite serialises it with the service's writer.
+        """
+        def op(conn: sqlite3.Connection) -> int:
+            return audit.insert(conn, who=who, action=action, child_code=child_code, session_id=session_id,
+                                detail=detail)
+        if self._writer is not None or not self.readonly:
+            return self.writer.call(op)
+        try:
+            with contextlib.closing(sqlite3.connect(self.path, timeout=5.0, isolation_level=None)) as conn:
+                conn.execute("BEGIN IMMEDIATE")
+                row_id = op(conn)
+                conn.execute("COMMIT")
+                return row_id
+        except sqlite3.Error as exc:
+            raise StoreError(f"{self.path}: cannot write the audit row ({exc}); "
+                             "a database from before the audit log is migrated by starting the service once") from None
 
     # -- reads ---------------------------------------------------------------------------------
     def _read(self, fn: Callable[..., Any], *args: Any, **kw: Any) -> Any:
@@ -289,6 +325,11 @@ class Store:
 
     def count(self, table: str, session_id: int) -> int:
         return self._read(queries.count, table, session_id)
+
+    def audit_log(self, *, child_code: str | None = None, since_s: float | None = None,
+              limit: int | None = None) -> list[dict[str, Any]]:
+        """Audit rows, oldest first (see :func:`.audit.rows`)."""
+        return self._read(audit.rows, child_code=child_code, since_s=since_s, limit=limit)
 
     # -- lifetime ------------------------------------------------------------------------------
     def close(self) -> None:

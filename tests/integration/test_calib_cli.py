@@ -107,6 +107,12 @@ def test_gaze_calibration_is_stored_and_compared(tmp_path) -> None:
     assert "residual" in out and "stored for child C07" in out
     out = _ok(runner.invoke(app, args + ["--seed", "1"]))
     assert "previous fit differs by" in out
+    from gazetable.service.store import Store
+
+    with Store(db, readonly=True) as store:  # each stored fit is in the audit log
+        rows = store.audit_log(child_code="C07")
+    assert [r["action"] for r in rows] == ["calibrated", "calibrated"] and rows[0]["who"].startswith("local:")
+    assert "gaze model, residual" in rows[0]["detail"]
     _refused(runner.invoke(app, ["calibrate", "gaze", "--child", "C08", "--twin", "--twin-not-fixating",
                                  "--from", str(tmp_path / "rec2")]), "fixated only")
 

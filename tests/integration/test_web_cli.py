@@ -53,6 +53,8 @@ def test_child_erase_needs_confirmation_and_spares_others(cfg):
         (keep,) = store.list_sessions(child_code="BB2")
         assert store.count("markers", keep["id"]) == 1 and store.count("gaze_samples", keep["id"]) == 1
         assert store.list_sessions(child_code="AA1") == []
+        (row,) = store.audit_log(child_code="AA1")  # the refused first try left none
+        assert row["action"] == "erased" and row["who"].startswith("local:") and "gaze_samples 1" in row["detail"]
     r = CliRunner().invoke(app, ["child", "erase", "AA1", "--config", str(path), "--yes"])
     assert r.exit_code == 1 and "no child 'AA1'" in r.output
 

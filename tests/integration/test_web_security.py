@@ -105,11 +105,11 @@ def test_nothing_the_demo_says_names_viser_s_port(demo):
 
 
 def _panel(frames: list[bytes]) -> dict[str, str]:
-    """uuid by label of the dashboard's text fields and buttons, from viser's own messages."""
+    """uuid by label of the dashboard's text and number fields and buttons, from viser's own messages."""
     uuids = {}
     for f in frames:
         for m in decode_viser_frame(f):
-            if m["type"] in ("GuiTextMessage", "GuiButtonMessage"):
+            if m["type"] in ("GuiTextMessage", "GuiButtonMessage", "GuiNumberMessage"):
                 uuids[m["props"]["label"]] = m["uuid"]
     return uuids
 
@@ -314,6 +314,69 @@ def test_password_change_ends_the_other_logins_and_their_dashboard(demo, ana):
         assert r.status_code == 200, r.text
 
 
+def _cli(demo, *args: str) -> types.SimpleNamespace:
+    """A command in this process beside the running demo (it reads the store read-only)."""
+    from typer.testing import CliRunner
+
+    from gazetable.cli.main import app
+
+    r = CliRunner().invoke(app, [*args, "--config", str(demo.config)])
+    return types.SimpleNamespace(returncode=r.exit_code, stdout=r.stdout, stderr=r.stderr)
+
+
+def test_audit_rows_of_a_scripted_day(demo, ana, tmp_path):
+    code = "DAY1"
+    with _login(demo, *ana) as ther, _login(demo) as admin:
+        for s in ther.get("/sessions").json():
+            if s["state"] == "running":
+                assert ther.post(f"/sessions/{s['session_id']}/stop").status_code == 200
+        assert ther.post("/children", json={"code": code, "note": "likes trains"}).status_code == 201
+        sid = ther.post("/sessions", json={"child_code": code}).json()["session_id"]
+        assert ther.post(f"/sessions/{sid}/markers", json={"kind": "trial_start"}).status_code == 201
+        assert ther.post(f"/sessions/{sid}/stop").status_code == 200
+        assert ther.get(f"/sessions/{sid}").status_code == 200
+        assert ther.get(f"/sessions/{sid}/report").status_code == 200
+        assert ther.get(f"/sessions/{sid}/export", params={"format": "csv"}).status_code == 200
+        assert ther.get("/sessions/999999").status_code == 404  # nothing viewed, nothing logged
+        assert ther.post(f"/children/{code}/erase", json={"confirm": code}).status_code == 403
+        # the admin replays it in the dashboard: the replay's row names who has the dashboard open
+        cookie = admin.cookies["gt_session"]
+        panel = _panel(asyncio.run(_through_proxy(demo, cookie, [camera_message()], seconds=PROBE_S)))
+        asyncio.run(_through_proxy(demo, cookie, [
+            camera_message(), viser_message("GuiUpdateMessage", uuid=panel["Session id"], updates={"value": sid}),
+            viser_message("GuiUpdateMessage", uuid=panel["Load session"], updates={"value": True})], seconds=PROBE_S))
+        r = _cli(demo, "report", str(sid), "--out", str(tmp_path / "r.html"))
+        assert r.returncode == 0, r.stderr
+        before_export = admin.get("/audit", params={"limit": 1}).json()[0]["id"]
+        export = admin.get("/export")
+        assert export.status_code == 200 and any(x["session"]["session_id"] == sid for x in export.json()["sessions"])
+        assert admin.post(f"/children/{code}/erase", json={"confirm": code}).status_code == 200
+        rows = admin.get("/audit", params={"child": code}).json()
+        page = admin.get("/admin/audit", params={"child": code})
+        later = [x for x in admin.get("/audit").json() if x["id"] > before_export]
+    got = [(x["who"], x["action"], x["session_id"], x["detail"]) for x in rows]
+    local = next((x["who"] for x in rows if x["who"].startswith("local:")), "local:?")
+    assert len(got) == 6 and got[:5] == [
+        ("ana", "viewed_session", sid, ""), ("ana", "viewed_report", sid, ""), ("ana", "exported", sid, "csv"),
+        ("therapist", "viewed_session", sid, "dashboard replay"),
+        (local, "viewed_report", sid, "gazetable report --out r.html")], got
+    who, action, session, detail = got[5]
+    assert (who, action, session) == ("therapist", "erased", None), got
+    assert re.fullmatch(r"([a-z_]+ \d+)(, [a-z_]+ \d+)*", detail) and "sessions 1" in detail and "markers 1" in detail
+    assert all("trains" not in str(x) for x in rows)  # the erasure left no data of the child
+    assert [(x["who"], x["action"]) for x in later] == [("therapist", "exported_all"), ("therapist", "erased")]
+    assert page.status_code == 200 and page.text.count("<tr>") == 7 and "dashboard replay" in page.text
+    out = _cli(demo, "audit", "--child", code)
+    assert out.returncode == 0 and len(out.stdout.splitlines()) == 6 and "\terased\t" in out.stdout, out
+    out = _cli(demo, "audit", "--since", "2999-01-01")
+    assert out.returncode == 0 and out.stdout == "" and "no audit rows since 2999-01-01" in out.stderr
+    out = _cli(demo, "audit", "--since", "last week")
+    assert out.returncode == 2 and "--since: 'last week' is not a date" in out.stderr
+    with _login(demo) as admin:
+        accounts = [x["detail"] for x in admin.get("/audit").json() if x["action"] == "account_changed"]
+    assert "account ana (therapist) created" in accounts
+
+
 def test_a_burst_from_one_address_is_slowed_and_the_right_password_still_works(demo, ana):
     """Last in this module: it leaves 127.0.0.1 with failed logins on record."""
     statuses = []
@@ -331,3 +394,8 @@ def test_a_burst_from_one_address_is_slowed_and_the_right_password_still_works(d
         assert r.status_code == 200, r.text
     demo.out.wait_for("login: 10 failed logins from 127.0.0.1 within 300 s (10 user name(s))")
     assert demo.out.text().count("login: refused a login as") == 1  # once per address and reason
+    with _login(demo) as admin:  # everything refused in this module was counted
+        counts = admin.get("/admin/security").json()
+    assert counts["login"]["address backoff"] == 3, counts
+    assert counts["viser port"]["no upstream secret"] >= 3 and counts["web"]["cross-origin"] >= 1, counts
+    assert counts["dashboard proxy"]["ShareUrlRequest"] == 1 and counts["web"]["no login"] >= 2, counts

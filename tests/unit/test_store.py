@@ -101,14 +101,15 @@ def test_migrations_step_by_step_keep_rows(tmp_path):
     conn = sqlite3.connect(tmp_path / "m.db", isolation_level=None)
     assert migrate(conn, source="m.db") == 0
     conn.execute("INSERT INTO children (code, created) VALUES ('A', 'now')")
+    n = len(MIGRATIONS)
     v2 = MIGRATIONS + ("ALTER TABLE children ADD COLUMN birth_year INTEGER;",)
-    assert migrate(conn, source="m.db", migrations=v2) == 1
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    assert migrate(conn, source="m.db", migrations=v2) == n
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == n + 1
     assert conn.execute("SELECT code, birth_year FROM children").fetchall() == [("A", None)]
     broken = v2 + ("CREATE TABLE children (x);",)
-    with pytest.raises(SchemaError, match="version 3 failed"):
+    with pytest.raises(SchemaError, match=f"version {n + 2} failed"):
         migrate(conn, source="m.db", migrations=broken)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2  # rolled back whole
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == n + 1  # rolled back whole
 
 
 def test_not_a_database(tmp_path):
@@ -193,13 +194,42 @@ def test_erase_child_leaves_others(tmp_path):
             s.add_marker(sid, Marker(t_ns=1, kind="reward", source="api"))
         s.set_child_param("A1", "prior", "{}")
         s.flush()
-        removed = s.erase_child("A1")
+        removed = s.erase_child("A1", who="admin1")
         assert removed["gaze_samples"] == 5 and removed["sessions"] == 1 and removed["children"] == 1
         assert removed["child_params"] == 1
         assert [c["code"] for c in s.list_children()] == ["B2"]
         assert s.session(a) is None and s.count("gaze_samples", b) == 5
         with pytest.raises(KeyError, match="A1"):
-            s.erase_child("A1")
+            s.erase_child("A1", who="admin1")
+        (row,) = s.audit_log()  # the failed second erasure left no row
+        assert (row["who"], row["action"], row["child_code"]) == ("admin1", "erased", "A1")
+        assert "gaze_samples 5" in row["detail"] and "sessions 1" in row["detail"]
+
+
+def test_audit_log_is_append_only_and_filtered(tmp_path):
+    from gazetable.service.store.audit import parse_since
+
+    with open_store(tmp_path) as s:
+        sid = s.start_session(child_code="A1")
+        s.add_audit(who="ana", action="viewed_session", child_code="A1", session_id=sid)
+        s.add_audit(who="ana", action="exported", child_code="B2", session_id=99, detail="csv")
+        s.add_calibration(rig={"version": 1}, rms_px={"face_left": 0.3})
+        with pytest.raises(ValueError, match="audit action 'peeked'"):
+            s.add_audit(who="ana", action="peeked")
+        rows = s.audit_log()
+        assert [r["action"] for r in rows] == ["viewed_session", "exported", "calibrated"]
+        assert rows[2]["who"].startswith("local:") and "face_left" in rows[2]["detail"]
+        assert [r["session_id"] for r in s.audit_log(child_code="A1")] == [sid]
+        assert s.audit_log(since_s=parse_since("2999-01-01")) == []
+        assert len(s.audit_log(since_s=parse_since("2000-01-01T00:00+00:00"))) == 3
+        assert [r["action"] for r in s.audit_log(limit=1)] == ["calibrated"]
+        with pytest.raises(ValueError, match="since: 'yesterday'"):
+            parse_since("yesterday")
+    conn = sqlite3.connect(tmp_path / "gazetable.db")
+    for sql in ("UPDATE audit SET who='nobody'", "DELETE FROM audit"):
+        with pytest.raises(sqlite3.DatabaseError, match="append-only"):
+            conn.execute(sql)
+    assert conn.execute("SELECT count(*) FROM audit").fetchone()[0] == 3
 
 
 def test_data_dir_that_cannot_be_created(tmp_path):

@@ -114,4 +114,4 @@ def start_viser(*, host: str = "127.0.0.1", port: int) -> tuple[viser.ViserServe
                          "the dashboard does not run (pin viser==1.1.1 or adapt gazetable/web/dashboard/guard.py)")
     server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
     server.disconnect_share_url = _refuse_share_url  # type: ignore[method-assign]
-    return server, Upstream(port=int(server.get_port()), secret=guard.secret, host=host), guard
+    return server, Upstream(port=int(server.get_port()), secret=guard.secret, host=host, refused=guard.refused), guard

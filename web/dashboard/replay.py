@@ -55,6 +55,8 @@ class ReplayPanel:
         except StoreViewError as exc:
             self._md.content = f"Cannot replay: {exc}"
             return False
+        self.dash.view.audit(",".join(self.dash.viewers()) or "dashboard", "viewed_session", session_id=session_id,
+                             detail="dashboard replay")
         if data.gaze_t_ns.size == 0 and data.att_t_ns.size == 0:
             self._md.content = f"Session {session_id} has no stored frames."
             return False

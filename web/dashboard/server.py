@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -54,6 +54,8 @@ class Dashboard:
         self._last_thumb = float("-inf")
         self._draw_lock = threading.Lock()
         self.replaying = False
+        # Who has the dashboard open (set by whoever serves it); audit rows of panel reads name them.
+        self.viewers: Callable[[], list[str]] = lambda: []
         self.server, self.upstream, self.guard = start_viser(host=host, port=port)
         self.server.gui.configure_theme(control_width="medium", show_logo=False)
         pos, look = initial_camera_mm or ((-1500.0, -900.0, 1100.0), (0.0, 0.0, 0.0))
