@@ -1,22 +1,34 @@
-"""A process's listening sockets, read from its own process table, and viser handshakes on them.
+"""Probes of a running ``gazetable demo`` from outside, for the security tests and bench/security.py.
 
-For the security tests and bench/security.py (benches put the checkout's root on ``sys.path``).
-A socket belongs to the process when ``/proc/<pid>/fd`` holds its inode; ``/proc/<pid>/net/*``
-lists every socket of the network namespace, so the inode is what ties a row to the process.
+Its listening sockets come from its own process table: a socket belongs to the process when
+``/proc/<pid>/fd`` holds its inode (``/proc/<pid>/net/*`` lists every socket of the network
+namespace, so the inode is what ties a row to the process). Then viser handshakes on them, a
+burst of wrong logins, and every documented route called as a therapist. Benches put the
+checkout's root on ``sys.path`` to import this.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
+import re
 import socket
+import subprocess
+import sys
+import types
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+import httpx
 import msgspec
 import viser
 import websockets
 import zstandard
+
+from tests.procs import Output, child_env, free_port, running, stop
 
 VISER_SUBPROTOCOL = f"viser-v{viser.__version__}"
 _TCP_LISTEN = "0A"
@@ -147,3 +159,59 @@ def call_with_dummies(client: Any, method: str, path: str) -> Any:
     url = path.format(**{k: v for k, v in DUMMY_PARAMS.items() if "{" + k + "}" in path})
     body = {"json": {}} if method in ("POST", "PUT", "PATCH") else {}
     return client.request(method, url, **body)
+
+
+@contextlib.contextmanager
+def running_demo(session_dir: Path, root: Path, *, rig: Path | None = None) -> Iterator[types.SimpleNamespace]:
+    """``gazetable demo --replay session_dir --no-analysis`` on free loopback ports, data in ``root``;
+    yields its process, output, URL, ports, first-run password and config file. Stopped by SIGTERM."""
+    web_port, zenoh_port = free_port(), free_port()
+    cfg = root / "gazetable.toml"
+    cfg.write_text(f'data_dir = "{root / "data"}"\n' + (f'rig = "{rig}"\n' if rig else "")
+                   + f'[zenoh]\nlisten = ["tcp/127.0.0.1:{zenoh_port}"]\n[web]\nport = {web_port}\n')
+    args = [sys.executable, "-m", "gazetable", "demo", "--replay", str(session_dir), "--no-analysis",
+            "--config", str(cfg)]
+    with running(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env()) as proc:
+        out = Output(proc)
+        line = out.wait_for("one-time password", timeout_s=90)
+        out.wait_for("daemon running", timeout_s=60)
+        demo = types.SimpleNamespace(proc=proc, out=out, url=f"http://127.0.0.1:{web_port}/", web_port=web_port,
+                                     zenoh_port=zenoh_port, config=cfg,
+                                     password=re.search(r"one-time password (\S+)", line).group(1))
+        yield demo
+        demo.exit_code = stop(proc, timeout_s=30)
+
+
+@contextlib.contextmanager
+def logged_in(url: str, user: str, password: str) -> Iterator[httpx.Client]:
+    """An httpx client logged in as ``user``, sending the CSRF token on every request."""
+    with httpx.Client(base_url=url, timeout=10.0) as c:
+        r = c.post("/login", json={"username": user, "password": password})
+        if r.status_code != 200:
+            raise AssertionError(f"login as {user!r}: {r.status_code} {r.text}")
+        c.headers["X-CSRF-Token"] = r.json()["csrf_token"]
+        yield c
+
+
+def login_burst(url: str, *, attempts: int) -> list[httpx.Response]:
+    """Wrong passwords for ``attempts`` different user names from this address, each with a
+    different X-Forwarded-For (which must not count without a trusted proxy)."""
+    with httpx.Client(base_url=url, timeout=10.0) as c:
+        return [c.post("/login", json={"username": f"guess{i}", "password": "wrong password!"},
+                       headers={"X-Forwarded-For": f"10.1.1.{i}"}) for i in range(attempts)]
+
+
+def admin_sweep(admin: httpx.Client, therapist: httpx.Client) -> dict[str, Any]:
+    """Every documented operation called by both with harmless parameters: which answer the
+    therapist 'admin role needed', and which of the admin-tagged ones did not."""
+    ops = [op for op in operations(admin.get("/openapi.json").json()) if op[:2] not in NEVER_SWEPT]
+    admin_ops = {(m, p) for m, p, tags in ops if "admin" in tags}
+    refused_therapist, refused_admin = set(), set()
+    for method, path, _ in ops:
+        r = call_with_dummies(therapist, method, path)
+        if r.status_code == 403 and "admin role needed" in r.json().get("detail", ""):
+            refused_therapist.add((method, path))
+        if call_with_dummies(admin, method, path).status_code == 403:
+            refused_admin.add((method, path))
+    return {"operations": len(ops), "admin_ops": admin_ops, "refused_therapist": refused_therapist,
+            "open_to_therapist": admin_ops - refused_therapist, "refused_admin": refused_admin}

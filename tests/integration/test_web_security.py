@@ -14,8 +14,6 @@ import contextlib
 import http.server
 import json
 import re
-import subprocess
-import sys
 import threading
 import time
 import types
@@ -25,40 +23,22 @@ import httpx
 import pytest
 import websockets
 
-from tests.netprobe import (VISER_SUBPROTOCOL, Listener, camera_message, decode_viser_frame, handshake_bytes,
-                            listening_sockets, viser_message)
-from tests.procs import Output, child_env, free_port, running, stop
+from tests.netprobe import (VISER_SUBPROTOCOL, Listener, admin_sweep, camera_message, decode_viser_frame,
+                            handshake_bytes, listening_sockets, logged_in, login_burst, running_demo, viser_message)
 
 PROBE_S = 2.0
 
 
 @pytest.fixture(scope="module")
 def demo(five_sensor_session, tmp_path_factory) -> Iterator[types.SimpleNamespace]:
-    root = tmp_path_factory.mktemp("secdemo")
-    web_port, zenoh_port = free_port(), free_port()
-    cfg = root / "gazetable.toml"
-    cfg.write_text(f'data_dir = "{root / "data"}"\n[zenoh]\nlisten = ["tcp/127.0.0.1:{zenoh_port}"]\n'
-                   f'[web]\nport = {web_port}\n')
-    args = [sys.executable, "-m", "gazetable", "demo", "--replay", str(five_sensor_session), "--no-analysis",
-            "--config", str(cfg)]
-    with running(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env()) as proc:
-        out = Output(proc)
-        line = out.wait_for("one-time password", timeout_s=90)
-        password = re.search(r"one-time password (\S+)", line).group(1)
-        out.wait_for("daemon running", timeout_s=60)
-        yield types.SimpleNamespace(proc=proc, out=out, url=f"http://127.0.0.1:{web_port}/", web_port=web_port,
-                                    zenoh_port=zenoh_port, password=password, config=cfg)
-        assert stop(proc, timeout_s=30) == 0, out.text()[-3000:]
+    with running_demo(five_sensor_session, tmp_path_factory.mktemp("secdemo")) as d:
+        yield d
+    assert d.exit_code == 0, d.out.text()[-3000:]
 
 
-@contextlib.contextmanager
-def _login(demo: types.SimpleNamespace, user: str = "therapist", password: str | None = None
-           ) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=demo.url, timeout=10.0) as c:
-        r = c.post("/login", json={"username": user, "password": password or demo.password})
-        assert r.status_code == 200, r.text
-        c.headers["X-CSRF-Token"] = r.json()["csrf_token"]
-        yield c
+def _login(demo: types.SimpleNamespace, user: str = "therapist",
+           password: str | None = None) -> contextlib.AbstractContextManager[httpx.Client]:
+    return logged_in(demo.url, user, password or demo.password)
 
 
 def _viser_listener(demo: types.SimpleNamespace) -> Listener:
@@ -261,24 +241,17 @@ def ana(demo) -> tuple[str, str]:
 
 
 def test_every_admin_route_refuses_a_therapist_and_admits_an_admin(demo, ana):
-    from tests.netprobe import NEVER_SWEPT, call_with_dummies, operations
-
     with _login(demo) as admin, _login(demo, *ana) as therapist:
         assert therapist.get("/me").json() == {"user": "ana", "role": "therapist"}
-        ops = [op for op in operations(admin.get("/openapi.json").json()) if op[:2] not in NEVER_SWEPT]
-        admin_ops = {(m, p) for m, p, tags in ops if "admin" in tags}
+        sweep = admin_sweep(admin, therapist)
         assert {("POST", "/children/{code}/erase"), ("GET", "/users"), ("POST", "/users"),
                 ("PUT", "/users/{name}/role"), ("POST", "/users/{name}/password"), ("DELETE", "/users/{name}"),
-                ("GET", "/export")} <= admin_ops
-        refused = {}
-        for method, path, _ in ops:
-            r = call_with_dummies(therapist, method, path)
-            refused[(method, path)] = r.status_code == 403 and "admin role needed" in r.json().get("detail", "")
-            if (method, path) in admin_ops:
-                assert r.json()["detail"] == "admin role needed ('ana' is a therapist)", (method, path, r.text)
-            ra = call_with_dummies(admin, method, path)
-            assert ra.status_code != 403, (method, path, ra.text)
-        assert {k for k, v in refused.items() if v} == admin_ops  # no more, no fewer
+                ("GET", "/export"), ("GET", "/audit"), ("GET", "/admin/audit"), ("GET", "/admin/security")
+                } <= sweep["admin_ops"]
+        assert sweep["refused_therapist"] == sweep["admin_ops"]  # no more, no fewer
+        assert sweep["refused_admin"] == set()
+        r = therapist.get("/users")
+        assert r.status_code == 403 and r.json()["detail"] == "admin role needed ('ana' is a therapist)"
         assert therapist.get("/me").status_code == 200  # the sweep left the therapist logged in
 
 
@@ -379,15 +352,11 @@ def test_audit_rows_of_a_scripted_day(demo, ana, tmp_path):
 
 def test_a_burst_from_one_address_is_slowed_and_the_right_password_still_works(demo, ana):
     """Last in this module: it leaves 127.0.0.1 with failed logins on record."""
-    statuses = []
+    burst = login_burst(demo.url, attempts=12)  # 12 names, 12 X-Forwarded-For values, one address
+    assert [r.status_code for r in burst] == [401] * 10 + [429, 429], [r.status_code for r in burst]
+    retry_s = int(burst[-1].headers["retry-after"])
+    assert 1 <= retry_s <= 2 and "from this address" in burst[-1].json()["detail"]
     with httpx.Client(base_url=demo.url, timeout=10.0) as c:
-        for i in range(12):  # X-Forwarded-For is not trusted without behind_proxy: one address throughout
-            r = c.post("/login", json={"username": f"guess{i}", "password": "wrong password!"},
-                       headers={"X-Forwarded-For": f"10.1.1.{i}"})
-            statuses.append(r.status_code)
-        assert statuses == [401] * 10 + [429, 429], statuses
-        retry_s = int(r.headers["retry-after"])
-        assert 1 <= retry_s <= 2 and "from this address" in r.json()["detail"]
         assert c.post("/login", json={"username": ana[0], "password": ana[1]}).status_code == 429
         time.sleep(retry_s)
         r = c.post("/login", json={"username": ana[0], "password": ana[1]})

@@ -1,15 +1,23 @@
 """HTTPS: uvicorn serves ``[web] tls_cert``/``tls_key`` (a trustme test CA), cookies are Secure;
-``gazetable config check`` refuses a non-loopback host without TLS unless behind a proxy."""
+``gazetable config check`` refuses a non-loopback host without TLS unless behind a proxy; the
+nginx block of docs/OPERATIONS.md fronts the service (login, dashboard WebSocket, client address)."""
 
 from __future__ import annotations
 
+import asyncio
+import logging
 import re
+import shutil
 import ssl
+import subprocess
+import time
 import types
+from pathlib import Path
 
 import httpx
 import pytest
 import trustme
+import websockets
 from typer.testing import CliRunner
 
 from gazetable.cli.main import app
@@ -106,6 +114,79 @@ def test_forwarded_for_counts_only_from_the_trusted_proxy(tmp_path, trusted, slo
                 r = c.post("/login", json={"username": "therapist", "password": password},
                            headers={"X-Forwarded-For": "192.0.2.200", "X-Forwarded-Proto": "https"})
                 assert r.status_code == 200 and all("; Secure" in h for h in r.headers.get_list("set-cookie"))
+    finally:
+        stop()
+        store.close()
+
+
+NGINX = shutil.which("nginx")
+
+
+def _nginx_conf(tmp: Path, *, listen_port: int, app_port: int, cert: Path, key: Path) -> Path:
+    """docs/OPERATIONS.md's nginx block as written, with this test's ports and certificate."""
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "OPERATIONS.md").read_text()
+    block = doc.split("```nginx\n", 1)[1].split("```", 1)[0]
+    for old, new in (("listen 443 ssl;", f"listen 127.0.0.1:{listen_port} ssl;"),
+                     ("/etc/ssl/gazetable/cert.pem", str(cert)), ("/etc/ssl/gazetable/key.pem", str(key)),
+                     ("proxy_pass http://127.0.0.1:8080;", f"proxy_pass http://127.0.0.1:{app_port};")):
+        assert old in block, f"docs/OPERATIONS.md's nginx block no longer has {old!r}"
+        block = block.replace(old, new)
+    conf = tmp / "nginx.conf"
+    conf.write_text(f"daemon off; master_process off; pid {tmp}/nginx.pid; error_log {tmp}/error.log warn;\n"
+                    "events { worker_connections 64; }\n"
+                    f"http {{ access_log off; client_body_temp_path {tmp}/body; proxy_temp_path {tmp}/proxy;\n"
+                    f"{block}}}\n")
+    return conf
+
+
+@pytest.mark.skipif(NGINX is None, reason="nginx is not installed (apt-get install nginx-light)")
+def test_the_documented_nginx_block_fronts_the_service(ca, cert_files, tmp_path, caplog):
+    from gazetable.web.dashboard import Dashboard
+    from tests.netprobe import VISER_SUBPROTOCOL
+    from tests.procs import free_port, running
+
+    cert, key = cert_files
+    store = open_store(tmp_path / "data")
+    cfg = types.SimpleNamespace(data_dir=tmp_path / "data", web=WebConfig(behind_proxy=True))
+    lines: list[str] = []
+    dash = Dashboard(default_rig(), port=free_port())
+    url, stop = start_web(cfg, store, dash, default_rig(), port=0, announce=lines.append)
+    password = re.search(r"one-time password (\S+)", lines[0]).group(1)
+    port = free_port()
+    conf = _nginx_conf(tmp_path, listen_port=port, app_port=int(url.rsplit(":", 1)[1].strip("/")), cert=cert, key=key)
+    verify = ssl.create_default_context()
+    ca.configure_trust(verify)
+    front = f"https://127.0.0.1:{port}"
+    try:
+        with running([NGINX, "-p", str(tmp_path), "-c", str(conf), "-e", str(tmp_path / "error.log")],
+                     stderr=subprocess.PIPE, text=True) as nginx:
+            transport = httpx.HTTPTransport(verify=verify, local_address="127.0.0.2")  # a client elsewhere
+            with httpx.Client(base_url=front, transport=transport, timeout=10.0) as c:
+                for _ in range(100):
+                    try:
+                        c.get("/health")
+                        break
+                    except httpx.ConnectError:
+                        assert nginx.poll() is None, nginx.stderr.read()
+                        time.sleep(0.05)
+                with caplog.at_level(logging.INFO, logger="gazetable.web.limits"):
+                    r = c.post("/login", json={"username": "nobody", "password": "wrong password!"},
+                               headers={"X-Forwarded-For": "6.6.6.6"})
+                assert r.status_code == 401
+                assert "failed login for 'nobody' from 127.0.0.2" in caplog.text  # nginx's $remote_addr, not the forgery
+                r = c.post("/login", json={"username": "therapist", "password": password})
+                assert r.status_code == 200 and all("; Secure" in h for h in r.headers.get_list("set-cookie"))
+                cookie = c.cookies["gt_session"]
+
+            async def dashboard(origin: str) -> int:
+                async with websockets.connect(front.replace("https", "wss") + "/dashboard", ssl=verify, origin=origin,
+                                              subprotocols=[VISER_SUBPROTOCOL], max_size=None,
+                                              additional_headers={"Cookie": f"gt_session={cookie}"}) as ws:
+                    return len(await asyncio.wait_for(ws.recv(), 10.0))
+
+            assert asyncio.run(dashboard(front)) > 0  # the WebSocket upgrade and the Origin check pass nginx
+            with pytest.raises(websockets.exceptions.InvalidStatus):
+                asyncio.run(dashboard("https://evil.example"))
     finally:
         stop()
         store.close()
