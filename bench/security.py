@@ -45,7 +45,7 @@ from gazetable.drivers.twin.session import cached_session  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from tests.netprobe import (Listener, admin_sweep, camera_message, decode_viser_frame, handshake_bytes,  # noqa: E402
-                            listening_sockets, logged_in, login_burst, running_demo, viser_message)
+                            listening_sockets, logged_in, login_burst, proxy_frames, running_demo, viser_message)
 
 FOREIGN = "http://127.0.0.1:1"  # a page of another loopback origin
 
@@ -66,27 +66,6 @@ async def _sockets(demo, sockets: list[Listener], cookie: str, probe_s: float) -
     with_login = await handshake_bytes(proxy, seconds=probe_s, headers=login, path="/dashboard")
     return {"direct": direct, "cross": cross, "same_origin": same, "with_login": with_login,
             "viser_sockets": len(viser)}
-
-
-async def _share_url(demo, cookie: str, probe_s: float) -> bool:
-    import websockets
-
-    from tests.netprobe import VISER_SUBPROTOCOL
-
-    ws_url = demo.url.replace("http://", "ws://") + "dashboard"
-    updated = False
-    async with websockets.connect(ws_url, subprotocols=[VISER_SUBPROTOCOL], max_size=None,
-                                  additional_headers={"Cookie": f"gt_session={cookie}"}) as ws:
-        await ws.send(camera_message())
-        await ws.send(viser_message("ShareUrlRequest"))
-        end = time.monotonic() + probe_s
-        while (left := end - time.monotonic()) > 0:
-            try:
-                frame = await asyncio.wait_for(ws.recv(), left)
-            except asyncio.TimeoutError:
-                break
-            updated |= any(m["type"] == "ShareUrlUpdated" for m in decode_viser_frame(frame))
-    return updated
 
 
 def main() -> None:
@@ -112,7 +91,9 @@ def main() -> None:
             cookie = admin.cookies["gt_session"]
             ws = asyncio.run(_sockets(demo, sockets, cookie, probe_s))
             mark = len(demo.out.text())
-            updated = asyncio.run(_share_url(demo, cookie, probe_s))
+            frames = asyncio.run(proxy_frames(demo.url, cookie, [camera_message(), viser_message("ShareUrlRequest")],
+                                              seconds=probe_s))
+            updated = any(m["type"] == "ShareUrlUpdated" for f in frames for m in decode_viser_frame(f))
             said = demo.out.text()[mark:]
             share_opened = int(updated or "Share URL" in said or "share-URL request" in said)
             with logged_in(demo.url, "bench_ther", "bench therapist pw") as ther:

@@ -128,15 +128,6 @@ class WebConfig(_Model):
                              "proxy sits in front (docs/OPERATIONS.md)")
         return self
 
-    @property
-    def tls(self) -> bool:
-        return self.tls_cert is not None
-
-    @property
-    def secure_cookies(self) -> bool:
-        """Cookies only over HTTPS: served here, or by the proxy in front."""
-        return self.tls or self.behind_proxy
-
 
 def is_loopback(host: str) -> bool:
     """``localhost`` or a loopback address (127.0.0.0/8, ::1)."""

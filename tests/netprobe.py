@@ -100,7 +100,7 @@ async def handshake_bytes(target: Listener, *, seconds: float, origin: str | Non
     uri = f"ws://localhost{path}" if target.kind == "unix" else f"ws://{host}:{target.port}{path}"
     kwargs: dict[str, Any] = dict(subprotocols=[VISER_SUBPROTOCOL], origin=origin, additional_headers=headers,
                                   open_timeout=seconds, max_size=None)
-    got = 0
+    received: list[bytes | str] = []
     try:
         if target.kind == "unix":
             if not target.path or target.path.startswith("@"):
@@ -111,17 +111,33 @@ async def handshake_bytes(target: Listener, *, seconds: float, origin: str | Non
         async with ctx as ws:
             for frame in send:
                 await ws.send(frame)
-            loop = asyncio.get_running_loop()
-            deadline = loop.time() + seconds
-            while (left := deadline - loop.time()) > 0:
-                try:
-                    msg = await asyncio.wait_for(ws.recv(), left)
-                except asyncio.TimeoutError:
-                    break
-                got += len(msg)
+            await _collect(ws, seconds, into=received)
     except (OSError, asyncio.TimeoutError, websockets.exceptions.WebSocketException):
         pass  # refused, closed or not a WebSocket server at all: whatever arrived is counted
-    return got
+    return sum(len(m) for m in received)
+
+
+async def _collect(ws: Any, seconds: float, *, into: list[bytes | str]) -> list[bytes | str]:
+    """Append what ``ws`` delivers within ``seconds`` to ``into`` (kept if the socket closes)."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + seconds
+    while (left := deadline - loop.time()) > 0:
+        try:
+            into.append(await asyncio.wait_for(ws.recv(), left))
+        except asyncio.TimeoutError:
+            break
+    return into
+
+
+async def proxy_frames(url: str, cookie: str, send: list[bytes], *, seconds: float) -> list[bytes]:
+    """What the dashboard WebSocket through the proxy, logged in with ``cookie``, delivers within
+    ``seconds`` after ``send``."""
+    ws_url = url.replace("http://", "ws://").rstrip("/") + "/dashboard"
+    async with websockets.connect(ws_url, subprotocols=[VISER_SUBPROTOCOL], max_size=None,
+                                  additional_headers={"Cookie": f"gt_session={cookie}"}) as ws:
+        for m in send:
+            await ws.send(m)
+        return [f for f in await _collect(ws, seconds, into=[]) if isinstance(f, bytes)]
 
 
 def decode_viser_frame(frame: bytes) -> list[dict[str, Any]]:

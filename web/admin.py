@@ -58,7 +58,7 @@ def _user_error(exc: UserError) -> HTTPException:
 
 @router.get("/users", response_model=list[UserOut])
 def list_users(request: Request) -> list[UserOut]:
-    return [UserOut(name=u.name, role=u.role, one_time=u.one_time, created_s=u.created_s)  # type: ignore[arg-type]
+    return [UserOut(name=u.name, role=u.role, one_time=u.one_time, created_s=u.created_s)
             for u in _users(request).list()]
 
 
@@ -81,7 +81,7 @@ def set_role(request: Request, name: str, body: RoleChange) -> UserOut:
     except UserError as exc:
         raise _user_error(exc) from None
     _audit_account(request, f"account {name} made {body.role}")
-    return next(UserOut(name=u.name, role=u.role, one_time=u.one_time, created_s=u.created_s)  # type: ignore[arg-type]
+    return next(UserOut(name=u.name, role=u.role, one_time=u.one_time, created_s=u.created_s)
                 for u in _users(request).list() if u.name == name)
 
 

@@ -88,7 +88,8 @@ class SessionManager:
 
     def renew_key(self, token: str | None) -> None:
         """After the account's own password change: this login stays valid."""
-        s = self._sessions.get(token or "")
+        with self._lock:
+            s = self._sessions.get(token or "")
         if s is not None:
             s.key = self._key(s.user)
 

@@ -9,6 +9,7 @@ from typing import Any, Callable, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from gazetable.core.types import Marker
+from gazetable.web.users import Role
 
 logger = logging.getLogger(__name__)
 
@@ -127,21 +128,21 @@ class StateOut(_Strict):
 
 class UserOut(_Strict):
     name: str
-    role: Literal["therapist", "admin"]
+    role: Role
     one_time: bool = Field(description="Still on a one-time password (first login or an admin's reset).")
     created_s: float = Field(description="Unix time the account was made.")
 
 
 class UserCreate(_Strict):
     name: str = Field(pattern=r"^[A-Za-z0-9_.-]{2,64}$", description="Account name.")
-    role: Literal["therapist", "admin"] = "therapist"
+    role: Role = "therapist"
     password: str | None = Field(default=None, min_length=12, max_length=1024,
                                  description="At least 12 characters, not the name; omitted: a one-time password "
                                  "is made and returned once.")
 
 
 class RoleChange(_Strict):
-    role: Literal["therapist", "admin"]
+    role: Role
 
 
 class OneTimePassword(_Strict):

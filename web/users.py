@@ -53,7 +53,7 @@ class User:
     name: str
     created_s: float
     one_time: bool
-    role: str = "therapist"
+    role: Role = "therapist"
 
 
 def check_password(name: str, password: str) -> None:
@@ -108,9 +108,9 @@ class UserDB:
     def list(self) -> list[User]:
         with self._lock:
             rows = self._db.execute("SELECT name, created_s, one_time, role FROM users ORDER BY name").fetchall()
-        return [User(r[0], float(r[1]), bool(r[2]), str(r[3])) for r in rows]
+        return [User(r[0], float(r[1]), bool(r[2]), r[3]) for r in rows]
 
-    def add(self, name: str, password: str, *, role: str = "therapist", one_time: bool = False) -> User:
+    def add(self, name: str, password: str, *, role: Role = "therapist", one_time: bool = False) -> User:
         """Create an account; the name must be new, the password pass :func:`check_password`."""
         if not USERNAME_RE.match(name):
             raise UserError(f"user name {name!r}: use 2-64 letters, digits, '_', '.' or '-'")

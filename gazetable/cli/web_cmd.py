@@ -49,20 +49,25 @@ def _data_dir(config: Optional[Path]) -> Path:
 
 
 @contextlib.contextmanager
+def _one_line(*errors: type[Exception]) -> Iterator[None]:
+    """``errors`` raised inside become one ``error: ...`` line on stderr and exit code 1."""
+    try:
+        yield
+    except errors as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+
+
+@contextlib.contextmanager
 def _user_db(config: Optional[Path]) -> Iterator[UserDB]:
-    """The accounts database; a UserError becomes one line and exit code 1."""
-    try:
-        db = UserDB(_data_dir(config) / USERS_DB)
-    except UserError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    try:
-        yield db
-    except UserError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    finally:
-        db.close()
+    """The accounts database, closed on the way out; a UserError is one line, exit 1."""
+    data_dir = _data_dir(config)
+    with _one_line(UserError):
+        db = UserDB(data_dir / USERS_DB)
+        try:
+            yield db
+        finally:
+            db.close()
 
 
 @user_app.command("add")
@@ -167,19 +172,14 @@ def report(session: int = typer.Argument(..., help="Session id."),
 
 @contextlib.contextmanager
 def _reading_store(config: Optional[Path]) -> Iterator[Any]:
-    """The store read-only (it works beside the running service); errors are one line, exit 1."""
-    try:
-        store = open_store(_data_dir(config), readonly=True)
-    except StoreError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    try:
-        yield store
-    except StoreError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
-    finally:
-        store.close()
+    """The store read-only (it works beside the running service); a StoreError is one line, exit 1."""
+    data_dir = _data_dir(config)
+    with _one_line(StoreError):
+        store = open_store(data_dir, readonly=True)
+        try:
+            yield store
+        finally:
+            store.close()
 
 
 def audit(child: Optional[str] = typer.Option(None, "--child", help="Only this child's code."),

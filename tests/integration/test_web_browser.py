@@ -83,6 +83,18 @@ class CDP:
         return (await self(method="Runtime.evaluate", expression=expr, returnByValue=True))["result"].get("value")
 
 
+async def log_in(cdp: CDP, url: str, password: str, user: str = "therapist") -> None:
+    """Open ``url`` (the login page, or a page that sends the browser there) and submit the form."""
+    await cdp("Page.navigate", url=url)
+    for _ in range(100):
+        if await cdp.eval("!!document.getElementById('password')"):
+            break
+        await asyncio.sleep(0.1)
+    await cdp.eval(f"document.getElementById('username').value={json.dumps(user)};"
+                   f"document.getElementById('password').value={json.dumps(password)};"
+                   f"document.getElementById('login').click();1")
+
+
 def _launch(user_dir: str) -> tuple[subprocess.Popen, str]:
     # chromium puts its singleton socket in TMPDIR and leaves it there on SIGTERM: a directory of
     # our own that _close removes (short: a unix socket path has ~108 bytes, pytest's tmp is longer)
@@ -149,14 +161,7 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
             cdp = CDP(ws)
             await cdp("Page.enable")
             await cdp("Emulation.setDeviceMetricsOverride", width=W, height=H, deviceScaleFactor=1, mobile=False)
-            await cdp("Page.navigate", url=url + "dashboard/")  # -> redirected to the login page
-            for _ in range(100):
-                if await cdp.eval("!!document.getElementById('password')"):
-                    break
-                await asyncio.sleep(0.1)
-            await cdp.eval(f"document.getElementById('username').value='therapist';"
-                           f"document.getElementById('password').value={json.dumps(password)};"
-                           f"document.getElementById('login').click();1")
+            await log_in(cdp, url + "dashboard/", password)  # redirected to the login page and back
             for _ in range(300):  # wait for viser's client to connect and report its camera
                 clients = dash.server.get_clients()
                 if clients and next(iter(clients.values())).camera.image_width > 0:

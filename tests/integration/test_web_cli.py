@@ -67,3 +67,28 @@ def test_report_writes_html_and_names_missing_session(cfg, tmp_path):
     assert out.read_text().startswith("<!doctype html>") and "Session 1" in out.read_text()
     r = CliRunner().invoke(app, ["report", "77", "--out", str(out), "--config", str(path)])
     assert r.exit_code == 1 and "no session 77" in r.output
+
+
+def test_user_roles_reset_and_removal_from_the_cli(cfg):
+    path, data = cfg
+
+    def run(*args: str, stdin: str | None = None):
+        return CliRunner().invoke(app, ["user", *args, "--config", str(path)], input=stdin)
+
+    assert run("add", "boss", "--role", "admin", "--password-stdin", stdin="the boss password\n").exit_code == 0
+    assert run("add", "ana", "--password-stdin", stdin="ana's long password\n").exit_code == 0
+    r = run("add", "carla", "--role", "chief", "--password-stdin", stdin="carla's long password\n")
+    assert r.exit_code == 1 and "role 'chief'" in r.output
+    assert run("list").output.splitlines() == ["ana\ttherapist", "boss\tadmin"]
+    r = run("role", "boss", "therapist")
+    assert r.exit_code == 1 and "only admin" in r.output
+    assert run("role", "ana", "admin").exit_code == 0 and run("role", "boss", "therapist").exit_code == 0
+    r = run("reset", "boss")
+    password = r.output.split("one-time password ")[1].split()[0]
+    assert r.exit_code == 0 and UserDB(data / "users.db").verify("boss", password)
+    assert run("list").output.splitlines() == ["ana\tadmin", "boss\ttherapist\tone-time password"]
+    assert run("remove", "boss").exit_code == 0
+    r = run("remove", "ana")
+    assert r.exit_code == 1 and "only admin" in r.output
+    r = run("remove", "nobody")
+    assert r.exit_code == 1 and "no user 'nobody'" in r.output

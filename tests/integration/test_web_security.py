@@ -24,7 +24,8 @@ import pytest
 import websockets
 
 from tests.netprobe import (VISER_SUBPROTOCOL, Listener, admin_sweep, camera_message, decode_viser_frame,
-                            handshake_bytes, listening_sockets, logged_in, login_burst, running_demo, viser_message)
+                            handshake_bytes, listening_sockets, logged_in, login_burst, proxy_frames, running_demo,
+                            viser_message)
 
 PROBE_S = 2.0
 
@@ -94,28 +95,15 @@ def _panel(frames: list[bytes]) -> dict[str, str]:
     return uuids
 
 
-async def _through_proxy(demo, cookie: str, send: list[bytes], *, seconds: float) -> list[bytes]:
-    ws_url = demo.url.replace("http://", "ws://") + "dashboard"
-    frames = []
-    async with websockets.connect(ws_url, subprotocols=[VISER_SUBPROTOCOL], max_size=None,
-                                  additional_headers={"Cookie": f"gt_session={cookie}"}) as ws:
-        for m in send:
-            await ws.send(m)
-        end = time.monotonic() + seconds
-        while (left := end - time.monotonic()) > 0:
-            try:
-                frames.append(await asyncio.wait_for(ws.recv(), left))
-            except asyncio.TimeoutError:
-                break
-    return frames
+def _through_proxy(demo, cookie: str, send: list[bytes], *, seconds: float) -> list[bytes]:
+    return asyncio.run(proxy_frames(demo.url, cookie, send, seconds=seconds))
 
 
 def test_share_url_request_through_the_proxy_opens_no_tunnel(demo):
     with _login(demo) as c:
         cookie = c.cookies["gt_session"]
     mark = len(demo.out.text())
-    frames = asyncio.run(_through_proxy(demo, cookie, [camera_message(), viser_message("ShareUrlRequest")],
-                                        seconds=PROBE_S))
+    frames = _through_proxy(demo, cookie, [camera_message(), viser_message("ShareUrlRequest")], seconds=PROBE_S)
     assert frames, "the logged-in proxy gave no scene: the probe proves nothing"
     demo.out.wait_for("dashboard proxy: dropped a client message from 127.0.0.1 (ShareUrlRequest)", after=mark)
     later = demo.out.text()[mark:]
@@ -162,7 +150,7 @@ def _sessions_of(c: httpx.Client, code: str) -> list[dict]:
 
 
 def test_page_of_another_origin_in_chromium_receives_nothing_and_presses_nothing(demo, tmp_path):
-    from tests.integration.test_web_browser import CDP, CHROMIUM, _close, _launch
+    from tests.integration.test_web_browser import CDP, CHROMIUM, _close, _launch, log_in
 
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install chromium)")
@@ -173,11 +161,11 @@ def test_page_of_another_origin_in_chromium_receives_nothing_and_presses_nothing
         for s in c.get("/sessions").json():
             if s["state"] == "running":
                 assert c.post(f"/sessions/{s['session_id']}/stop").status_code == 200
-        panel = _panel(asyncio.run(_through_proxy(demo, cookie, [camera_message()], seconds=PROBE_S)))
+        panel = _panel(_through_proxy(demo, cookie, [camera_message()], seconds=PROBE_S))
         press = [camera_message(), viser_message("GuiUpdateMessage", uuid=panel["Child code"], updates={"value": "XO1"}),
                  viser_message("GuiUpdateMessage", uuid=panel["Start session"], updates={"value": True})]
         # The same frames through the proxy with a login do start a session: the attack can fail.
-        asyncio.run(_through_proxy(demo, cookie, press, seconds=PROBE_S))
+        _through_proxy(demo, cookie, press, seconds=PROBE_S)
         (control,) = _sessions_of(c, "XO1")
         assert control["state"] == "running"
         assert c.post(f"/sessions/{control['session_id']}/stop").status_code == 200
@@ -192,14 +180,7 @@ def test_page_of_another_origin_in_chromium_receives_nothing_and_presses_nothing
             async with websockets.connect(page_ws, max_size=None) as ws:
                 cdp = CDP(ws)
                 await cdp("Page.enable")
-                await cdp("Page.navigate", url=demo.url + "login")  # the browser logs in: it holds the cookie
-                for _ in range(100):
-                    if await cdp.eval("!!document.getElementById('password')"):
-                        break
-                    await asyncio.sleep(0.1)
-                await cdp.eval(f"document.getElementById('username').value='therapist';"
-                               f"document.getElementById('password').value={json.dumps(demo.password)};"
-                               f"document.getElementById('login').click();1")
+                await log_in(cdp, demo.url + "login", demo.password)  # the browser holds the cookie now
                 for _ in range(100):
                     if "/dashboard/" in str(await cdp.eval("location.href")):
                         break
@@ -314,10 +295,10 @@ def test_audit_rows_of_a_scripted_day(demo, ana, tmp_path):
         assert ther.post(f"/children/{code}/erase", json={"confirm": code}).status_code == 403
         # the admin replays it in the dashboard: the replay's row names who has the dashboard open
         cookie = admin.cookies["gt_session"]
-        panel = _panel(asyncio.run(_through_proxy(demo, cookie, [camera_message()], seconds=PROBE_S)))
-        asyncio.run(_through_proxy(demo, cookie, [
+        panel = _panel(_through_proxy(demo, cookie, [camera_message()], seconds=PROBE_S))
+        _through_proxy(demo, cookie, [
             camera_message(), viser_message("GuiUpdateMessage", uuid=panel["Session id"], updates={"value": sid}),
-            viser_message("GuiUpdateMessage", uuid=panel["Load session"], updates={"value": True})], seconds=PROBE_S))
+            viser_message("GuiUpdateMessage", uuid=panel["Load session"], updates={"value": True})], seconds=PROBE_S)
         r = _cli(demo, "report", str(sid), "--out", str(tmp_path / "r.html"))
         assert r.returncode == 0, r.stderr
         before_export = admin.get("/audit", params={"limit": 1}).json()[0]["id"]
