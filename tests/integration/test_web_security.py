@@ -81,7 +81,7 @@ def test_every_listening_socket_refuses_a_viser_handshake_without_login(demo):
 def test_nothing_the_demo_says_names_viser_s_port(demo):
     viser_port = _viser_listener(demo).port
     text = demo.out.text()
-    assert str(viser_port) not in text, f"viser's port {viser_port} is advertised: {text[-3000:]}"
+    assert not re.search(rf"(?<!\d){viser_port}(?!\d)", text), f"viser's port {viser_port} is advertised: {text[-3000:]}"
     assert "ws://" not in text
 
 
