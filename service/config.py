@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from gazetable.core.models import default_data_dir
 from gazetable.core.rig import Rig, RigError, default_rig, load_rig
+from gazetable.service.clinic.settings import ClinicConfig
 
 logger = logging.getLogger(__name__)
 
@@ -81,6 +82,23 @@ class DeviceConfig(_Model):
         return self
 
 
+class ZenohTls(_Model):
+    """This table's certificate for Zenoh over mutually authenticated TLS (``gazetable certs``)."""
+
+    ca: Path = Field(description="The clinic CA certificate (PEM) every peer's certificate must be signed by.")
+    cert: Path = Field(description="This node's certificate (PEM); a table's common name is its table_id.")
+    key: Path = Field(description="The certificate's private key (PEM, mode 0600).")
+
+
+_PLAIN = ("tcp/", "udp/", "ws/")
+
+
+def _endpoint_host(ep: str) -> str:
+    """The host of ``proto/host:port[#options]`` (brackets of an IPv6 address removed)."""
+    addr = ep.split("/", 1)[1].split("#", 1)[0]
+    return addr.rsplit(":", 1)[0].strip("[]")
+
+
 class ZenohConfig(_Model):
     """The Zenoh session of the daemon (robot and clients subscribe here)."""
 
@@ -89,6 +107,10 @@ class ZenohConfig(_Model):
                               description="Endpoints to listen on, e.g. tcp/127.0.0.1:7447.")
     connect: list[str] = Field(default_factory=list, description="Endpoints to connect to (a clinic router).")
     multicast_scouting: bool = Field(default=False, description="Multicast scouting; off so nothing broadcasts.")
+    tls: ZenohTls | None = Field(default=None, description="Certificate, key and clinic CA for tls/ endpoints "
+                                 "(mutual authentication; deploy/CLINIC.md).")
+    allow_plaintext: bool = Field(default=False, description="Accept plain tcp/udp/ws endpoints to or on "
+                                  "non-loopback addresses (anyone on that network can read and publish).")
 
     @model_validator(mode="after")
     def _endpoints(self) -> "ZenohConfig":
@@ -97,6 +119,18 @@ class ZenohConfig(_Model):
                 raise ValueError(f"endpoint {ep!r} is not of the form proto/address:port")
         if self.mode == "client" and not self.connect:
             raise ValueError("client mode needs at least one `connect` endpoint")
+        secure = [ep for ep in (*self.listen, *self.connect) if ep.startswith(("tls/", "quic/"))]
+        if secure and self.tls is None:
+            raise ValueError(f"endpoint {secure[0]!r} needs [zenoh.tls] with ca, cert and key (gazetable certs issue)")
+        plain = [ep for ep in (*self.listen, *self.connect)
+                 if ep.startswith(_PLAIN) and not is_loopback(_endpoint_host(ep))]
+        if plain and not self.allow_plaintext:
+            raise ValueError(
+                f"endpoint {plain[0]!r} is plain TCP/UDP off this machine: anyone on that network could read "
+                "children's gaze and publish as this table. Upgrade: on the clinic CA machine run `gazetable "
+                "certs issue <table_id> --role table`, copy ca.pem, <table_id>.pem and <table_id>.key here, set "
+                "[zenoh.tls] ca/cert/key and use tls/ endpoints (the router: `gazetable certs router-config`; "
+                "deploy/CLINIC.md). To accept the risk on a closed network instead: allow_plaintext = true")
         return self
 
 
@@ -168,6 +202,8 @@ class Config(_Model):
     web: WebConfig = Field(default_factory=WebConfig, description="Web server settings.")
     session: SessionOptions = Field(default_factory=SessionOptions, description="Session options.")
     eventbox: EventBoxConfig | None = Field(default=None, description="The serial event box (None: not fitted).")
+    clinic: ClinicConfig | None = Field(default=None, description="The clinic store this table replicates to "
+                                        "(None: this table stands alone).")
 
     @model_validator(mode="after")
     def _unique(self) -> "Config":
@@ -260,11 +296,15 @@ def _resolve_paths(data: dict[str, Any], base: Path) -> None:
     for dev in data.get("devices", []) if isinstance(data.get("devices"), list) else []:
         if isinstance(dev, dict) and "file" in dev:
             dev["file"] = fix(dev["file"])
-    web = data.get("web")
-    if isinstance(web, dict):
-        for key in ("tls_cert", "tls_key"):
-            if key in web:
-                web[key] = fix(web[key])
+    for section, keys in (("web", ("tls_cert", "tls_key")), ("clinic", ("password_file",))):
+        part = data.get(section)
+        for key in keys if isinstance(part, dict) else ():
+            if key in part:
+                part[key] = fix(part[key])
+    tls = data.get("zenoh", {}).get("tls") if isinstance(data.get("zenoh"), dict) else None
+    for key in ("ca", "cert", "key") if isinstance(tls, dict) else ():
+        if key in tls:
+            tls[key] = fix(tls[key])
 
 
 def _parse(path: Path) -> tuple[Config | None, list[str]]:
@@ -317,6 +357,13 @@ def check_config(path: str | Path) -> list[str]:
     if tls is not None:
         line = _key_lines(p.read_text(encoding="utf-8")).get(("web", "tls_cert"))
         errors.append(tls + (f" (line {line})" if line else ""))
+    z = cfg.zenoh.tls
+    if z is not None:
+        from gazetable.service.clinic.certs import node_cert_problems
+
+        line = _key_lines(p.read_text(encoding="utf-8")).get(("zenoh", "tls"))
+        errors += [f"zenoh.tls: {e}" + (f" (line {line})" if line else "")
+                   for e in node_cert_problems(ca=z.ca, cert=z.cert, key=z.key, common_name=cfg.table_id)]
     return errors
 
 

@@ -55,7 +55,8 @@ def _safe_next(target: str) -> str:
 def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream | None, users: UserDB,
                rig: Rig, controls: Controls | None = None, sessions: SessionManager | None = None,
                limits: LoginLimits | None = None, cookie_secure: bool = False, recordings_dir: str | None = None,
-               title: str = "gazetable") -> FastAPI:
+               title: str = "gazetable", clinic: Any = None, tables: Any = None,
+               dashboards: dict[str, str] | None = None) -> FastAPI:
     """Build the API.
 
     Args:
@@ -69,11 +70,15 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
         limits: the failed-login lockout per user name and backoff per address (defaults by default).
         cookie_secure: set the Secure flag (behind an HTTPS terminator).
         recordings_dir: where session recordings live (erasure removes a child's folders there).
+        clinic: the clinic store (service/clinic ``Clinic``): its pages are served (web/clinic.py)
+            and child codes are checked against it.
+        tables: the supervisor's live tables (service/bus ``TablesWatch``) for ``/supervisor``,
+            with ``dashboards`` (table id -> URL) linked from it.
 
     Returns:
         The app; its login gate (pure ASGI middleware) covers HTTP and WebSocket routes alike.
     """
-    from gazetable.web import admin, proxy, routes  # late: they import models from here
+    from gazetable.web import admin, clinic as clinic_pages, proxy, routes  # late: they import models from here
 
     sessions = sessions or SessionManager(login_key=users.login_key)
     limits = limits or LoginLimits()
@@ -82,7 +87,8 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
                   description="gazetable REST API. Log in with POST /login; send "
                   "the returned csrf_token as X-CSRF-Token on every change.")
     apidocs.mount_api_docs(app, title=title)
-    app.state.view = StoreView(store, recordings_dir=recordings_dir)
+    app.state.view = StoreView(store, recordings_dir=recordings_dir, clinic=clinic)
+    app.state.clinic, app.state.tables, app.state.dashboards = clinic, tables, dict(dashboards or {})
     app.state.state_provider = state_provider
     app.state.controls = controls or Controls()
     app.state.users = users
@@ -207,6 +213,8 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
 
     app.include_router(routes.router)
     app.include_router(admin.router)
+    if clinic is not None or tables is not None:
+        app.include_router(clinic_pages.router)
     dropped, refused_ws = proxy.dropped_messages(), RefusalLog("web")
     # Every refusal count by where it happened (the admin's GET /admin/security reads them).
     app.state.refusal_logs = {log.what: log for log in (refused_ws, dropped, limits.refused)}

@@ -55,9 +55,10 @@ def session_out(d: dict[str, Any]) -> dict[str, Any]:
 class StoreView:
     """Routes' access to the store (reads on the store's reader, writes on its writer thread)."""
 
-    def __init__(self, store: Any, *, recordings_dir: str | Path | None = None) -> None:
+    def __init__(self, store: Any, *, recordings_dir: str | Path | None = None, clinic: Any = None) -> None:
         self.store = store
         self.recordings_dir = Path(recordings_dir) if recordings_dir is not None else None
+        self.clinic = clinic  # service/clinic Clinic: child codes are the clinic's, not only this table's
 
     # -- children ------------------------------------------------------------------------------
     def list_children(self) -> list[dict[str, Any]]:
@@ -72,10 +73,38 @@ class StoreView:
     def _child_exists(self, code: str) -> bool:
         return any(c["code"] == code for c in self.store.list_children())
 
+    def _in_clinic(self, code: str) -> tuple[str | None, str | None]:
+        """(the table the clinic first saw ``code`` at, when the clinic erased it); (None, None)
+        without a clinic store or while it is unreachable (the code is then checked by replication)."""
+        if self.clinic is None:
+            return None, None
+        from gazetable.service.clinic.pg import ClinicStoreError
+
+        try:
+            first = self.clinic.first_table_of(code)
+            return first, None if first is not None else self.clinic.erased_on(code)
+        except ClinicStoreError as exc:
+            logger.warning("child %s: clinic store unreachable (%s); checked against this table only", code, exc)
+            return None, None
+
+    def _ensure(self, code: str) -> None:
+        try:
+            self.store.ensure_child(code)
+        except ValueError as exc:  # an erased child's code
+            raise StoreViewError(str(exc), status=409) from None
+
     def create_child(self, code: str, *, note: str = "") -> dict[str, Any]:
         if self._child_exists(code):
             raise StoreViewError(f"child {code!r} already exists", status=409)
-        self.store.ensure_child(code)
+        first, erased = self._in_clinic(code)
+        if first is not None:
+            raise StoreViewError(f"child code {code!r} is already a child of the clinic (first seen at table {first}): "
+                                 "start their session here directly (their calibration and prior follow them), or "
+                                 "give a new child another code", status=409)
+        if erased is not None:
+            raise StoreViewError(f"child code {code!r} was erased from the clinic on {erased[:10]}; give a new child "
+                                 "a new code", status=409)
+        self._ensure(code)
         if note:
             self.store.set_child_param(code, "note", json.dumps(note))
         return next(c for c in self.list_children() if c["code"] == code)
@@ -130,7 +159,9 @@ class StoreView:
 
     def start_session(self, child_code: str, *, allow_video: bool = False, note: str = "") -> int:
         if not self._child_exists(child_code):
-            raise StoreViewError(f"no child {child_code!r}: create it with POST /children first")
+            if self._in_clinic(child_code)[0] is None:
+                raise StoreViewError(f"no child {child_code!r}: create it with POST /children first")
+            self._ensure(child_code)  # a child of another table, seen here for the first time
         running = [s for s in self.store.list_sessions() if s.get("state") == "running"]
         if running:
             raise StoreViewError(f"session {session_out(running[0])['session_id']} is still running; stop it first",

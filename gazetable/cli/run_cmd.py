@@ -12,6 +12,7 @@ from typing import Any, Optional
 
 import typer
 
+from gazetable.cli import clinic_wiring
 from gazetable.cli.compose import WiringError, analysis_stages, make_daemon, replay_config, twin_available
 from gazetable.core.rig import Rig, RigError
 from gazetable.service.config import Config, ConfigError, load_config
@@ -59,25 +60,33 @@ def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, lis
 
 
 def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None,
-              inbox: Any = None) -> WebHandle | None:
+              inbox: Any = None, clinic: Any = None,
+              follow: Callable[[str | None], None] | None = None) -> WebHandle | None:
     """The web hook: FastAPI (and the proxied dashboard) via ``gazetable.cli.web_cmd.start_web``.
 
-    Without a dashboard the API's live state comes from :meth:`Daemon.status`. Returns ``None``
-    (and serves nothing) when the web part is not installed.
+    Without a dashboard the API's live state comes from :meth:`Daemon.status`. With a clinic
+    store the clinic's pages are served too, and ``follow(code)`` runs before a session starts
+    (the child's calibration and prior). Returns ``None`` (and serves nothing) when the web
+    part is not installed.
     """
     web = _web_module()
     if web is None:
         return None
     from gazetable.web.models import Controls
 
-    controls = Controls(on_session_start=lambda sid, code, _video: daemon.attach_session(sid, code),
+    def on_start(sid: int, code: str | None, _video: bool) -> None:
+        if follow is not None:
+            follow(code)
+        daemon.attach_session(sid, code)
+
+    controls = Controls(on_session_start=on_start,
                         on_session_stop=daemon.detach_session,
                         on_marker=inbox.put_marker if inbox is not None else None,
                         on_object_label=_label_hook(daemon))
     if dashboard is not None:  # the dashboard's own panels use the same hooks
         dashboard.controls = _merge_controls(dashboard.controls, controls)
     url, stop = web.start_web(config, store, dashboard if dashboard is not None else daemon.status, daemon.rig,
-                              controls=controls)
+                              controls=controls, clinic=clinic)
     return WebHandle(url, stop)
 
 
@@ -110,11 +119,9 @@ def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | Non
     callable in ``cue_sinks`` (filled later: the twin devices' ``handle_cue``, so the scripted
     child reacts to the robot's live cues).
     """
-    from gazetable.service.bus import BusConfig, TableBus
+    from gazetable.service.bus import TableBus, bus_config_from
 
-    z = config.zenoh
-    bus_cfg = BusConfig(table_id=config.table_id, mode=z.mode, listen=tuple(z.listen), connect=tuple(z.connect),
-                        multicast_scouting=z.multicast_scouting)
+    bus_cfg = bus_config_from(config.table_id, config.zenoh)
 
     def keep(add: Callable[[int, Any], bool], put: Callable[[Any], None] | None) -> Callable[[Any], None]:
         def on(msg: Any) -> None:
@@ -197,6 +204,10 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             rig = config.load_rig()
             store = open_store(config.data_dir)
             stack.callback(during("store close", store.close))
+            clinic = None
+            if config.clinic is not None:
+                clinic, replicator = clinic_wiring.start_replication(config, store)
+                stack.callback(during("clinic replication stop", replicator.stop))
             sinks: list[Stage] = []
             before: list[Stage] = []
             inbox = None
@@ -221,6 +232,9 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
                                session_id=lambda: holder["d"].session_id if "d" in holder else None)
                 stack.callback(during("bus close", bus.close))
                 sinks.append(BusStage(bus))
+                watch = clinic_wiring.watch_clinic_link(config, bus)
+                if watch is not None:
+                    stack.callback(during("clinic link watch stop", watch.stop))
             dashboard = None
             web_stops_dashboard = False
             if with_web:
@@ -231,6 +245,9 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
                 sinks += dash_sinks
             daemon = make_daemon(config, devices=devices, store=store, before=before, sinks=sinks, close_store=False)
             holder["d"] = daemon
+            follow = clinic_wiring.child_follower(config, store=store, clinic=clinic, stages=daemon.pipeline.stages)
+            if follow is not None:
+                follow(config.session.child_code)
             # The composition root hands each live cue to the twin (a replay cannot react).
             cue_sinks += [d.handle_cue for d in daemon.devices if callable(getattr(d, "handle_cue", None))]
             if config.eventbox is not None:
@@ -238,7 +255,8 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
                                     bus=bus if with_bus else None)
                 stack.callback(during("event box stop", box.stop))
             if with_web:
-                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox)
+                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox, clinic=clinic,
+                                   follow=follow)
                 if handle is not None:
                     web_stops_dashboard = True
                     stack.callback(during("web stop", handle.stop))

@@ -259,12 +259,13 @@ def serving_options(web: Any) -> tuple[dict[str, Any], bool, str]:
 
 def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict[str, Any]]", rig: Rig, *,
               controls: Controls | None = None, port: int | None = None,
-              announce: Callable[[str], None] = print) -> tuple[str, Callable[[], None]]:
+              announce: Callable[[str], None] = print, **pages: Any) -> tuple[str, Callable[[], None]]:
     """Serve the API (and the dashboard proxy, when ``state`` is a Dashboard) with uvicorn in a thread.
 
     On the first run (no accounts yet) a ``therapist`` account is created and its one-time
     password announced together with the URL. Returns the URL and a function that stops the
-    server (and the dashboard) and joins the thread.
+    server (and the dashboard) and joins the thread. ``pages`` go to ``create_app`` (the clinic's:
+    ``clinic``, ``tables``, ``dashboards``).
     """
     import uvicorn
 
@@ -282,7 +283,7 @@ def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict
         dashboard, provider, upstream = None, state, None
     options, secure, scheme = serving_options(app_config.web)
     app = create_app(store=store, state_provider=provider, upstream=upstream, users=users, rig=rig,
-                     controls=controls, recordings_dir=str(data_dir / RECORDINGS_DIR), cookie_secure=secure)
+                     controls=controls, recordings_dir=str(data_dir / RECORDINGS_DIR), cookie_secure=secure, **pages)
     if dashboard is not None:
         dashboard.viewers = app.state.viewers.names  # the replay's audit rows name who has it open
     host = app_config.web.host

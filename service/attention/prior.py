@@ -11,13 +11,17 @@ objects on the table at that moment, and the mixture's weights are refitted (aft
 uniform) by the conditional-logit likelihood of the choices, P(i | table) = pref(x_i) / sum_j
 pref(x_j), with a symmetric Dirichlet(``PRIOR_ALPHA``) MAP prior that shrinks them toward equal.
 Stored per child as JSON through a small ``PriorStore`` (the service store satisfies it);
-version 1 (samples only) still loads, its samples just carry no table.
+version 1 (samples only) still loads, its samples just carry no table. Each sample has an id
+(version 3; older ones get ids from their content), so priors learned at several tables merge
+by a union of their samples (:meth:`ObjectPrior.merge`) rather than one replacing the other.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
+import uuid
 from collections.abc import Sequence
 from typing import Protocol
 
@@ -249,6 +253,7 @@ class ObjectPrior:
         self.max_samples = max_samples
         self.samples: list[list[float]] = []
         self.others: list[list[list[float]]] = []  # per sample: the other objects on the table then
+        self.ids: list[str] = []  # per sample: unique across tables (a union of priors goes by it)
         self._model: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     def learn(self, mean_uv: tuple[float, float], size_mm: float, *,
@@ -263,9 +268,27 @@ class ObjectPrior:
         rivals = [[float(v) for v in r] for r in rivals if np.all(np.isfinite(r))][:_MAX_OTHERS]
         self.samples.append([float(v) for v in f])
         self.others.append(rivals)
+        self.ids.append(uuid.uuid4().hex)
+        self._keep_newest()
+        self._refit()
+
+    def _keep_newest(self) -> None:
         self.samples = self.samples[-self.max_samples:]
         self.others = self.others[-self.max_samples:]
-        self._refit()
+        self.ids = self.ids[-self.max_samples:]
+
+    def merge(self, other: "ObjectPrior") -> int:
+        """Add ``other``'s samples that this prior lacks (by id) and refit; returns how many."""
+        have = set(self.ids)
+        new = [i for i, sid in enumerate(other.ids) if sid not in have]
+        for i in new:
+            self.samples.append(list(other.samples[i]))
+            self.others.append([list(o) for o in other.others[i]])
+            self.ids.append(other.ids[i])
+        if new:
+            self._keep_newest()
+            self._refit()
+        return len(new)
 
     def _refit(self) -> None:
         """EM on the chosen objects (from uniform), then the weights by the choices' likelihood."""
@@ -300,24 +323,24 @@ class ObjectPrior:
         return lam * dens + (1 - lam) * uniform
 
     def to_json(self) -> str:
-        return json.dumps({"version": 2, "components": self.components, "samples": self.samples,
-                           "others": self.others})
+        return json.dumps({"version": 3, "components": self.components, "samples": self.samples,
+                           "others": self.others, "ids": self.ids})
 
     @staticmethod
     def from_json(text: str, *, where: str) -> "ObjectPrior":
-        """Parse a stored prior (version 1 or 2); raises ValueError naming ``where`` on anything malformed."""
+        """Parse a stored prior (version 1, 2 or 3); raises ValueError naming ``where`` on anything malformed."""
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(f"{where}: not JSON ({exc})") from None
-        if not isinstance(data, dict) or data.get("version") not in (1, 2):
-            raise ValueError(f"{where}: expected an object with version 1 or 2")
+        if not isinstance(data, dict) or data.get("version") not in (1, 2, 3):
+            raise ValueError(f"{where}: expected an object with version 1, 2 or 3")
         samples = data.get("samples")
         comps = data.get("components", 3)
         if not isinstance(comps, int) or not 1 <= comps <= 10:
             raise ValueError(f"{where}.components: expected 1..10, got {comps!r}")
         arr = _triples(samples, where=f"{where}.samples")
-        others = data.get("others") if data["version"] == 2 else None
+        others = data.get("others") if data["version"] >= 2 else None
         if others is None:
             others = [[] for _ in range(arr.shape[0])]  # version 1: samples without their tables
         if not isinstance(others, list) or len(others) != arr.shape[0]:
@@ -325,8 +348,25 @@ class ObjectPrior:
         prior = ObjectPrior(components=comps)
         prior.samples = arr.tolist()
         prior.others = [_triples(o, where=f"{where}.others[{i}]").tolist() for i, o in enumerate(others)]
+        ids = data.get("ids") if data["version"] >= 3 else _content_ids(prior.samples, prior.others)
+        if not isinstance(ids, list) or len(ids) != arr.shape[0] or not all(isinstance(i, str) and i for i in ids) \
+                or len(set(ids)) != len(ids):
+            raise ValueError(f"{where}.ids: expected one distinct id string per sample ({arr.shape[0]})")
+        prior.ids = list(ids)
         prior._refit()
         return prior
+
+
+def _content_ids(samples: list[list[float]], others: list[list[list[float]]]) -> list[str]:
+    """Ids of samples stored before they had ids: a hash of the sample, its table and its place
+    among equal ones, the same at every table that holds the same stored prior."""
+    seen: dict[str, int] = {}
+    out = []
+    for s, o in zip(samples, others):
+        digest = hashlib.sha1(json.dumps([s, o]).encode("utf-8")).hexdigest()[:24]
+        seen[digest] = seen.get(digest, 0) + 1
+        out.append(f"{digest}-{seen[digest]}")
+    return out
 
 
 def _triples(value: object, *, where: str) -> np.ndarray:
@@ -374,3 +414,7 @@ class PriorBook:
         prior.learn(mean_uv, size_mm, others=others)
         if self.store is not None and child_code:
             self.store.set_child_param(child_code, PRIOR_KEY, prior.to_json())
+
+    def forget(self, child_code: str) -> None:
+        """Drop a child's cached prior, so its next use reads the store (after a merge there)."""
+        self._priors.pop(child_code, None)

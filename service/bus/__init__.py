@@ -1,9 +1,9 @@
 """The Zenoh bus of one table: keys, config, the session node, the sink stage and schemas."""
 
-from gazetable.service.bus.config import (BusConfig, BusConfigError, TableKeys, bus_config_from,
+from gazetable.service.bus.config import (BusConfig, BusConfigError, TableKeys, TlsFiles, bus_config_from,
                                           client_config)
 from gazetable.service.bus.node import BusClosedError, TableBus
 from gazetable.service.bus.stage import BusStage
 
-__all__ = ["BusConfig", "BusConfigError", "BusClosedError", "BusStage", "TableBus", "TableKeys",
+__all__ = ["BusConfig", "BusConfigError", "BusClosedError", "BusStage", "TableBus", "TableKeys", "TlsFiles",
            "bus_config_from", "client_config"]

@@ -28,6 +28,27 @@ class BusConfigError(ValueError):
 
 
 @dataclass(frozen=True, slots=True)
+class TlsFiles:
+    """This node's certificate and key (PEM) and the clinic CA that signs every peer's."""
+
+    ca: str
+    cert: str
+    key: str
+
+
+def tls_json5(tls: TlsFiles) -> dict[str, str]:
+    """Zenoh settings for mutual TLS with ``tls``: the same certificate on both sides of a link,
+    a peer's certificate required and checked against the CA, links closed when it expires."""
+    return {"transport/link/tls/root_ca_certificate": json.dumps(tls.ca),
+            "transport/link/tls/listen_certificate": json.dumps(tls.cert),
+            "transport/link/tls/listen_private_key": json.dumps(tls.key),
+            "transport/link/tls/connect_certificate": json.dumps(tls.cert),
+            "transport/link/tls/connect_private_key": json.dumps(tls.key),
+            "transport/link/tls/enable_mtls": "true",
+            "transport/link/tls/close_link_on_expiration": "true"}
+
+
+@dataclass(frozen=True, slots=True)
 class BusConfig:
     """How the daemon's Zenoh session is opened.
 
@@ -41,6 +62,7 @@ class BusConfig:
     connect: tuple[str, ...] = ()
     multicast_scouting: bool = False
     extra_json5: dict[str, str] = field(default_factory=dict)
+    tls: TlsFiles | None = None
 
     def __post_init__(self) -> None:
         if not _TABLE_RE.match(self.table_id):
@@ -55,14 +77,19 @@ class BusConfig:
                                          "like tcp/127.0.0.1:7447")
         if self.mode == "client" and not self.connect:
             raise BusConfigError("bus.connect: client mode needs at least one router endpoint")
+        if self.tls is None and any(ep.startswith(("tls/", "quic/")) for ep in (*self.listen, *self.connect)):
+            raise BusConfigError("bus.tls: a tls/quic endpoint needs the CA, certificate and key")
 
 
 def bus_config_from(table_id: str, zenoh_settings: Any) -> BusConfig:
     """A :class:`BusConfig` from the service config's ``zenoh`` section (any object with
-    ``mode``, ``listen``, ``connect``, ``multicast_scouting``)."""
+    ``mode``, ``listen``, ``connect``, ``multicast_scouting`` and ``tls``: None or ``ca``,
+    ``cert``, ``key``)."""
+    t = getattr(zenoh_settings, "tls", None)
     return BusConfig(table_id=table_id, mode=zenoh_settings.mode,
                      listen=tuple(zenoh_settings.listen), connect=tuple(zenoh_settings.connect),
-                     multicast_scouting=bool(zenoh_settings.multicast_scouting))
+                     multicast_scouting=bool(zenoh_settings.multicast_scouting),
+                     tls=None if t is None else TlsFiles(ca=str(t.ca), cert=str(t.cert), key=str(t.key)))
 
 
 def zenoh_config(cfg: BusConfig) -> zenoh.Config:
@@ -74,6 +101,8 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.multicast_scouting))
+    for key, value in ({} if cfg.tls is None else tls_json5(cfg.tls)).items():
+        conf.insert_json5(key, value)
     for key, value in cfg.extra_json5.items():
         try:
             conf.insert_json5(key, value)
@@ -83,14 +112,17 @@ def zenoh_config(cfg: BusConfig) -> zenoh.Config:
 
 
 def client_config(connect: list[str] | tuple[str, ...], *,
-                  mode: ZenohMode = "client") -> zenoh.Config:
-    """A config for a tool (``gazetable listen``, tests) that only connects to ``connect``."""
+                  mode: ZenohMode = "client", tls: TlsFiles | None = None) -> zenoh.Config:
+    """A config for a tool (``gazetable listen``, tests) that only connects to ``connect``
+    (with ``tls``: presenting that certificate)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     if mode != "client":
         conf.insert_json5("listen/endpoints", "[]")
     conf.insert_json5("scouting/multicast/enabled", "false")
+    for key, value in ({} if tls is None else tls_json5(tls)).items():
+        conf.insert_json5(key, value)
     return conf
 
 

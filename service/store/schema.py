@@ -152,7 +152,28 @@ CREATE TRIGGER audit_no_delete BEFORE DELETE ON audit
 BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
 """
 
-MIGRATIONS: tuple[str, ...] = (_V1, _V2_AUDIT)
+# Replication to the clinic store (service/store/replicated.py): its positions and this
+# installation's id, the changed rows of tables whose rows change, and erased children's codes.
+_V3_REPLICATION = """
+CREATE TABLE repl_state (
+    key TEXT PRIMARY KEY,                 -- install_id, pos:<table>, dirty_pos, tomb_pos, clamp:<table>
+    value TEXT NOT NULL
+);
+INSERT INTO repl_state VALUES ('install_id', lower(hex(randomblob(16))));
+CREATE TABLE repl_dirty (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    tbl TEXT NOT NULL,
+    row_id INTEGER NOT NULL
+);
+CREATE TABLE tombstones (
+    child_code TEXT PRIMARY KEY,
+    erased_at TEXT NOT NULL,
+    who TEXT NOT NULL,
+    sent INTEGER NOT NULL DEFAULT 0        -- 1 once the clinic store has it
+);
+"""
+
+MIGRATIONS: tuple[str, ...] = (_V1, _V2_AUDIT, _V3_REPLICATION)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 

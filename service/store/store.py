@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from gazetable.core.types import AttentionEstimate, Cue, Episode, GazeRay, Marker, TableObject
-from gazetable.service.store import audit, queries
+from gazetable.service.store import audit, queries, replicated
 from gazetable.service.store.lock import DataDirLock, StoreError
 from gazetable.service.store.schema import SchemaError, migrate, schema_version, SCHEMA_VERSION
 from gazetable.service.store.writer import StoreWriter, describe, is_fatal
@@ -108,6 +108,9 @@ class Store:
             conn.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable at checkpoints, no fsync per commit
             conn.execute("PRAGMA foreign_keys=ON")
             migrate(conn, source=str(self.path))
+            conn.execute("BEGIN IMMEDIATE")
+            replicated.install_triggers(conn)
+            conn.execute("COMMIT")
             if max_page_count is not None:
                 conn.execute(f"PRAGMA max_page_count = {int(max_page_count)}")
             return conn
@@ -199,8 +202,14 @@ class Store:
             raise ValueError(f"child code {code!r}: use 1-32 letters, digits, '-' or '_' (no names)")
 
         def op(conn: sqlite3.Connection) -> int:
-            conn.execute("INSERT OR IGNORE INTO children (code, created) VALUES (?, ?)", (code, _now_iso()))
-            return int(conn.execute("SELECT id FROM children WHERE code=?", (code,)).fetchone()[0])
+            row = conn.execute("SELECT id FROM children WHERE code=?", (code,)).fetchone()
+            if row is not None:
+                return int(row[0])
+            erased = replicated.erased_on(conn, code)
+            if erased is not None:
+                raise ValueError(f"child code {code!r} was erased on {erased[:10]}; an erased child's code is "
+                                 "never reused (give a new child a new code)")
+            return int(conn.execute("INSERT INTO children (code, created) VALUES (?, ?)", (code, _now_iso())).lastrowid)
         return self.writer.call(op)
 
     def start_session(self, *, table_id: str = "", child_code: str | None = None,
@@ -249,14 +258,24 @@ class Store:
             return cid
         return self.writer.call(op)
 
-    def erase_child(self, code: str, *, who: str, detail: str = "") -> dict[str, int]:
+    def erase_child(self, code: str, *, who: str, detail: str = "", from_clinic: bool = False) -> dict[str, int]:
         """Remove a child and every row of theirs; returns rows removed per table. The audit row
-        of the erasure (``who``, the counts and ``detail``, no data of the child) commits with it."""
+        of the erasure (``who``, the counts and ``detail``, no data of the child) and the child's
+        tombstone (replicated to the clinic store unless the erasure came ``from_clinic``, where a
+        child this table never had only gets the tombstone) commit with it."""
         def op(conn: sqlite3.Connection) -> dict[str, int]:
-            removed = queries.erase_child(conn, code)
-            counts = ", ".join(f"{k} {v}" for k, v in removed.items() if v)
-            audit.insert(conn, who=who, action="erased", child_code=code,
-                         detail="; ".join(x for x in (counts, detail) if x))
+            try:
+                removed = queries.erase_child(conn, code)
+            except KeyError:
+                if not from_clinic:
+                    raise
+                removed = {}
+            replicated.add_tombstone(conn, code, who=who, sent=from_clinic)
+            replicated.clamp_positions(conn)
+            if removed or not from_clinic:
+                counts = ", ".join(f"{k} {v}" for k, v in removed.items() if v)
+                audit.insert(conn, who=who, action="erased", child_code=code,
+                             detail="; ".join(x for x in (counts, detail) if x))
             return removed
         return self.writer.call(op)
 
