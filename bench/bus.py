@@ -9,7 +9,11 @@ TCP, rx thread, GIL). Baselines in the same process: the same traffic to a secon
 in this process, and raw UDP datagrams to another process (the OS floor of one cross-process
 wake-up on this machine, whatever the load). A secondary run repeats the headline with both
 processes at SCHED_FIFO (``chrt``) when allowed, to show how much of the tail is scheduling.
-Last line: {"p50_ms", "p99_ms", "lost"} of the headline (default scheduling).
+The clinic link, measured in the same run: the same traffic to a Zenoh subscriber in another
+process over mutual TLS (clinic CA certificates, ``gazetable certs``) and over plain TCP, the
+same script and endpoint shape for both, so ``tls_overhead_ratio`` is p99 TLS / p99 TCP.
+Last line: {"p50_ms", "p99_ms", "lost"} of the headline (default scheduling) and
+{"tls_p99_ms", "tcp_p99_ms", "tls_overhead_ratio"}.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import shutil  # noqa: E402
 import socket  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
 import threading  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
@@ -37,7 +42,7 @@ import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
 from gazetable.core.types import AttentionEstimate, Episode  # noqa: E402
-from gazetable.service.bus import BusConfig, TableBus, client_config  # noqa: E402
+from gazetable.service.bus import BusConfig, TableBus, TlsFiles, client_config  # noqa: E402
 from gazetable.service.bus.config import zenoh_config  # noqa: E402
 from gazetable.service.bus.node import encode_payload  # noqa: E402
 
@@ -57,6 +62,27 @@ out = []
 for _ in range(int(sys.argv[1])):
     d = s.recv(2048); out.append(f"{int(d[:19])} {time.monotonic_ns()}")
 print("\\n".join(out), flush=True)
+"""
+# A Zenoh subscriber in another process: connects to argv[1] (with the certificate files of
+# argv[2:5] when given), prints "ready", then "<t_ns> <rx_ns>" per message until argv[-1] arrived.
+_LINK_CHILD = """
+import json, sys, threading, time
+import zenoh
+from gazetable.service.bus import TlsFiles, client_config
+ep, n = sys.argv[1], int(sys.argv[-1])
+tls = TlsFiles(*sys.argv[2:5]) if len(sys.argv) == 6 else None
+got, done = [], threading.Event()
+def on(s):
+    rx = time.monotonic_ns()
+    d = json.loads(s.payload.to_bytes())
+    got.append(f"{d['t_ns'] if 't_ns' in d else d['end_ns']} {rx}")
+    if len(got) >= n:
+        done.set()
+with zenoh.open(client_config([ep], tls=tls)) as z:
+    z.declare_subscriber("gazetable/bench/*", on)
+    print("ready", flush=True)
+    done.wait(float(n) / 30 + 60)
+print("\\n".join(got), flush=True)
 """
 
 
@@ -204,6 +230,42 @@ def run_remote(n: int, *, rt_priority: int = 0) -> dict[str, Any]:
     return res
 
 
+def _bench_certs(folder: Path) -> tuple[TlsFiles, TlsFiles]:
+    """A clinic CA with the publishing table's certificate (serving 127.0.0.1) and a screen's."""
+    from gazetable.service.clinic.certs import ClinicCA
+
+    ca = ClinicCA(folder)
+    ca.init()
+    ca.issue("bench", role="table", hosts=("127.0.0.1",))
+    ca.issue("screen", role="supervisor")
+    return tuple(TlsFiles(ca=str(folder / "ca.pem"), cert=str(folder / f"{n}.pem"), key=str(folder / f"{n}.key"))
+                 for n in ("bench", "screen"))  # type: ignore[return-value]
+
+
+def run_link(n: int, *, tls: tuple[TlsFiles, TlsFiles] | None) -> dict[str, Any]:
+    """The traffic to a subscriber process over mutual TLS (``tls``: publisher's, subscriber's
+    files) or plain TCP (None)."""
+    ep = f"{'tls' if tls else 'tcp'}/127.0.0.1:{free_port()}"
+    n_msgs = n + n // EPISODE_EVERY
+    pub_tls, sub_tls = tls if tls else (None, None)
+    files = [sub_tls.ca, sub_tls.cert, sub_tls.key] if sub_tls else []
+    with TableBus(BusConfig(table_id="bench", listen=(ep,), tls=pub_tls)) as bus:
+        proc = subprocess.Popen([sys.executable, "-c", _LINK_CHILD, ep, *files, str(n_msgs)], stdout=subprocess.PIPE,
+                                stderr=subprocess.DEVNULL, text=True)
+        try:
+            assert proc.stdout is not None
+            if proc.stdout.readline().strip() != "ready" or not bus.wait_for_subscribers("attention", timeout_s=30):
+                raise RuntimeError(f"subscriber process over {ep} never matched")
+            sent = _drive(bus, n)
+            out, _ = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    received = dict(tuple(map(int, ln.split())) for ln in out.splitlines() if ln.strip())
+    return _stats(sent, received)
+
+
 def _rt_allowed(priority: int) -> bool:
     soft, _ = resource.getrlimit(resource.RLIMIT_RTPRIO)
     return shutil.which("chrt") is not None and (
@@ -236,14 +298,14 @@ def _zenoh_summary(ep: str) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="9 s per run instead of 60 s")
+    ap.add_argument("--quick", action="store_true", help="7 s per run instead of 60 s")
     ap.add_argument("--seconds", type=float, default=None, help="length of each run")
     ap.add_argument("--rt-priority", type=int, default=RT_PRIORITY,
                     help="SCHED_FIFO priority of the secondary run (0: skip it)")
     ap.add_argument("--remote-only", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    seconds = args.seconds or (9.0 if args.quick else 60.0)
+    seconds = args.seconds or (7.0 if args.quick else 60.0)
     n = int(RATE_HZ * seconds)
     if args.remote_only:  # the secondary run, re-executed under chrt by run_remote_rt
         print(json.dumps(run_remote(n, rt_priority=args.rt_priority)))
@@ -256,6 +318,9 @@ def main() -> None:
     udp = run_udp_floor(n)
     remote = run_remote(n)
     rt = run_remote_rt(seconds, args.rt_priority) if args.rt_priority > 0 else None
+    with tempfile.TemporaryDirectory(prefix="gazetable-bench-certs-") as certs:
+        tcp = run_link(n, tls=None)
+        tls = run_link(n, tls=_bench_certs(Path(certs)))
     load1 = os.getloadavg()
     print(f"messages per run: {n} attention + {n // EPISODE_EVERY} episodes at {RATE_HZ:.0f} Hz; "
           f"load average {load0[0]:.2f} -> {load1[0]:.2f} ({os.cpu_count()} cores)")
@@ -273,12 +338,17 @@ def main() -> None:
         print(_line(f"secondary: both at SCHED_FIFO {args.rt_priority}", rt))
     else:
         print("secondary: SCHED_FIFO not allowed here (needs CAP_SYS_NICE or RLIMIT_RTPRIO)")
+    print(_line("clinic link: plain TCP, subscriber process", tcp))
+    print(_line("clinic link: mutual TLS, subscriber process", tls))
+    tls_ratio = tls["p99_ms"] / tcp["p99_ms"]
+    print(f"  TLS / TCP: p50 x{tls['p50_ms'] / tcp['p50_ms']:.2f}, p99 x{tls_ratio:.2f} (goal <= 1.5)")
     print(f"ratio headline / in-process baseline: p50 x{remote['p50_ms'] / base['p50_ms']:.2f}, "
           f"p99 x{remote['p99_ms'] / base['p99_ms']:.2f}; headline / UDP floor: "
           f"p99 x{remote['p99_ms'] / udp['p99_ms']:.2f}")
     print(json.dumps({"p50_ms": round(float(remote["p50_ms"]), 4),
                       "p99_ms": round(float(remote["p99_ms"]), 4),
-                      "lost": int(remote["lost"])}))
+                      "lost": int(remote["lost"]), "tls_p99_ms": round(float(tls["p99_ms"]), 4),
+                      "tcp_p99_ms": round(float(tcp["p99_ms"]), 4), "tls_overhead_ratio": round(float(tls_ratio), 3)}))
 
 
 if __name__ == "__main__":

@@ -22,7 +22,7 @@ from gazetable.service.config import ConfigError, load_config
 
 logger = logging.getLogger(__name__)
 app = typer.Typer(help="The clinic store (PostgreSQL) every table replicates to.", no_args_is_help=True)
-ConfigOpt = typer.Option(None, "--config", "-c", help="A config with a [clinic] section (a table's or the "
+ConfigOpt = typer.Option(None, "--config", "-c", help="A config with a clinic section (a table's or the "
                          "supervisor's).")
 
 
