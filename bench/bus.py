@@ -196,6 +196,24 @@ def run_udp_floor(n: int) -> dict[str, float]:
     return {**_pcts([rx[t] - t for t in sent if t in rx]), "lost": len(sent) - len(rx)}
 
 
+def _drive_process(bus: TableBus, cmd: list[str], n: int, *, ready_line: bool) -> tuple[list[Sent], str]:
+    """Start the subscriber process ``cmd`` (which prints "ready" first when ``ready_line``),
+    publish to it once it matched and return what was sent and its output."""
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert proc.stdout is not None
+        if (ready_line and proc.stdout.readline().strip() != "ready") or \
+                not bus.wait_for_subscribers("attention", timeout_s=30):
+            raise RuntimeError(f"subscriber process {cmd[-2:]} never matched")
+        sent = _drive(bus, n)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    return sent, out
+
+
 def run_remote(n: int, *, rt_priority: int = 0) -> dict[str, Any]:
     """The headline: ``gazetable listen`` in another process (under ``chrt`` if asked)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
@@ -207,16 +225,7 @@ def run_remote(n: int, *, rt_priority: int = 0) -> dict[str, Any]:
     cpu0, child0 = time.process_time(), resource.getrusage(resource.RUSAGE_CHILDREN)
     wall0 = time.monotonic()
     with TableBus(_bus_config(ep)) as bus:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        try:
-            if not bus.wait_for_subscribers("attention", timeout_s=30):
-                raise RuntimeError("subscriber process never matched")
-            sent = _drive(bus, n)
-            out, _ = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        sent, out = _drive_process(bus, cmd, n, ready_line=False)
     child1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     received = {}
     for line in out.splitlines():
@@ -250,18 +259,8 @@ def run_link(n: int, *, tls: tuple[TlsFiles, TlsFiles] | None) -> dict[str, Any]
     pub_tls, sub_tls = tls if tls else (None, None)
     files = [sub_tls.ca, sub_tls.cert, sub_tls.key] if sub_tls else []
     with TableBus(BusConfig(table_id="bench", listen=(ep,), tls=pub_tls)) as bus:
-        proc = subprocess.Popen([sys.executable, "-c", _LINK_CHILD, ep, *files, str(n_msgs)], stdout=subprocess.PIPE,
-                                stderr=subprocess.DEVNULL, text=True)
-        try:
-            assert proc.stdout is not None
-            if proc.stdout.readline().strip() != "ready" or not bus.wait_for_subscribers("attention", timeout_s=30):
-                raise RuntimeError(f"subscriber process over {ep} never matched")
-            sent = _drive(bus, n)
-            out, _ = proc.communicate(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        sent, out = _drive_process(bus, [sys.executable, "-c", _LINK_CHILD, ep, *files, str(n_msgs)], n,
+                                   ready_line=True)
     received = dict(tuple(map(int, ln.split())) for ln in out.splitlines() if ln.strip())
     return _stats(sent, received)
 

@@ -4,7 +4,8 @@ A thread (``clinic-replicator``) reads committed rows through a read-only connec
 so the session's writes never wait for it or for the network, and sends them in batches: one
 PostgreSQL transaction holds a batch's rows of every table, the new positions and this table's
 status row, so a batch is applied whole or not at all (a process killed mid-batch leaves
-nothing). Rows are upserts keyed by (table id, local id), so nothing can arrive twice.
+nothing). Each table's rows go in by ``COPY`` into a temporary staging table and one upsert
+from it keyed by (table id, local id), so nothing can arrive twice.
 
 At each connection the clinic's positions for this table are authoritative: a batch the clinic
 committed just before this process died is not sent again, and a clinic store restored from an
@@ -287,9 +288,13 @@ class Replicator:
         n = sum(len(rows) for _, _, rows in batch)
         with conn.transaction():
             with conn.cursor() as cur:
-                for spec, cols, rows in batch:
-                    params = [(self.table_id, *r, *((r[1],) if spec.erasable else ())) for r in rows]
-                    cur.executemany(sqlpg.upsert(spec.name, tuple(cols)), params)
+                for spec, cols, rows in batch:  # COPY, then one set-based upsert per table
+                    key = (spec.name, tuple(cols))
+                    cur.execute(sqlpg.create_staging(*key))
+                    with cur.copy(sqlpg.copy_in(*key)) as copy:
+                        for r in rows:
+                            copy.write_row((self.table_id, *r))
+                    cur.execute(sqlpg.upsert(*key))
                 codes = sorted({r[1] for _, _, rows in batch for r in rows if r[1]})
                 cur.executemany(sqlpg.register_child(), [(c, self.table_id, c) for c in codes])
             self._save_positions(conn, {**new_pos, _DIRTY: dirty_to}, local=None)
