@@ -2,8 +2,8 @@
 
 Which tables run comes from their liveliness tokens (``gazetable/*/alive``, kept current by a
 liveliness subscriber with history); what each is doing from its ``state`` queryable, asked per
-table (the router's access control does not forward a wildcard query into a table's key space),
-all at once so one slow table costs one timeout, not one each.
+table (each answer is then that table's), all at once so one slow table costs one timeout, not
+one each.
 """
 
 from __future__ import annotations
