@@ -122,6 +122,34 @@ def test_exactly_once_across_an_outage(server, cfg, tmp_path):
         assert dict(c.execute("SELECT key, value FROM repl_state"))["pos:gaze_samples"] == "500"
 
 
+def test_the_clinic_store_down_at_start_then_back(server, cfg, tmp_path):
+    server.stop()
+    try:
+        with open_store(tmp_path) as store:
+            sid = store.start_session(table_id="tD", child_code="C1")
+            r = Replicator(store, cfg, table_id="tD").start()
+            try:
+                _fill(store, sid, 120)  # the session stores while the clinic store was never reached
+                _wait("the outage noticed", lambda: r.status()["state"] == "down")
+                server.start()
+                _wait("caught up once the store is back",
+                      lambda: _caught_up(r) and _pairs(cfg, "tD")["gaze_samples"][-1:] == [120])
+            finally:
+                r.stop()
+            assert _pairs(cfg, "tD") == _local(store.path)
+    finally:
+        if not _server_up(server):
+            server.start()
+
+
+def _server_up(server: pgserver.PgServer) -> bool:
+    try:
+        with psycopg.connect(server.dsn("postgres"), password=pgserver.PASSWORD, connect_timeout=2):
+            return True
+    except psycopg.OperationalError:
+        return False
+
+
 _KILLED_CHILD = textwrap.dedent("""
     import sys, json
     from gazetable.core.types import GazeRay
