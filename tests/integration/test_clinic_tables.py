@@ -247,6 +247,14 @@ def test_two_tables_replicate_through_outages_and_a_child_follows(clinic: Clinic
             assert {s["table_id"] for s in sessions} == {"tA", "tB"}  # a child's sessions across tables
             assert all(0.0 <= s["shares"]["robot"] <= 1.0 for s in sessions)
             assert 'class="point"' in web.get("/clinic/children/C1").text
+            listed = {c["code"]: c for c in web.get("/clinic/api/children").json()}
+            assert set(listed["C1"]["tables"]) == {"tA", "tB"} and "C2" not in listed  # C2 was erased
+            assert 'href="/clinic/children/C1"' in web.get("/clinic/children").text
+            first = sessions[0]
+            detail = web.get(f"/clinic/api/sessions/{first['table_id']}/{first['session_id']}").json()
+            assert detail["child_code"] == "C1" and detail["counts"]["gaze_samples"] > 0
+            assert 'id="episodes"' in web.get(f"/clinic/sessions/{first['table_id']}/{first['session_id']}").text
+            assert web.get("/clinic/api/sessions/tA/999999").status_code == 404
     finally:
         codes = [stop(p, timeout_s=30) for p in (a, b, sup)]
     assert codes[:2] == [0, 0], out_a.text()[-3000:] + out_b.text()[-3000:]
