@@ -149,13 +149,3 @@ def calibrate_intrinsics(views: list[BoardView], *, spec: BoardSpec, sensor_id: 
                 sensor_id, len(kept), len(rejected), cam.fx, cam.fy, rms)
     return IntrinsicsResult(sensor_id, cam, float(rms), [v.view_id for v in kept], rejected, grid)
 
-
-def intrinsics_from_device(sensor_id: str, *, K: np.ndarray, dist: np.ndarray, image_size: tuple[int, int]) -> CameraModel:
-    """A depth unit's colour intrinsics from its stored factory calibration (depthai readCalibration)."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise CalibrationError(f"stored calibration has no valid camera matrix ({K.tolist()})", sensor=sensor_id,
-                               todo="re-flash the device calibration or calibrate it as a webcam")
-    d = (list(np.asarray(dist, dtype=np.float64).reshape(-1)) + [0.0] * 5)[:5]
-    return CameraModel(int(image_size[0]), int(image_size[1]), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
-                       float(K[1, 2]), tuple(float(x) for x in d))

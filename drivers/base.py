@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import abc
 from dataclasses import dataclass
-from typing import Literal
 
+from gazetable.core.rig import SensorRole
 from gazetable.core.types import Frame
-
-StreamRole = Literal["face_cam", "child_depth", "table_depth"]
 
 
 class DeviceError(RuntimeError):
@@ -25,7 +23,7 @@ class StreamInfo:
     """What a stream actually delivers (after negotiation with the hardware)."""
 
     sensor_id: str
-    role: StreamRole
+    role: SensorRole
     width: int
     height: int
     fps: float

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from gazetable.core.camera import CameraModel
+from gazetable.core.rig import SensorRole
 from gazetable.core.types import Frame
-from gazetable.drivers.base import Device, DeviceError, StreamInfo, StreamRole
+from gazetable.drivers.base import Device, DeviceError, StreamInfo
 
 logger = logging.getLogger(__name__)
 
@@ -137,13 +138,13 @@ class OakDevice(Device):
             pinhole model (reported with zero distortion).
     """
 
-    def __init__(self, mxid: str | None, *, sensor_id: str, role: StreamRole = "child_depth", width: int = 640,
+    def __init__(self, mxid: str | None, *, sensor_id: str, role: SensorRole = "child_depth", width: int = 640,
                  height: int = 400, fps: float = 30.0, undistort: bool = True, device_id: str | None = None) -> None:
         if width % 16 or height % 8:
             raise ValueError(f"OAK {sensor_id}: {width}x{height} must be a multiple of 16x8 for stereo alignment")
         self.mxid = mxid
         self.sensor_id = sensor_id
-        self.role: StreamRole = role
+        self.role: SensorRole = role
         self.size = (int(width), int(height))
         self.fps = float(fps)
         self.undistort = undistort

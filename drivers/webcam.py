@@ -23,8 +23,9 @@ import cv2
 import numpy as np
 
 from gazetable.core.encoded import EncodedImage
+from gazetable.core.rig import SensorRole
 from gazetable.core.types import Frame
-from gazetable.drivers.base import Device, DeviceError, StreamInfo, StreamRole
+from gazetable.drivers.base import Device, DeviceError, StreamInfo
 from gazetable.drivers.session_format import EndOfStream
 
 logger = logging.getLogger(__name__)
@@ -58,12 +59,12 @@ class WebcamDevice(Device):
         encoded: keep a camera's MJPG frames encoded until a stage looks at them (cameras only).
     """
 
-    def __init__(self, source: int | str, *, sensor_id: str, role: StreamRole = "face_cam", width: int = 1280,
+    def __init__(self, source: int | str, *, sensor_id: str, role: SensorRole = "face_cam", width: int = 1280,
                  height: int = 720, fps: float = 30.0, fourcc: str = "MJPG", realtime: bool = True,
                  loop: bool = False, device_id: str | None = None, encoded: bool = False) -> None:
         self.kind, self.source = _classify(source)
         self.sensor_id = sensor_id
-        self.role: StreamRole = role
+        self.role: SensorRole = role
         self.want = (int(width), int(height), float(fps))
         self.fourcc = fourcc
         self.realtime = realtime

@@ -17,12 +17,11 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from gazetable.core.models import default_data_dir
-from gazetable.core.rig import Rig, RigError, default_rig, load_rig
+from gazetable.core.rig import Rig, RigError, SensorRole, default_rig, load_rig
 
 logger = logging.getLogger(__name__)
 
 DeviceKind = Literal["webcam", "oak", "replay", "twin"]
-StreamRole = Literal["face_cam", "child_depth", "table_depth"]
 ZenohMode = Literal["peer", "client", "router"]
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -45,7 +44,7 @@ class StreamConfig(_Model):
 
     sensor_id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_\-]+$",
                            description="Sensor id; must match a sensor of the rig file.")
-    role: StreamRole = Field(description="What the stream is for: face_cam, child_depth or table_depth.")
+    role: SensorRole = Field(description="What the stream is for: face_cam, child_depth or table_depth.")
     width: int = Field(gt=0, le=8192, description="Requested image width in pixels.")
     height: int = Field(gt=0, le=8192, description="Requested image height in pixels.")
     fps: float = Field(gt=0, le=240, description="Requested frame rate in frames per second.")

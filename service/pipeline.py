@@ -108,11 +108,6 @@ class Pipeline:
         ctx = self.begin(frameset, session_id=session_id, child_code=child_code, health=health, extras=extras)
         return self.run_stages(ctx, self.stages)
 
-    @property
-    def total_cpu_ns(self) -> int:
-        """Thread CPU of every stage so far."""
-        return sum(st.cpu_ns for st in self.stats.values())
-
     def _stage_error(self, name: str, st: StageStats, exc: Exception) -> None:
         st.errors += 1
         kind = type(exc).__name__

@@ -23,10 +23,9 @@ reference time among those already buffered within ``[t_ref - lookback, t_ref + 
 (lookback default 2 periods). Waiting for all five free-running sensors costs the phase spread
 of their frames (about two thirds of a period at the median) before the face is even looked
 at; here a depth or side-camera frame may be up to a period older instead, and may serve two
-consecutive FrameSets when its next frame is late (counted as ``reused_frames``). Two periods,
-not 1.5: a sensor whose frame lands 0.6 periods after the reference's is otherwise missing
-whenever that frame is delivered ~20 ms late (12 incomplete FrameSets in 600 s of
-bench/end_to_end.py, each a side camera or depth unit, never the reference).
+consecutive FrameSets when its next frame is late (counted as ``reused_frames``). The lookback
+is two periods so that a sensor whose frame lands 0.6 periods after the reference's is still
+found when that frame is delivered ~20 ms late.
 """
 
 from __future__ import annotations

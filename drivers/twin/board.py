@@ -12,17 +12,12 @@ from __future__ import annotations
 import functools
 import logging
 from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
-
-if TYPE_CHECKING:
-    from gazetable.core.rig import Rig
 
 logger = logging.getLogger(__name__)
 
@@ -178,37 +173,3 @@ def render_table_depth(camera: CameraModel, T_cam_table: Pose, *, table_size_mm:
     corner = Pose(np.eye(3), np.array([-w / 2.0, -h / 2.0, 0.0]))  # the rectangle's origin at a table corner
     return render_board_depth(camera, T_cam_table @ corner, size_mm=(w, h), noise_mm=noise_mm, rng=rng)
 
-
-def render_placements(rig: "Rig", texture: BoardTexture, placements: list[tuple[str, Pose]], dst: Path, *,
-                      board_size_mm: tuple[float, float], corners_mm: np.ndarray, seed: int = 0,
-                      anchor_view: str = "table", depth_noise_mm: float = 8.0,
-                      blur_range_px: tuple[float, float] = (0.3, 0.6), noise_sigma: float = 2.0) -> int:
-    """Render board placements (view id, ``T_table_board``) through every rig sensor into ``dst``.
-
-    Layout ``dst/<sensor>/<view>.png`` (+ ``.depth.png`` for depth sensors: the whole table top
-    for the anchor view, the board alone otherwise), the calibration wizard's ``--from`` format.
-    Sensors that see fewer than 6 corners of a placement get no image. Returns images written.
-    """
-    rng = np.random.default_rng(seed)
-    n = 0
-    for vid, T in placements:
-        for sid, s in rig.sensors.items():
-            T_cb = s.T_table_sensor.inverse() @ T
-            _, _, vis = render_board(texture, s.camera, T_cb, corners_mm=corners_mm)
-            if vis.sum() < 6:
-                continue
-            img, _, _ = render_board(texture, s.camera, T_cb, blur_sigma_px=float(rng.uniform(*blur_range_px)),
-                                     noise_sigma=noise_sigma, rng=rng, background_seed=seed)
-            folder = dst / sid
-            folder.mkdir(parents=True, exist_ok=True)
-            cv2.imwrite(str(folder / f"{vid}.png"), img)
-            if s.has_depth:
-                if vid == anchor_view:
-                    depth = render_table_depth(s.camera, s.T_table_sensor.inverse(), table_size_mm=rig.table_size_mm,
-                                               noise_mm=depth_noise_mm, rng=rng)
-                else:
-                    depth = render_board_depth(s.camera, T_cb, size_mm=board_size_mm, noise_mm=depth_noise_mm, rng=rng)
-                cv2.imwrite(str(folder / f"{vid}.depth.png"), depth)
-            n += 1
-    logger.info("twin: rendered %d board images of %d placements into %s", n, len(placements), dst)
-    return n

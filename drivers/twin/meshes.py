@@ -21,10 +21,6 @@ class Mesh:
     uv: np.ndarray
     triangles: np.ndarray
 
-    def interleaved(self) -> np.ndarray:
-        """Per-corner float32 rows (x y z nx ny nz u v) for an unindexed vertex buffer."""
-        idx = self.triangles.reshape(-1)
-        return np.concatenate([self.vertices[idx], self.normals[idx], self.uv[idx]], axis=1).astype(np.float32)
 
 
 def _grid_triangles(rows: int, cols: int) -> np.ndarray:

@@ -127,11 +127,11 @@ def register(app: typer.Typer) -> None:
 
 # -- running the web side next to the daemon -----------------------------------------------------
 def make_dashboard(app_config: Any, store: Any, rig: Rig, *, controls: Controls | None = None) -> "Dashboard":
-    """The viser dashboard on loopback (port: web.port + 10 unless ``web.dashboard_port`` is set)."""
+    """The viser dashboard on loopback, on port web.port + 10 (viser moves on when it is taken)."""
     from gazetable.web.dashboard import Dashboard
 
     web = app_config.web
-    port = int(getattr(web, "dashboard_port", 0) or web.port + 10)
+    port = int(web.port) + 10
     view = StoreView(store, recordings_dir=Path(app_config.data_dir) / RECORDINGS_DIR)
     return Dashboard(rig, view=view, controls=controls, host="127.0.0.1", port=port)
 

@@ -5,22 +5,12 @@ paints over a near one), turned into a continuous map by dilation and Gaussian b
 multiplied with bottom-up saliency of that camera's image (frequency-tuned colour contrast by
 default, OpenCV's spectral residual from opencv-contrib as the alternative).
 
-Two choices measured on the rendered twin (bench/attention_auc.py, tuning frames of seed 1,
-reported on seed 0; 2026-12-13): the dilation only closes the holes between splatted voxels
-(radius = half a voxel's footprint at the points' median depth, 1 px for the table camera; the
-old fixed 5 px bled the looked-at object's heat onto the table around it: PR-AUC 0.41 -> 0.69),
-and with per-point object labels each point of an object moves half way to the object's highest
-weight (an object is looked at as a whole, as seed 001 decides per object: 0.69 -> 0.76; all the
-way 0.78, but on box scenes of seeds 8-9 half way scored best: table camera 0.41 -> 0.45).
-
-Saliency (2026-12-14): with the spectral residual the full heatmap scored *below* gaze alone on
-the box scenes (PR-AUC 0.543 vs 0.567, seeds 0-4). The cause was the saliency, not the occlusion
-labels: on the grey image it lights the table's corners and edges and the boxes' rims, while a
-yellow or cyan box on the beige table, whose luminance is close to the table's, stays dark, so
-the attended object's interior ranked below heat spilt onto brighter edges. Colour contrast
-(:func:`colour_contrast_saliency`) lights each object over its whole surface: 0.426 -> 0.615 on
-seeds 7-8 (floor 0.1), 0.543 -> 0.638 reported on seeds 0-4 (eye view 0.432 -> 0.539), the
-rendered demo 0.642 -> 0.703 (tuning frames of seed 1: 0.690 -> 0.754).
+The dilation closes only the holes between splatted voxels (radius: half a voxel's footprint at
+the points' median depth), so the looked-at object's heat does not bleed onto the table around
+it; with per-point object labels each point of an object moves half way to the object's highest
+weight (an object is looked at as a whole, as seed 001 decides per object). Colour contrast
+(:func:`colour_contrast_saliency`) is the default saliency because it lights each object over
+its whole surface, also an object whose luminance is close to the table's (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -34,12 +24,6 @@ from gazetable.core.camera import CameraModel
 from gazetable.core.geometry import Pose
 
 logger = logging.getLogger(__name__)
-
-
-def project_weights(points_mm: np.ndarray, weights: np.ndarray, camera: CameraModel, T_table_cam: Pose, *,
-                    zbuffer_tol_mm: float = 30.0) -> np.ndarray:
-    """Sparse float32 image (H, W): each pixel the max weight of the nearest surface projecting there."""
-    return _project(points_mm, weights, camera, T_table_cam, zbuffer_tol_mm=zbuffer_tol_mm)[0]
 
 
 def object_max_weights(weights: np.ndarray, labels: np.ndarray | None, *, share: float = 1.0) -> np.ndarray:
@@ -172,9 +156,7 @@ def attention_heatmap(points_mm: np.ndarray, weights: np.ndarray, camera: Camera
     ``dilate_px`` None: from the map's voxel size ``splat_mm`` (:func:`splat_radius_px`).
     ``labels`` (per point, -1 = none): each object's points move ``object_share`` of the way to the
     object's highest weight (:func:`object_max_weights`).
-    ``saliency_floor`` keeps a low-saliency but looked-at region from vanishing (saliency modulates;
-    0.1, was 0.3 with the spectral residual: 0.3 / 0.2 / 0.1 / 0 gave PR-AUC 0.594 / 0.608 / 0.615 /
-    0.619 on box scenes of seeds 7-8 and 0.730 / 0.740 / 0.754 / 0.763 on demo seed 1; 0.1 keeps the hedge).
+    ``saliency_floor`` keeps a low-saliency but looked-at region from vanishing (saliency modulates).
     ``saliency_method``: see :func:`saliency_map`.
     """
     sparse, depth_mm = _project(points_mm, object_max_weights(weights, labels, share=object_share), camera,

@@ -7,11 +7,8 @@ Gaussian's density at ``elsewhere_sigmas`` sigmas, so a ray far from every targe
 
 The target's extent: the child's aim point is spread over the target around its centre, per
 axis with a sd of ``aim_spread`` x its angular radius (0.5: a uniform disc's), which adds to the
-gaze error's variance. The likelihood is then a density for every target (the first model, a
-flat core as wide as the target with Gaussian flanks, gave a large object its peak density
-over its whole width: it drew the rays of its neighbours). bench/attention_trials.py, same
-trials, seed 002 noise, first try at trials 16-20 (seeds 101-104): gaze only 0.422 -> 0.487,
-gaze + learned prior 0.706 -> 0.750 (with the prior's exponent 1 instead of 0.5).
+gaze error's variance. The likelihood is then a density for every target, so a large object
+does not draw the rays of its neighbours (docs/decisions.md).
 """
 
 from __future__ import annotations

@@ -27,64 +27,10 @@ logger = logging.getLogger(__name__)
 
 PRIOR_KEY = "object_prior"
 _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-size (~28 %)
-# covariance floor in scaled units (``_REG``), keeps EM stable on few samples, and the power the fitted density
-# enters the posterior with (with <= 20 confirmed samples the mixture's ratios between objects are
-# over-confident). Tuned on seeds 101-104 only (bench/attention_trials.py reports seeds 0-4), at seed
-# 002 noise, first try over trials 16-20 / ceiling on 101 / 102 / 103 / 104: floor 3 and exponent 1
-# (the first waves) 0.858 / 0.894 / 0.884 / 0.881; floor 3, exponent 0.6: 0.866 / 0.913 / 0.907 / 0.883;
-# floor 2, exponent 0.5 (shipped) 0.885 / 0.925 / 0.917 / 0.891; 5 components instead of 3 the same.
-# Earlier (101 only): floor 1 0.87, 5 0.87, 8 0.72. Not better on 101-102: Normal-inverse-Wishart
-# MAP-EM with Student-t predictives (scale 0.5-8), kernel densities of the chosen objects or of
-# the ratio chosen / seen, and an exponent chosen per child from its own past choices (prequential).
-# Fourth wave (600 sequences per seed, trials 16-20, seed 002 noise, 101+102 pooled): EM weights
-# 0.923; equal weights 0.940; conditional-logit weights with Dirichlet alpha 1 / 2 / 3 / 5 / 10 / 20:
-# 0.936 / 0.939 / 0.942 / 0.946 / 0.948 / 0.944; on 103+104: EM 0.926, equal 0.943, alpha 5 / 10 / 15
-# 0.947 / 0.950 / 0.948 (alpha 10 shipped; exponent 0.4 / 0.6 with it 0.951 / 0.948, kept 0.5).
-# Not better: refitting the means too by the conditional likelihood (L2 pull to the EM fit, 1-3:
-# 0.934-0.943, and 10x the CPU), the covariances too (means fixed, pull 3 / 30; 300 sequences of
-# 101-104: 0.942 / 0.943 vs 0.943), bagging 5 bootstrap fits (0.933 vs 0.943), the exponent on the
-# components only, inside the choice model too (101-104: 0.936-0.940 vs 0.949), unpenalised means
-# and covariances (0.854, over-fits 19 choices), a conditional-logit temperature (0.882), 5
-# components (0.932), floor 1.5 / 3 (0.935 / 0.925), CL-weighted kernels per sample (0.917-0.930),
-# exponent 0.4 / 0.6 / 0.7 / 1 with alpha 3 (0.940 / 0.940 / 0.929 / 0.914). Diagnostics (seed 101,
-# trial 20): EM on 300 pooled chosen samples 0.974, so EM's selection bias costs ~2.5 %; the rest is
-# what 19 choices carry (true means and spreads, weights by the conditional likelihood: 0.972). The
-# true preference raised to 0.5 scores 1.014-1.02 of the bench's ceiling: the system's likelihood
-# (flat over the object's extent) is not the twin's (aims at centroids), and the exponent partly
-# makes up for that, not only for over-confidence.
-# Fifth wave (2026-12-20): the gaze likelihood became a density (posterior.py: the aim point spread
-# over the object instead of a flat core), and with it the exponent that had made up for it is 1
-# (seeds 101-104, 150 sequences each, trials 16-20, seed 002 noise, prior / ceiling: exponent 0.5
-# 0.734 / 0.797, 0.75 0.746, 1 0.750, 1.25 0.746; the flat core with 0.5: 0.706 / 0.748).
-# Sixth wave (2026-12-20, seeds 101-108, 400 sequences each, trials 16-20, seed 002 noise, prior /
-# ceiling; one learner per config over the same cached trials): full covariances with floor 2 (the
-# fifth wave) 0.941; a floor per feature, colour 3 / log size 2: 0.949 (diagonal covariances, shipped:
-# three variances from the ~6 samples of a component instead of six entries; full 0.949 too); colour
-# 2.5 / 3 / 4 / 5 with size 2: 0.948 / 0.949 / 0.938 (101-104 only) / 0.922 (101-104); size 1 / 1.5 /
-# 2.5 with colour 3: 0.942 (101-104) / 0.949 / 0.945; alpha 5 / 20 with it 0.944 / 0.949. A learner
-# told the true component means (EM covariances) reaches 0.946 of the ceiling where this one reached
-# 0.903 (seeds 101-102, 100 sequences each), told the means and spreads 0.961: the rest is what 19
-# choices tell about where the components sit. Not better: 8 EM restarts picked by the EM or the
-# choice likelihood (0.900 vs 0.903 there), a particle (SMC) posterior over the mixture with a broad
-# prior (0.79: mixes poorly in 21 dimensions from 19 choices), each component widened by its sample
-# count (a Student-t-like predictive, 0.940), EM on samples weighted by 1 / the density of what the
-# tables offered (0.935), a fixed broad background component (variance 16 / 49: 0.943 / 0.948).
-# Own level (101-104): 0.981 -> 0.982.
-_REG = np.array([3.0, 3.0, 2.0])  # variance floor per feature (U, V, log size) in scaled units
-# Seventh wave (2026-12-20; seeds 101-108, 400 sequences each, trials 16-20, seed 002 noise): robust
-# (Student-t-weighted) means, nu 5: 0.949 -> 0.954 (own level 1101-1104: 0.984 -> 0.986). What the
-# rest is (seeds 101-102, 150 sequences, where this learner had 0.927): a learner told the true means
-# reaches 0.973 (the log-size means 0.952, the colour means 0.939), the true weights with the learned
-# shapes 0.922: the component means, from ~6 choices each, are what is left. Not better there: nu 1 /
-# 2 / 3 / 10 / 20, the t-weights on the variances too or on colour only, trimming, alpha 5 / 20,
-# undoing the size range's truncation in the M-step (0.905-0.935; the true shift of the means would
-# give +0.5 %), refitting the means by the choices' likelihood (0.900-0.928, 10x the CPU), a
-# Normal-inverse-gamma variance prior with Student-t predictives (0.870-0.903), averaging the choice
-# probabilities over a posterior grid of the weights (0.926; with the true shapes 0.964 -> 0.970) or
-# over two floors (0.900-0.918).
-_T_NU = 5.0  # degrees of freedom of the robust means
-PRIOR_EXPONENT = 1.0
-PRIOR_ALPHA = 10.0
+_REG = np.array([3.0, 3.0, 2.0])  # variance floor per feature (U, V, log size) in scaled units: EM stays stable on few samples
+_T_NU = 5.0  # degrees of freedom of the robust (Student-t-weighted) means
+PRIOR_EXPONENT = 1.0  # the power the fitted density enters the posterior with
+PRIOR_ALPHA = 10.0  # symmetric Dirichlet MAP prior on the conditional-logit weights
 _MAX_OTHERS = 24  # other objects kept per confirmed sample (a table holds ~10)
 
 

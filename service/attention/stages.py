@@ -302,11 +302,9 @@ class EpisodeStage:
         self.tracker.confirm = self._confirm
         self._objects: Mapping[str, TableObject] = {}
         self._child: str | None = None
-        self.confirmed: list[str] = []
 
     def _confirm(self, target_id: str) -> None:
         obj = self._objects.get(target_id)
-        self.confirmed.append(target_id)
         if obj is not None and obj.kind == "object":
             # the rest of the table makes the prior's fit a choice model (selection bias)
             others = [(o.mean_uv, o.size_mm) for o in self._objects.values()

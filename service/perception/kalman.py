@@ -68,10 +68,6 @@ class GazeFilter:
         self._last_seen_ns: int | None = None
         self.saccades = 0
 
-    @property
-    def initialised(self) -> bool:
-        return self._t_ns is not None
-
     def reset(self) -> None:
         self._t_ns = None
         self._last_seen_ns = None

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import cv2
@@ -135,9 +135,3 @@ class DashboardStage:
     def close(self) -> None:
         logger.debug("dashboard stage closed")
 
-
-def frame_dict(fr: LiveFrame) -> dict[str, Any]:
-    """A LiveFrame as plain data (tests and debugging)."""
-    d = asdict(fr)
-    d.pop("thumbnail", None)
-    return d
