@@ -145,7 +145,7 @@ def measure(session: Path, *, rig_path: str | None, framesets: int, warmup: int 
                 decode_ns += time.thread_time_ns() - c0
                 while (fs := sync.next(timeout_s=0.0)) is not None and done < warmup + framesets:
                     ctx = pipe.run(fs, session_id=sid, child_code="E2E01")
-                    runs += len(ctx.extras.get("face_cameras_run", ()))
+                    runs += len(ctx.camera_run.ran) if ctx.camera_run is not None else 0
                     done += 1
             native_s = _native_cpu_s() - marks["native0"]
             dev.close()

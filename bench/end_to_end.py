@@ -208,8 +208,8 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
                     face = fs.frames.get(ctx.selected_sensor) if ctx.selected_sensor else None
                     capture_face[fs.t_ref_ns] = face.t_ns if face is not None else capture[fs.t_ref_ns]
                     stamps[fs.t_ref_ns] = dict(ctx.stamps_ns)
-                    if "map_age_ms" in ctx.extras:
-                        map_age.append(float(ctx.extras["map_age_ms"]))
+                    if ctx.map_age_ms is not None:
+                        map_age.append(ctx.map_age_ms)
                 done_ns.append(time.monotonic_ns() if not fs.missing else -time.monotonic_ns())
             daemon.on_frameset = on_frameset
             marks: dict[str, Any] = {}

@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                     track_stage.process(fs, ctx)
                     switches += prev is not None and ctx.selected_sensor not in (None, prev)
                     prev = ctx.selected_sensor or prev
-                    runs_per_set.append(len(ctx.extras.get("face_cameras_run", ())))
+                    runs_per_set.append(len(ctx.camera_run.ran) if ctx.camera_run is not None else 0)
                     ctx2 = FrameContext(fs, rig)
                     t0 = time.process_time()
                     every.process(fs, ctx2)

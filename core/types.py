@@ -72,6 +72,14 @@ class FrameSet:
 
 
 @dataclass(frozen=True, slots=True)
+class ViewQuality:
+    """What limits one camera's view of the face, as the face stage found it (the selector scores it)."""
+
+    eye_missing: tuple[bool, bool] = (False, False)  # per eye (left, right: the child's): not wholly in the frame
+    too_small: bool = False  # the face is smaller than the face stage's minimum
+
+
+@dataclass(frozen=True, slots=True)
 class FaceObservation:
     """A face seen by one camera: landmarks in pixels, head pose in that camera's frame.
 
@@ -92,7 +100,8 @@ class FaceObservation:
     eye_corners_px: np.ndarray | None = None
     eye_openness: tuple[float, float] = (1.0, 1.0)
     frontalness_deg: float = 0.0
-    notes: tuple[str, ...] = ()
+    view: ViewQuality = ViewQuality()
+    notes: tuple[str, ...] = ()  # what limits the view, in words (logs, the dashboard)
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +133,7 @@ class AttentionEstimate(WireMessage):
     map_probability: float
     sensor_id: str = ""
     gaze_confidence: float = 0.0
+    error: str = ""  # empty, or why attention could not be computed for this frame (then "elsewhere")
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,7 +15,7 @@ on the newest contexts handed over in a :class:`~gazetable.service.handoff.Lates
 ones counted). Both keep order. The 5 Hz objects and map stages (``mapping_stages``) run in a
 third thread, ``stage-mapping``, on the newest context the analysis thread offers it (after gaze,
 whose head position the map keeps out); it publishes an immutable :class:`MapSnapshot` that the
-analysis thread hands to attention (its age in ``ctx.extras["map_age_ms"]``), so their ~30-40 ms
+analysis thread hands to attention (its age in ``ctx.map_age_ms``), so their ~30-40 ms
 bursts no longer hold up the 30 Hz gaze path. WATCHDOG is sent only while every thread comes
 round its loop.
 
@@ -36,15 +36,13 @@ from collections.abc import Callable, Mapping, Sequence
 from types import FrameType
 from typing import Any, Literal
 
-import numpy as np
-
 from gazetable.core.rig import Rig, rig_to_dict
 from gazetable.core.types import SensorHealth
 from gazetable.drivers.base import Device
 from gazetable.drivers.capture import CaptureThread, lower_thread_priority
 from gazetable.service.config import Config
 from gazetable.service.handoff import Heartbeats, LatestSlot
-from gazetable.service.mapping import PUBLISHED_EXTRAS, MapSnapshot, apply_snapshot, freeze_heap
+from gazetable.service.mapping import MapSnapshot, apply_snapshot, freeze_heap
 from gazetable.service.pipeline import Pipeline
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext, Stage
@@ -144,7 +142,9 @@ class Daemon:
         self.synchronizer = Synchronizer(ids, period_ns=int(period_ns or 1e9 / fps), wait_for=sync_wait_for,
                                          reference_sensor=faces[0] if faces else None)
         self.pipeline = Pipeline(stages, rig=self.rig)
-        self._perception_stages, rest = self.pipeline.split(split_after)
+        names = [st.name for st in self.pipeline.stages]
+        cut = names.index(split_after) + 1 if split_after in names else 0
+        self._perception_stages, rest = self.pipeline.stages[:cut], self.pipeline.stages[cut:]
         mapping = set(mapping_stages)
         self._mapping_stages = [st for st in rest if st.name in mapping]
         # analysis: the stages before the first mapping stage, then (snapshot applied) the others
@@ -392,8 +392,7 @@ class Daemon:
                     logger.exception("on_frameset callback failed")
 
     def _apply_snapshot(self, ctx: FrameContext) -> None:
-        if self.snapshot is not None:  # else nothing mapped yet: attention uses the rig's static targets
-            apply_snapshot(ctx, self.snapshot, table_depth_ids=self._table_depth_ids)
+        apply_snapshot(ctx, self.snapshot, table_depth_ids=self._table_depth_ids)
 
     def _mapping_body(self) -> None:
         lower_thread_priority(self.thread_nice.get("mapping", 0), what="stage-mapping")
@@ -407,11 +406,7 @@ class Daemon:
             own = FrameContext(frameset=src.frameset, rig=src.rig, session_id=src.session_id,
                                child_code=src.child_code, gaze=src.gaze, health=src.health)
             self.pipeline.run_stages(own, self._mapping_stages)
-            pts = own.extras.get("map_points_mm")
-            self.snapshot = MapSnapshot(t_ref_ns=src.frameset.t_ref_ns, objects=tuple(own.objects),
-                                        map_points_mm=pts if isinstance(pts, np.ndarray) else None,
-                                        extras={k: own.extras[k] for k in PUBLISHED_EXTRAS if k in own.extras},
-                                        published_ns=time.monotonic_ns())
+            self.snapshot = MapSnapshot.of(own)
 
     # -- state ---------------------------------------------------------------------------------
     def health(self) -> dict[str, SensorHealth]:

@@ -1,8 +1,10 @@
 """What the daemon's mapping thread hands the analysis thread, and the start-up heap freeze.
 
-The 5 Hz objects and map stages run in ``stage-mapping`` on the newest context the analysis
-thread offers; they publish an immutable :class:`MapSnapshot` that attention then reads
-(:func:`apply_snapshot`), so their bursts never hold up the 30 Hz gaze path.
+The mapping stages (objects, map, saliency, map labels: pipeline_spec.py) run in
+``stage-mapping`` on the newest context the analysis thread offers; they publish an immutable
+:class:`MapSnapshot` of the fields they wrote, which the analysis thread gives each later
+context (:func:`apply_snapshot`) before the first stage that reads one of them, so their bursts
+never hold up the 30 Hz gaze path.
 """
 
 from __future__ import annotations
@@ -10,36 +12,47 @@ from __future__ import annotations
 import gc
 import logging
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
-from typing import Any
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from gazetable.core.types import TableObject
-from gazetable.service.stage import FrameContext
+from gazetable.service.stage import FrameContext, MapLabels, SaliencyMap
 
 logger = logging.getLogger(__name__)
 
-# ctx.extras the mapping stages fill that travel to attention with the snapshot
-PUBLISHED_EXTRAS = ("saliency_map", "map_labels")
+# the FrameContext fields a snapshot carries: what stages of the mapping thread may write
+MAPPED_FIELDS = ("objects", "map_points_mm", "saliency", "map_labels")
 
 
 @dataclass(frozen=True, slots=True)
 class MapSnapshot:
-    """What the mapping thread published last: objects and map points as of ``t_ref_ns``."""
+    """What the mapping thread published last, as of the FrameSet at ``t_ref_ns``."""
 
     t_ref_ns: int
     objects: tuple[TableObject, ...]
     map_points_mm: np.ndarray | None
     published_ns: int  # time.monotonic_ns()
-    # what else the mapping stages prepared for attention (PUBLISHED_EXTRAS: saliency, map labels)
-    extras: Mapping[str, Any] = field(default_factory=dict)
+    saliency: SaliencyMap | None = None
+    map_labels: MapLabels | None = None
+
+    @classmethod
+    def of(cls, ctx: FrameContext) -> "MapSnapshot":
+        """The mapped fields of a context the mapping stages filled."""
+        return cls(t_ref_ns=ctx.frameset.t_ref_ns, objects=tuple(ctx.objects), map_points_mm=ctx.map_points_mm,
+                   published_ns=time.monotonic_ns(), saliency=ctx.saliency, map_labels=ctx.map_labels)
 
 
-def apply_snapshot(ctx: FrameContext, snap: MapSnapshot, *, table_depth_ids: Sequence[str]) -> None:
-    """Give ``ctx`` the snapshot's objects and map points (and their age, ``map_age_ms``)."""
+def apply_snapshot(ctx: FrameContext, snap: MapSnapshot | None, *, table_depth_ids: Sequence[str]) -> None:
+    """Give ``ctx`` the snapshot's fields and their age (``map_age_ms``); before the first snapshot,
+    the rig's static targets as its objects."""
     t = ctx.frameset.t_ref_ns
+    if snap is None:
+        from gazetable.service.attention.stages import static_targets  # only a daemon with mapping stages gets here
+
+        ctx.objects = static_targets(ctx.rig, t)
+        return
     # The tracker's verdict lags by the mapping thread's delay; a FrameSet without the table's
     # depth frame (unit lost) makes every object not seen in it stale at once, as in line.
     if any(sid not in ctx.frameset.frames for sid in table_depth_ids):
@@ -47,10 +60,10 @@ def apply_snapshot(ctx: FrameContext, snap: MapSnapshot, *, table_depth_ids: Seq
                        for o in snap.objects]
     else:
         ctx.objects = list(snap.objects)
-    if snap.map_points_mm is not None:
-        ctx.extras["map_points_mm"] = snap.map_points_mm
-    ctx.extras.update(snap.extras)
-    ctx.extras["map_age_ms"] = (t - snap.t_ref_ns) / 1e6
+    ctx.map_points_mm = snap.map_points_mm
+    ctx.saliency = snap.saliency
+    ctx.map_labels = snap.map_labels
+    ctx.map_age_ms = (t - snap.t_ref_ns) / 1e6
 
 
 def freeze_heap(when: str, *, generation: int = 2) -> None:

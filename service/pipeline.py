@@ -2,10 +2,12 @@
 
 The runner strips ``Frame.truth`` from every FrameSet before the first stage (ground truth is
 for benchmarks only), runs the stages in order on one :class:`FrameContext`, and isolates a
-stage's exception: it is counted, logged once per stage and exception type (then every
-``log_every``-th time), and the remaining stages still run. Each stage is timed in thread CPU
-and wall time, for the CPU-per-stage figures of the benchmarks and the health panel. The daemon
-runs two slices of one pipeline on two threads (:meth:`Pipeline.split`, :meth:`run_stages`).
+stage's exception: it is counted, logged with its traceback once per stage and exception type
+(then every ``log_every``-th time), put in the context's ``stage_faults`` (the bus's state, the
+dashboard and the API's health show it), the stage's ``on_error`` fills its fields, and the
+remaining stages still run. Each stage is timed in thread CPU and wall time, for the
+CPU-per-stage figures of the benchmarks and the daemon's status. The daemon's threads run
+disjoint slices of one pipeline (:meth:`run_stages`; which slice where: the pipeline spec).
 """
 
 from __future__ import annotations
@@ -18,10 +20,12 @@ from typing import Any
 
 from gazetable.core.rig import Rig
 from gazetable.core.types import FrameSet, GazeRay, TableObject
-from gazetable.service.stage import FrameContext, Stage
+from gazetable.service.stage import FrameContext, Stage, StageFault
 from gazetable.service.store import Store
 
 logger = logging.getLogger(__name__)
+
+RECENT_FAULT_S = 10.0  # a stage that raised within this long counts as failing now (health: degraded)
 
 
 @dataclass(slots=True)
@@ -34,7 +38,11 @@ class StageStats:
     wall_ns: int = 0
     max_wall_ns: int = 0
     last_error: str = ""
+    last_error_s: float = float("-inf")  # time.monotonic() of the last error
     error_kinds: dict[str, int] = field(default_factory=dict)
+
+    def fault(self) -> StageFault:
+        return StageFault(self.errors, self.last_error, time.monotonic() - self.last_error_s <= RECENT_FAULT_S)
 
     def as_dict(self) -> dict[str, Any]:
         n = max(self.calls, 1)
@@ -65,22 +73,15 @@ class Pipeline:
         self._closed = False
 
     def begin(self, frameset: FrameSet, *, session_id: int | None = None, child_code: str | None = None,
-              health: dict[str, Any] | None = None, extras: dict[str, Any] | None = None) -> FrameContext:
-        """The context of one FrameSet, truth stripped, before any stage ran."""
+              health: dict[str, Any] | None = None) -> FrameContext:
+        """The context of one FrameSet, truth stripped, before any stage ran (with the faults so far)."""
         clean = frameset.without_truth()
         ctx = FrameContext(frameset=clean, rig=self.rig, session_id=session_id, child_code=child_code)
         if health:
             ctx.health.update(health)
-        if extras:
-            ctx.extras.update(extras)
+        ctx.stage_faults.update({name: st.fault() for name, st in self.stats.items() if st.errors})
         self.framesets += 1
         return ctx
-
-    def split(self, after: str | None) -> tuple[list[Stage], list[Stage]]:
-        """The stages up to and including ``after``, and the rest (all in the rest if it is absent)."""
-        names = [s.name for s in self.stages]
-        i = names.index(after) + 1 if after in names else 0
-        return self.stages[:i], self.stages[i:]
 
     def run_stages(self, ctx: FrameContext, stages: Sequence[Stage]) -> FrameContext:
         """``stages`` (a slice of this pipeline, in order) on ``ctx``; each timed, errors isolated.
@@ -93,7 +94,7 @@ class Pipeline:
             try:
                 stage.process(ctx.frameset, ctx)
             except Exception as exc:  # noqa: BLE001 - one stage's bad frame must not stop the loop
-                self._stage_error(stage.name, st, exc)
+                self._stage_error(stage, st, exc, ctx)
             dc, dw = time.thread_time_ns() - c0, time.perf_counter_ns() - w0
             st.calls += 1
             st.cpu_ns += dc
@@ -103,21 +104,30 @@ class Pipeline:
         return ctx
 
     def run(self, frameset: FrameSet, *, session_id: int | None = None, child_code: str | None = None,
-            health: dict[str, Any] | None = None, extras: dict[str, Any] | None = None) -> FrameContext:
+            health: dict[str, Any] | None = None) -> FrameContext:
         """One FrameSet through every stage; returns the filled context."""
-        ctx = self.begin(frameset, session_id=session_id, child_code=child_code, health=health, extras=extras)
+        ctx = self.begin(frameset, session_id=session_id, child_code=child_code, health=health)
         return self.run_stages(ctx, self.stages)
 
-    def _stage_error(self, name: str, st: StageStats, exc: Exception) -> None:
+    def _stage_error(self, stage: Stage, st: StageStats, exc: Exception, ctx: FrameContext) -> None:
+        name = stage.name
         st.errors += 1
         kind = type(exc).__name__
         st.error_kinds[kind] = st.error_kinds.get(kind, 0) + 1
         st.last_error = f"{kind}: {exc}"
+        st.last_error_s = time.monotonic()
         n = st.error_kinds[kind]
         if n == 1:
             logger.exception("stage %s failed (%s); continuing with the next stage", name, kind)
         elif n % self.log_every == 0:
-            logger.warning("stage %s: %d %s errors so far (last: %s)", name, n, kind, exc)
+            logger.warning("stage %s: %d %s errors so far (last: %s)", name, n, kind, exc, exc_info=exc)
+        ctx.stage_faults[name] = st.fault()
+        on_error = getattr(stage, "on_error", None)
+        if on_error is not None:
+            try:
+                on_error(ctx.frameset, ctx, st.last_error)
+            except Exception:  # noqa: BLE001 - the fallback of a failed stage must not stop the loop either
+                logger.exception("stage %s: on_error failed", name)
 
     def stage_stats(self) -> dict[str, dict[str, Any]]:
         """Per stage: calls, errors, mean CPU and wall ms, total CPU s, last error."""

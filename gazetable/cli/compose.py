@@ -121,7 +121,7 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapStage(period_s=HEAVY_PERIOD_S), SaliencyStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapLabelsStage(),
-            AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
+            AttentionStage(priors=priors), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
 
 
 def build_stages(config: Config, *, rig: Rig, store: Store | None, before: Sequence[Stage] = (),

@@ -160,12 +160,13 @@ def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
     from gazetable.drivers.twin.device import TwinDevice
     from gazetable.service.attention import AttentionStage, EpisodeStage
     from gazetable.service.attention.prior import PriorBook
+    from gazetable.service.attention.saliency_stage import SaliencyStage
 
     devices = [TruthTap(d) if isinstance(d, TwinDevice) else d for d in build_devices(config, rig=rig)]
     taps = [d for d in devices if isinstance(d, TruthTap)]
     priors = PriorBook(store)
-    return devices, [TwinGazeStage(taps, rig=rig, noise_scale=noise_scale), AttentionStage(priors=priors),
-                     EpisodeStage(inbox=inbox, priors=priors)]
+    return devices, [TwinGazeStage(taps, rig=rig, noise_scale=noise_scale), SaliencyStage(period_s=0.0),
+                     AttentionStage(priors=priors), EpisodeStage(inbox=inbox, priors=priors)]
 
 
 def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,

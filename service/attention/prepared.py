@@ -2,11 +2,8 @@
 
 Attention filters the map to the points above the table top and labels each with the object
 whose box holds it (so an object never shadows itself, visibility.py). Both change only when
-the map (5 Hz) or the objects do, but when they did, attention paid 2-6 ms for them in the 30 Hz
-analysis thread. :class:`MapLabelsStage` runs after objects and map in the daemon's mapping
-thread and publishes ``ctx.extras["map_labels"]`` = (the map array it used, the points above
-the table, their labels, the objects' boxes key, the table margin); attention uses it when the
-map array, the boxes and the margin are the ones it has, and computes them itself otherwise.
+the map (5 Hz) or the objects do: :class:`MapLabelsStage` runs after objects and map in the
+mapping thread and fills ``ctx.map_labels``, which reaches attention with the map's snapshot.
 """
 
 from __future__ import annotations
@@ -15,7 +12,7 @@ import numpy as np
 
 from gazetable.core.rig import Rig
 from gazetable.core.types import FrameSet, TableObject
-from gazetable.service.stage import FrameContext
+from gazetable.service.stage import FrameContext, MapLabels
 
 DEFAULT_TABLE_MARGIN_MM = 8.0
 
@@ -46,26 +43,26 @@ def point_labels(points_mm: np.ndarray, objs: list[TableObject], *, margin_mm: f
 
 
 class MapLabelsStage:
-    """Stage ``map_labels``: prepares attention's map points and labels once per map or objects change."""
+    """Stage ``map_labels``: attention's map points and labels, made again when the map or the objects change."""
 
     name = "map_labels"
 
     def __init__(self, *, table_margin_mm: float = DEFAULT_TABLE_MARGIN_MM) -> None:
         self.table_margin_mm = float(table_margin_mm)
-        self._out: tuple | None = None
+        self._out: MapLabels | None = None
         self.prepared = 0
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
-        pts = ctx.extras.get("map_points_mm")
-        if not isinstance(pts, np.ndarray) or not pts.size:
+        pts = ctx.map_points_mm
+        if pts is None or not pts.size:
             return
-        key = boxes_key(list(ctx.objects))
+        key = boxes_key(ctx.objects)
         out = self._out
-        if out is None or out[0] is not pts or out[3] != key:
+        if out is None or out.source_mm is not pts or out.boxes_key != key:
             above = above_table(pts, ctx.rig, margin_mm=self.table_margin_mm)
-            self._out = out = (pts, above, point_labels(above, list(ctx.objects)), key, self.table_margin_mm)
+            self._out = out = MapLabels(pts, above, point_labels(above, ctx.objects), key, self.table_margin_mm)
             self.prepared += 1
-        ctx.extras["map_labels"] = out
+        ctx.map_labels = out
 
     def close(self) -> None:
         pass

@@ -1,9 +1,11 @@
 """The attention stages of the daemon (service/stage.py protocol).
 
-Order: ObjectsStage (table + objects from depth unit 2) -> MapStage (both depth units into the
-voxel map) -> AttentionStage (posterior over targets from ctx.gaze) -> EpisodeStage (episodes,
-joint attention, prior learning). Bad input never raises out of a stage: the attention stage
-answers "elsewhere" with low confidence and says why in ``ctx.extras["attention_reason"]``.
+ObjectsStage (table + objects from depth unit 2) and MapStage (both depth units into the voxel
+map) run with the saliency and map-label stages in the mapping thread (pipeline_spec.py);
+AttentionStage (posterior over targets from ctx.gaze and what the mapping thread published) and
+EpisodeStage (episodes, joint attention, prior learning) in the analysis thread. Bad input gives
+"elsewhere" with low confidence (posterior.py); when the attention stage raises, the pipeline
+logs and counts it and ``AttentionStage.on_error`` publishes "elsewhere" saying why.
 """
 
 from __future__ import annotations
@@ -17,16 +19,15 @@ from gazetable.core.rig import Rig, SensorSpec
 from gazetable.core.types import ELSEWHERE, AttentionEstimate, FrameSet, TableObject, vec3
 from gazetable.service.attention.episodes import EpisodeTracker
 from gazetable.service.attention.events import EventInbox
-from gazetable.service.attention.heatmap import attention_heatmap, mean_in_boxes, saliency_map
+from gazetable.service.attention.heatmap import attention_heatmap, mean_in_boxes
 from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, posterior
-from gazetable.service.attention.prepared import DEFAULT_TABLE_MARGIN_MM, above_table, point_labels
-from gazetable.service.attention.prepared import boxes_key as _boxes_key
+from gazetable.service.attention.prepared import boxes_key
 from gazetable.service.attention.prior import PriorBook, features
 from gazetable.service.attention.table import TablePlane, segment_objects, table_points
 from gazetable.service.attention.tracker import ObjectTracker
 from gazetable.service.attention.visibility import attended_points
 from gazetable.service.attention.voxelmap import VoxelMap
-from gazetable.service.stage import FrameContext
+from gazetable.service.stage import AttentionMap, FrameContext, Periodic, SaliencyMap
 
 logger = logging.getLogger(__name__)
 
@@ -61,8 +62,11 @@ def _depth_sensor(rig: Rig, role: str, sensor_id: str | None) -> SensorSpec | No
     return found[0] if found else None
 
 
-class ObjectsStage:
-    """Table plane, height map and tracked objects from the table depth unit's frames."""
+class ObjectsStage(Periodic):
+    """Table plane, height map and tracked objects from the table depth unit's frames.
+
+    Segments at most every ``period_s`` of FrameSet time; between updates the tracker's objects
+    (and their staleness) are reported."""
 
     name = "objects"
 
@@ -72,9 +76,7 @@ class ObjectsStage:
         self.stride = stride
         self.tracker = tracker or ObjectTracker()
         self.plane: TablePlane | None = None
-        # The table changes slowly: segmenting at e.g. 5 Hz (period_s=0.2) frees CPU for the 30 Hz
-        # gaze path; between updates the tracker's objects (and their staleness) are reported.
-        self.period_ns = int(period_s * 1e9)
+        self.period_s = period_s
         self._last_update_ns: int | None = None
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
@@ -84,8 +86,7 @@ class ObjectsStage:
         t = frameset.t_ref_ns
         objs = self.tracker.objects(t)
         frame = frameset.frames.get(spec.sensor_id) if spec is not None else None
-        due = self._last_update_ns is None or t - self._last_update_ns >= self.period_ns or t < self._last_update_ns
-        if due and frame is not None and frame.depth_mm is not None and frame.depth_mm.ndim == 2:
+        if self.due(t, self._last_update_ns) and frame is not None and frame.depth_mm is not None and frame.depth_mm.ndim == 2:
             self._last_update_ns = t
             pts, rc = table_points(frame.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride)
             img = frame.image
@@ -104,8 +105,11 @@ class ObjectsStage:
         pass
 
 
-class MapStage:
-    """Both depth units into the voxel map (erase-before-insert), the child's volume kept out."""
+class MapStage(Periodic):
+    """Both depth units into the voxel map (erase-before-insert), the child's volume kept out.
+
+    Updated at most every ``period_s`` of FrameSet time; in between the same points array is
+    handed on (attention's caches key on it)."""
 
     name = "map"
 
@@ -114,17 +118,14 @@ class MapStage:
         self.map = VoxelMap(voxel_mm=voxel_mm)
         self.stride = stride
         self.head_radius_mm = head_radius_mm
-        # The map is slow-moving: updating it at e.g. 5 Hz (period_s=0.2) and handing the same
-        # points to attention in between costs nothing in accuracy of the 30 Hz gaze path.
-        self.period_ns = int(period_s * 1e9)
+        self.period_s = period_s
         self._last_update_ns: int | None = None
         self._points: np.ndarray | None = None
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         t = frameset.t_ref_ns
-        last = self._last_update_ns
-        if self._points is not None and last is not None and 0 <= t - last < self.period_ns:
-            ctx.extras["map_points_mm"] = self._points
+        if self._points is not None and not self.due(t, self._last_update_ns):
+            ctx.map_points_mm = self._points
             return
         self._last_update_ns = t
         head = np.asarray(ctx.gaze.origin_mm if ctx.gaze is not None else ctx.rig.child_eye_mm, dtype=float)
@@ -139,92 +140,51 @@ class MapStage:
             self.map.update(f.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride,
                             exclude_centre_mm=head, exclude_radius_mm=self.head_radius_mm)
         self._points = self.map.points()
-        ctx.extras["map_points_mm"] = self._points
+        ctx.map_points_mm = self._points
 
     def close(self) -> None:
         pass
 
 
 class AttentionStage:
-    """Posterior over targets (seed 001 Eq. 3) from ctx.gaze, ctx.objects, saliency and the prior."""
+    """Posterior over targets (seed 001 Eq. 3) from ctx.gaze, ctx.objects, the table's saliency and
+    the prior; with the map's labelled points, attention over the map (visibility, seed 000)."""
 
     name = "attention"
 
     def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
-                 saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 2.0,
-                 map_voxel_mm: float = 6.0, heatmap_sensor: str | None = None,
-                 table_margin_mm: float = DEFAULT_TABLE_MARGIN_MM, saliency_period_s: float = 0.0) -> None:
+                 epsilon_deg: float = 15.0, theta_deg: float = 2.0, map_voxel_mm: float = 6.0,
+                 heatmap_sensor: str | None = None) -> None:
         self.priors = priors or PriorBook()
         self.model = model
-        self.saliency_sensor = saliency_sensor
         self.epsilon_deg, self.theta_deg = epsilon_deg, theta_deg
         self.map_voxel_mm = map_voxel_mm  # occluders must be 2 voxels nearer (see visibility.gap_mm)
-        self.errors = 0
-        self.table_margin_mm = table_margin_mm
         self.heatmap_sensor = heatmap_sensor  # e.g. "oak_table": a per-frame heatmap for the dashboard
-        # The table's saliency (~4.5 ms a 640x400 frame) changes as slowly as the objects: with
-        # saliency_period_s=0.2 it is recomputed at 5 Hz, the per-target means when it or a box changes.
-        self.saliency_period_ns = int(saliency_period_s * 1e9)
-        self._sal: np.ndarray | None = None
-        self._sal_t_ns = 0
-        # Per-frame work that only changes when the map (5 Hz), the objects or the saliency do is
-        # cached on the identity of its inputs (MapStage hands out the same array between updates).
-        self._sal_version = 0  # counters, not id(): a freed array's id can come back
-        self._map_version = 0
+        # the per-target saliency changes only when the saliency map or a box does
+        self._sal: SaliencyMap | None = None  # held, so no other map can take its identity
         self._sal_key: tuple | None = None
         self._sal_targets = np.ones(0)
-        self._map_src: np.ndarray | None = None
-        self._map_above = np.zeros((0, 3))
-        self._labels_key: tuple | None = None
-        self._labels = np.zeros(0, np.int64)
 
-    def _saliency(self, frameset: FrameSet, rig: Rig, objs: list[TableObject],
-                  published: object = None) -> np.ndarray:
-        spec = _depth_sensor(rig, "table_depth", self.saliency_sensor)
-        if spec is None:
+    def _saliency(self, sal: SaliencyMap | None, rig: Rig, objs: list[TableObject]) -> np.ndarray:
+        """Each target's mean saliency in the table camera's view (1 each without a saliency map)."""
+        if sal is None:
             return np.ones(len(objs))
-        f = frameset.frames.get(spec.sensor_id)
-        shape = f.image_shape if f is not None else ()  # not f.image: that decodes an MJPG frame each time
-        if isinstance(published, tuple) and isinstance(published[0], np.ndarray):
-            # a SaliencyStage's map (the daemon's mapping thread): taken as it is, never recomputed here
-            if published[0] is not self._sal:
-                self._sal, self._sal_t_ns = published
-                self._sal_version += 1
-            shape = (*self._sal.shape[:2], 3)
-        elif len(shape) != 3:
-            return np.ones(len(objs))
-        elif (self._sal is None or self._sal.shape != shape[:2]
-                or not 0 <= frameset.t_ref_ns - self._sal_t_ns < self.saliency_period_ns):
-            self._sal, self._sal_t_ns = saliency_map(f.image), frameset.t_ref_ns
-            self._sal_version += 1
-        sal = self._sal
-        key = (self._sal_version, spec.sensor_id, _boxes_key(objs))
-        if key == self._sal_key:
+        key = (id(sal), boxes_key(objs))
+        if sal is self._sal and key == self._sal_key:
             return self._sal_targets.copy()
-        cam = spec.camera.scaled(shape[1], shape[0])
+        self._sal = sal
+        spec = rig.sensor(sal.sensor_id)
+        h, w = sal.image.shape[:2]
+        cam = spec.camera.scaled(w, h)
         c = np.array([o.centroid_mm for o in objs])
         p_cam = spec.T_table_sensor.inverse().apply(c)
         uv, front = cam.project(p_cam)
         half = np.array([0.5 * max(o.extent_mm[:2]) for o in objs]) * cam.fx / np.maximum(p_cam[:, 2], 1.0)
         boxes = np.c_[uv - half[:, None], uv + half[:, None]]
-        s = mean_in_boxes(sal, boxes)
-        s[~front | (s <= 0)] = float(sal.mean())  # out of the top view (robot, therapist): neutral
+        s = mean_in_boxes(sal.image, boxes)
+        s[~front | (s <= 0)] = float(sal.image.mean())  # out of the top view (robot, therapist): neutral
         self._sal_key, self._sal_targets = key, s.copy()
         return s
-
-    def _above_table(self, pts: np.ndarray, rig: Rig) -> np.ndarray:
-        """The map points above the table top (the top is background), once per map update."""
-        if pts is not self._map_src:
-            self._map_above = above_table(pts, rig, margin_mm=self.table_margin_mm)
-            self._map_src = pts  # held, so no other array can take its identity
-            self._map_version += 1
-        return self._map_above
-
-    def _point_labels(self, pts: np.ndarray, objs: list[TableObject]) -> np.ndarray:
-        key = (self._map_version, _boxes_key(objs))
-        if key != self._labels_key:
-            self._labels_key, self._labels = key, point_labels(pts, objs)
-        return self._labels
 
     def _heatmap(self, frameset: FrameSet, rig: Rig, pts: np.ndarray, w: np.ndarray,
                  labels: np.ndarray | None = None) -> np.ndarray:
@@ -236,54 +196,40 @@ class AttentionStage:
                                  labels=labels)
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
-        t_ns = frameset.t_ref_ns
-        try:
-            objs = list(ctx.objects) or static_targets(ctx.rig, t_ns)
-            ctx.objects = objs
-            if not objs:
-                raise ValueError("no targets")
-            prior_p = np.ones(len(objs))
-            movable = [i for i, o in enumerate(objs) if o.kind == "object"]
-            if movable:
-                feats = np.array([features(objs[i].mean_uv, objs[i].size_mm) for i in movable])
-                p = self.priors.get(ctx.child_code).probabilities(feats)
-                prior_p[movable] = p * len(movable)  # static targets keep a neutral prior of 1
-            ts = TargetSet(tuple(o.object_id for o in objs), np.array([o.centroid_mm for o in objs]),
-                           np.array([0.5 * max(o.extent_mm) for o in objs]),
-                           self._saliency(frameset, ctx.rig, objs, ctx.extras.get("saliency_map")), prior_p)
-            est = posterior(ctx.gaze, ts, model=self.model, t_ns=ctx.gaze.t_ns if ctx.gaze is not None else t_ns)
-            ctx.extras["attention_reason"] = "ok" if est.map_target != ELSEWHERE else "elsewhere"
-            pts = ctx.extras.get("map_points_mm")
-            labels = None
-            prep = ctx.extras.get("map_labels")  # prepared in the mapping thread (prepared.py)
-            if isinstance(pts, np.ndarray) and pts.size:
-                if (isinstance(prep, tuple) and prep[0] is pts and prep[3] == _boxes_key(objs)
-                        and prep[4] == self.table_margin_mm):
-                    pts, labels = prep[1], prep[2]
-                else:
-                    pts = self._above_table(pts, ctx.rig)
-            if isinstance(pts, np.ndarray) and pts.size and ctx.gaze is not None and est.map_target != ELSEWHERE:
-                if labels is None:
-                    labels = self._point_labels(pts, objs)
-                sh, _ = self.model.sigma_deg(ctx.gaze.head_yaw_deg)
-                w = attended_points(
-                    pts, np.asarray(ctx.gaze.origin_mm), np.asarray(ctx.gaze.direction),
-                    epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
-                    gap_mm=2.0 * self.map_voxel_mm, labels=labels)
-                ctx.extras["attention_points_mm"] = pts  # the points ``map_weights`` belong to
-                ctx.extras["map_weights"] = w
-                hit = np.flatnonzero(w)  # points outside the cone or hidden add nothing to any mass
-                ctx.extras["attention_mass"] = object_mass(pts[hit], w[hit], objs)
-                if self.heatmap_sensor is not None:
-                    ctx.extras["attention_heatmap"] = self._heatmap(frameset, ctx.rig, pts, w, labels)
-        except Exception as exc:  # noqa: BLE001 - the issue: bad input gives "elsewhere", never an exception
-            self.errors += 1
-            if self.errors == 1 or self.errors % 100 == 0:
-                logger.warning("attention: elsewhere after %s error(s), last: %r", self.errors, exc)
-            ctx.extras["attention_reason"] = str(exc)
-            g = ctx.gaze
-            est = AttentionEstimate(t_ns, {ELSEWHERE: 1.0}, ELSEWHERE, 1.0, g.sensor_id if g else "", 0.0)
+        objs = ctx.objects
+        if not objs:
+            raise ValueError("no targets: nothing mapped yet and no static targets in the rig")
+        prior_p = np.ones(len(objs))
+        movable = [i for i, o in enumerate(objs) if o.kind == "object"]
+        if movable:
+            feats = np.array([features(objs[i].mean_uv, objs[i].size_mm) for i in movable])
+            p = self.priors.get(ctx.child_code).probabilities(feats)
+            prior_p[movable] = p * len(movable)  # static targets keep a neutral prior of 1
+        ts = TargetSet(tuple(o.object_id for o in objs), np.array([o.centroid_mm for o in objs]),
+                       np.array([0.5 * max(o.extent_mm) for o in objs]),
+                       self._saliency(ctx.saliency, ctx.rig, objs), prior_p)
+        g = ctx.gaze
+        est = posterior(g, ts, model=self.model, t_ns=g.t_ns if g is not None else frameset.t_ref_ns)
         ctx.attention = est
+        lab = ctx.map_labels
+        if lab is None or not lab.points_mm.size or g is None or est.map_target == ELSEWHERE:
+            return
+        if lab.boxes_key != boxes_key(objs):
+            raise ValueError("the map labels were made for other objects than attention's")
+        sh, _ = self.model.sigma_deg(g.head_yaw_deg)
+        w = attended_points(lab.points_mm, np.asarray(g.origin_mm), np.asarray(g.direction),
+                            epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
+                            gap_mm=2.0 * self.map_voxel_mm, labels=lab.labels)
+        hit = np.flatnonzero(w)  # points outside the cone or hidden add nothing to any mass
+        heat = self._heatmap(frameset, ctx.rig, lab.points_mm, w, lab.labels) if self.heatmap_sensor else None
+        ctx.attention_map = AttentionMap(lab.points_mm, w, object_mass(lab.points_mm[hit], w[hit], objs), heat)
+
+    def on_error(self, frameset: FrameSet, ctx: FrameContext, error: str) -> None:
+        """A frame attention failed on: "elsewhere", no confidence, and why (what the robot receives)."""
+        g = ctx.gaze
+        ctx.attention = AttentionEstimate(frameset.t_ref_ns, {ELSEWHERE: 1.0}, ELSEWHERE, 1.0,
+                                          g.sensor_id if g else "", 0.0, error=f"attention failed: {error}")
+        ctx.attention_map = None
 
     def close(self) -> None:
         pass

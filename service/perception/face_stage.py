@@ -1,11 +1,13 @@
 """The face stage: landmarks, head pose and eye centres per face camera -> ``ctx.faces``.
 
-Runs the cameras the selector asks for (all in detection, the chosen one in tracking, the
-others too when that one loses the face). With ``background_checks`` the selector's periodic
-checks of the other cameras run in a worker thread instead (face_checks.py); their views reach
-the selector through ``ctx.extras["checked_faces"]`` of a later FrameSet. Anything missing is said, never raised: a camera
-without intrinsics, no face, a half face at the edge, a tiny face, closed eyes or non-finite
-landmarks end up in ``ctx.extras["face_notes"][sensor]`` or in the observation's ``notes``.
+Runs the cameras the selector plans (selector.py: all in detection, the chosen one in tracking,
+the others it asks for after that one ran) and says which ran in ``ctx.camera_run``. With
+``background_checks`` the selector defers its periodic checks of the other cameras to a worker
+(face_checks.py); their views reach the selector in ``ctx.camera_run.checked`` of a later
+FrameSet. Each observation says what limits its view in ``view`` (typed, for the selector) and
+``notes`` (words). Anything missing is said, never raised: a camera without intrinsics, no
+face, a half face at the edge, a tiny face, closed eyes or non-finite landmarks end up in
+``ctx.face_notes[sensor]`` or in the observation's ``notes``.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from gazetable.core.camera import CameraModel
 from gazetable.core.models import require_model
 from gazetable.core.rig import Rig
-from gazetable.core.types import FaceObservation, Frame, FrameSet
+from gazetable.core.types import FaceObservation, Frame, FrameSet, ViewQuality
 from gazetable.service.perception.eye_centre import localise_eye_centre
 from gazetable.service.perception.face_checks import BackgroundChecks
 from gazetable.service.perception.face_model import (CHILD_IPD_MM, EYE_CORNERS, EYE_LIDS, IRIS_CENTRE, IRIS_RING,
@@ -29,7 +31,7 @@ from gazetable.service.perception.face_model import (CHILD_IPD_MM, EYE_CORNERS, 
 from gazetable.service.perception.head_pose import HeadPoseMethod, estimate_head_pose, frontalness_deg
 from gazetable.service.perception.landmarker import CameraLandmarker, RawFace
 from gazetable.service.perception.selector import CameraSelector
-from gazetable.service.stage import FrameContext
+from gazetable.service.stage import CameraRun, FrameContext
 
 logger = logging.getLogger(__name__)
 
@@ -128,29 +130,25 @@ class FaceStage:
         return lm
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
-        notes: dict[str, str] = ctx.extras.setdefault("face_notes", {})
+        notes = ctx.face_notes
         available = [s for s in self.selector.sensor_ids if s in frameset.frames]
         for s in self.selector.sensor_ids:
             if s not in frameset.frames:
                 notes[s] = "no frame in this FrameSet"
         ran: list[str] = []
-        first = self.selector.cameras_to_run(available, t_ns=frameset.t_ref_ns)
-        self._run(first, frameset, ctx, notes, ran)
+        plan = self.selector.cameras_to_run(available, t_ns=frameset.t_ref_ns)
+        self._run(plan.run, frameset, ctx, notes, ran)
         chosen = ctx.faces.get(self.selector.chosen) if self.selector.chosen else None
         predicted = self.predicted_frontalness(chosen) if chosen is not None else {}
-        extra = [s for s in self.selector.extra_cameras(ctx.faces, predicted, available) if s not in ran]
-        # only a routine check waits for the worker; a lost face or a head turned past the camera's
-        # limit needs the other views in this FrameSet
-        if self.checks is not None and extra and self.selector.extra_reason == "periodic":
-            self.checks.submit(extra, frameset)
-            ctx.extras["face_checks_submitted"] = tuple(extra)
-            extra = []
-        self._run(extra, frameset, ctx, notes, ran)
-        ctx.extras["face_cameras_run"] = tuple(ran)
-        if self.checks is not None:
-            done = self.checks.take()
-            if done:
-                ctx.extras["checked_faces"] = {r.sensor_id: r.observation for r in done if r.observation is not None}
+        extra = self.selector.extra_cameras(ctx.faces, predicted, available, holding=plan.holding,
+                                            can_defer=self.checks is not None)
+        deferred = [s for s in extra.deferred if s not in ran]
+        if self.checks is not None and deferred:
+            self.checks.submit(deferred, frameset)
+        self._run([s for s in extra.inline if s not in ran], frameset, ctx, notes, ran)
+        done = self.checks.take() if self.checks is not None else []
+        ctx.camera_run = CameraRun(tuple(ran), plan.holding, extra.reason, tuple(deferred),
+                                   {r.sensor_id: r.observation for r in done if r.observation is not None})
 
     def predicted_frontalness(self, obs: FaceObservation) -> dict[str, float]:
         """Each face camera's angle to the head's forward axis, from ``obs``'s pose and the rig."""
@@ -216,7 +214,8 @@ class FaceStage:
             obs_notes.append(f"face partly out of frame ({100 * (1 - inside.mean()):.0f}% of landmarks)")
         lo, hi = lm.min(axis=0), lm.max(axis=0)
         face_px = float(max(hi - lo))
-        if face_px < self.min_face_px:
+        too_small = face_px < self.min_face_px
+        if too_small:
             obs_notes.append("face too small")
         pose = estimate_head_pose(self.head_pose_method, lm, self._model_mm, cam, transform=raw.transform,
                                   guess=self._last_pose.get(sensor_id))
@@ -239,11 +238,13 @@ class FaceStage:
         iris = lm[IRIS_CENTRE]
         gray, off = eye_region_gray(frame.image, lm)  # eye centres are searched in shifted coordinates
         centres = np.full((2, 2), np.nan)
+        eye_missing = [False, False]
         for e, side in enumerate(("left", "right")):
             ce = corners[e]
             eye_in = bool(inside[EYE_CORNERS[e]].all() and inside[EYE_LIDS[e]].all())
             width = float(np.linalg.norm(ce[1] - ce[0]))
             if not eye_in:
+                eye_missing[e] = True
                 obs_notes.append(f"{side} eye missing")
                 continue
             if width < MIN_EYE_WIDTH_PX:
@@ -260,7 +261,8 @@ class FaceStage:
                               landmarks_px=lm, head_R_cam=R, head_t_cam_mm=t, quality=quality,
                               iris_centres_px=iris.copy(), eye_centres_px=centres, eye_corners_px=corners.copy(),
                               eye_openness=(float(openness[0]), float(openness[1])),
-                              frontalness_deg=frontal, notes=tuple(obs_notes))
+                              frontalness_deg=frontal, view=ViewQuality((eye_missing[0], eye_missing[1]), too_small),
+                              notes=tuple(obs_notes))
         return obs, "; ".join(obs_notes)
 
     def _eye_centre(self, gray: np.ndarray, corners: np.ndarray, lids: np.ndarray, iris: np.ndarray,

@@ -130,7 +130,7 @@ def eye_feature_list(obs: FaceObservation, *, use: str = "eye_centres", full_wid
         return []
     out = []
     for e, side in enumerate(SIDES):
-        if f"{side} eye missing" in obs.notes:
+        if obs.view.eye_missing[e]:
             continue
         openness = float(obs.eye_openness[e])
         if openness < closed_below:

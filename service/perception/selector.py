@@ -17,32 +17,49 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Literal, Mapping
+from typing import Mapping
 
 from gazetable.core.types import FaceObservation, FrameSet
-from gazetable.service.stage import FrameContext
+from gazetable.service.stage import CameraRun, CheckReason, FrameContext, SelectorPhase
 
 logger = logging.getLogger(__name__)
 
-Phase = Literal["detection", "tracking"]
 
 
-def view_cost_deg(obs: FaceObservation, *, min_eye_px: float = 12.0) -> float:
+def view_cost_deg(obs: FaceObservation) -> float:
     """How bad a view is, in degree-equivalents (lower is better)."""
     cost = float(obs.frontalness_deg)
-    eyes_ok = obs.eye_corners_px is not None and "left eye missing" not in obs.notes \
-        and "right eye missing" not in obs.notes
-    if not eyes_ok:
+    if obs.eye_corners_px is None or any(obs.view.eye_missing):
         cost += 30.0
-    if "face too small" in obs.notes:
+    if obs.view.too_small:
         cost += 40.0
     cost += 20.0 * (1.0 - max(0.0, min(1.0, obs.quality)))
     return cost
 
 
+@dataclass(frozen=True, slots=True)
+class CameraPlan:
+    """The cameras the face stage runs first in a FrameSet; ``holding``: none, the tracked camera's
+    frame is late and tracking holds."""
+
+    run: list[str]
+    holding: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class ExtraCameras:
+    """The other cameras to run after the first ones: in this FrameSet (``inline``) or in the face
+    stage's check worker (``deferred``), and why (``reason``: "lost" the face, head "past" the
+    camera's limit, a "periodic" check; "" none)."""
+
+    inline: list[str]
+    deferred: list[str] = field(default_factory=list)
+    reason: CheckReason = ""
+
+
 @dataclass(slots=True)
 class CameraSelector:
-    """Which face cameras to run this FrameSet, and which one's face the gaze uses."""
+    """Which face cameras run (and which are checked) each FrameSet, and which one's face the gaze uses."""
 
     sensor_ids: tuple[str, ...]
     check_period: int = 10
@@ -50,16 +67,11 @@ class CameraSelector:
     frontal_limit_deg: Mapping[str, float] = field(default_factory=dict)
     default_limit_deg: float = 25.0
     hold_s: float = 0.1  # a late frame or two, not a lost camera; also the most the held gaze lags
-    phase: Phase = "detection"
+    phase: SelectorPhase = "detection"
     chosen: str | None = None
     held: int = 0  # consecutive FrameSets held so far
     _since_check: int = 0
-    _checked: bool = False
-    _holding: bool = False
     _missing_since_ns: int | None = None
-    # why extra_cameras asked for others this FrameSet: "lost" (face lost), "past" (head past the
-    # camera's limit), "periodic" (a routine check; the only kind the face stage may run later)
-    extra_reason: str = ""
     _past_checked: tuple[str, float] | None = None  # (camera, frontalness) at the last past-the-limit check
 
     def __post_init__(self) -> None:
@@ -72,40 +84,39 @@ class CameraSelector:
     def limit_deg(self, sensor_id: str) -> float:
         return float(self.frontal_limit_deg.get(sensor_id, self.default_limit_deg))
 
-    def cameras_to_run(self, available: tuple[str, ...] | list[str], *, t_ns: int | None = None) -> list[str]:
-        """The cameras the face stage should run first this FrameSet (``t_ns``: its time; without
-        it a missing tracked camera is not held)."""
+    def cameras_to_run(self, available: tuple[str, ...] | list[str], *, t_ns: int | None = None) -> CameraPlan:
+        """The cameras the face stage runs first this FrameSet (``t_ns``: its time; without it a
+        missing tracked camera is not held)."""
         avail = [s for s in self.sensor_ids if s in available]
-        self._holding = False
         if self.phase == "tracking" and self.chosen in avail:
             self._missing_since_ns = None
-            return [self.chosen]  # type: ignore[list-item]
+            return CameraPlan([self.chosen])  # type: ignore[list-item]
         if self.phase == "tracking" and t_ns is not None:
             if self._missing_since_ns is None or t_ns < self._missing_since_ns:
                 self._missing_since_ns = t_ns
             if t_ns - self._missing_since_ns < self.hold_s * 1e9:
-                self._holding = True  # its frame is late: hold rather than run every camera
-                return []
-        return avail
+                return CameraPlan([], holding=True)  # its frame is late: hold rather than run every camera
+        return CameraPlan(avail)
 
     def extra_cameras(self, faces: Mapping[str, FaceObservation], predicted_deg: Mapping[str, float],
-                      available: tuple[str, ...] | list[str]) -> list[str]:
-        """After the tracking camera ran: which others to run in this same FrameSet.
+                      available: tuple[str, ...] | list[str], *, holding: bool = False,
+                      can_defer: bool = False) -> ExtraCameras:
+        """After the tracking camera ran: which others to run, and whether now or in the check worker.
 
-        All of them when the face was lost. When the head is past the camera's limit, or a
+        All of them, now, when the face was lost. When the head is past the camera's limit, or a
         periodic check is due, only those the current head pose predicts to see the face more
         frontally (``predicted_deg``: each camera's angle to the head's forward axis, from the
         rig) -- by the switch margin for a periodic check -- so a check costs at most the
-        camera(s) the head turns toward, not all of them.
+        camera(s) the head turns toward, not all of them. With ``can_defer`` (the face stage has
+        a check worker) a periodic check is deferred to it: a lost face or a head past the limit
+        needs the other views in this FrameSet.
         """
-        self.extra_reason = ""
-        if self.phase != "tracking" or self.chosen is None or self._holding:
-            return []
+        if self.phase != "tracking" or self.chosen is None or holding:
+            return ExtraCameras([])
         others = [s for s in self.sensor_ids if s in available and s != self.chosen and s not in faces]
         obs = faces.get(self.chosen)
         if obs is None:
-            self.extra_reason = "lost"
-            return others
+            return ExtraCameras(others, reason="lost")
         due = self._since_check >= self.check_period - 1
         past = obs.frontalness_deg > self.limit_deg(self.chosen)
         last = self._past_checked
@@ -119,29 +130,29 @@ class CameraSelector:
         if past:
             self._past_checked = (self.chosen, obs.frontalness_deg)
         if not (due or past):
-            return []
-        self._checked = True
-        self.extra_reason = "past" if past else "periodic"
+            return ExtraCameras([])
         margin = 0.0 if past else self.switch_margin_deg
-        return [s for s in others if predicted_deg.get(s, -1.0) < obs.frontalness_deg - margin]
+        better = [s for s in others if predicted_deg.get(s, -1.0) < obs.frontalness_deg - margin]
+        if can_defer and not past:
+            return ExtraCameras([], better, "periodic")
+        return ExtraCameras(better, reason="past" if past else "periodic")
 
     def update(self, faces: Mapping[str, FaceObservation], *, ran: tuple[str, ...] | list[str] = (),
-               checked: Mapping[str, FaceObservation] | None = None) -> tuple[str | None, str]:
-        """Choose the camera for this FrameSet from the faces found (``ran``: cameras that ran).
+               checked: Mapping[str, FaceObservation] | None = None, holding: bool = False,
+               check: CheckReason = "") -> tuple[str | None, str]:
+        """Choose the camera for this FrameSet from the faces found (``ran``: cameras that ran;
+        ``holding`` and ``check``: this FrameSet's plan and extra cameras' reason).
 
         ``checked``: other cameras' views from a background check of an earlier FrameSet; one
         clearly better (as a periodic check) becomes the tracked camera from the next FrameSet,
         this one keeps the current camera's face (the checked views are not of this FrameSet).
         """
-        if self._holding and not faces:
-            self._holding = False
+        if holding and not faces:
             self.held += 1
             return self.chosen, f"holding {self.chosen}: no frame from it ({self.held} FrameSet(s))"
-        self._holding = False
         self.held = 0
-        was_check = self._checked or len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
+        was_check = check in ("past", "periodic") or len(ran) > 1 or len(faces) > 1 or self.phase == "detection"
         self._since_check = 0 if was_check else self._since_check + 1
-        self._checked = False
         costs = {sid: view_cost_deg(obs) for sid, obs in faces.items()}
         if not costs:
             self._missing_since_ns = None
@@ -173,13 +184,14 @@ class CameraSelector:
         return cur, f"tracking on {cur}"
 
     def reset(self) -> None:
-        self.phase, self.chosen, self._since_check, self._checked = "detection", None, 0, False
-        self._past_checked, self.extra_reason = None, ""
-        self.held, self._holding, self._missing_since_ns = 0, False, None
+        self.phase, self.chosen, self._since_check = "detection", None, 0
+        self._past_checked = None
+        self.held, self._missing_since_ns = 0, None
 
 
 class SelectorStage:
-    """Pipeline stage: fills ``ctx.selected_sensor`` and ``ctx.selection_reason``."""
+    """Pipeline stage: fills ``ctx.selected_sensor``, ``ctx.selection_reason`` and ``ctx.selector_phase``
+    from the faces and what the face stage ran (``ctx.camera_run``)."""
 
     name = "selector"
 
@@ -187,11 +199,12 @@ class SelectorStage:
         self.selector = selector
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
-        sensor, reason = self.selector.update(ctx.faces, ran=ctx.extras.get("face_cameras_run", ()),
-                                              checked=ctx.extras.get("checked_faces"))
+        run = ctx.camera_run or CameraRun()
+        sensor, reason = self.selector.update(ctx.faces, ran=run.ran, checked=run.checked, holding=run.holding,
+                                              check=run.check)
         ctx.selected_sensor = sensor
         ctx.selection_reason = reason
-        ctx.extras["selector_phase"] = self.selector.phase
+        ctx.selector_phase = self.selector.phase
 
     def close(self) -> None:
         pass

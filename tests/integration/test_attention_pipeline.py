@@ -14,6 +14,8 @@ from gazetable.core.rig import default_rig
 from gazetable.core.types import ELSEWHERE, Cue, Frame, FrameSet, GazeRay
 from gazetable.drivers.twin.observation import Box, BoxScene, NoiseModel, ObservationTwin
 from gazetable.service.attention import AttentionStage, EpisodeStage, EventInbox, MapStage, ObjectsStage
+from gazetable.service.attention.prepared import MapLabelsStage
+from gazetable.service.attention.saliency_stage import SaliencyStage
 from gazetable.service.attention.prior import PRIOR_KEY, PriorBook
 from gazetable.service.stage import FrameContext
 from gazetable.service.store import Store
@@ -31,7 +33,7 @@ def test_stages_find_the_looked_at_object_and_score_joint_attention(tmp_path):
     try:
         priors = PriorBook(store)
         inbox = EventInbox()
-        stages = [ObjectsStage(), MapStage(voxel_mm=10.0, stride=6),
+        stages = [ObjectsStage(), MapStage(voxel_mm=10.0, stride=6), SaliencyStage(period_s=0.0), MapLabelsStage(),
                   AttentionStage(priors=priors, map_voxel_mm=10.0, heatmap_sensor="oak_table"),
                   EpisodeStage(inbox=inbox, priors=priors)]
         twin = ObservationTwin(RIG, seed=1, noise=NoiseModel(mae_h_deg=(1.0, 1.5, 2.0), mae_v_deg=(1.0, 1.5, 2.0)))
@@ -60,10 +62,10 @@ def test_stages_find_the_looked_at_object_and_score_joint_attention(tmp_path):
         stored = json.loads(store.get_child_param("C007", PRIOR_KEY))
         assert len(stored["samples"]) == 1  # the confirmed fixation taught the prior
         assert len(stored["others"]) == 1 and len(stored["others"][0]) == 1  # with the blue box beside it
-        assert "map_weights" in ctx.extras and float(ctx.extras["map_weights"].max()) > 0
-        mass = ctx.extras["attention_mass"]
+        assert ctx.attention_map is not None and float(ctx.attention_map.weights.max()) > 0
+        mass = ctx.attention_map.mass
         assert max(mass, key=mass.get) == red_id  # the looked-at object holds the most attention
-        hm = ctx.extras["attention_heatmap"]
+        hm = ctx.attention_map.heatmap
         assert hm.shape == depth.shape and float(hm.max()) == 1.0
         # bad input: NaN gaze, ray from inside the head pointing away: elsewhere, low confidence
         for bad in (GazeRay(2 * 10**9, (np.nan, 0.0, 0.0), (1.0, 0.0, 0.0), 0.9, "cam"),

@@ -64,7 +64,7 @@ def test_real_face_gives_pose_eyes_and_a_gaze_ray(stages):
     g = ctx.gaze
     assert g.source == "face" and g.sensor_id == "face_centre" and 0 < g.confidence <= 1
     assert np.isclose(np.linalg.norm(g.direction), 1.0) and g.direction[0] > 0.5  # toward the robot side
-    assert ctx.extras["face_cameras_run"] == ("face_centre",)  # tracking: one camera
+    assert ctx.camera_run.ran == ("face_centre",)  # tracking: one camera
 
 
 def test_mediapipe_and_pnp_head_pose_agree_on_a_frontal_photo():
@@ -87,7 +87,7 @@ def test_mediapipe_and_pnp_head_pose_agree_on_a_frontal_photo():
 def test_bad_inputs_are_reported_not_raised(stages):
     face, _, _ = stages
     blank = np.full((720, 1280, 3), 90, np.uint8)
-    notes_of = lambda ctx: ctx.extras["face_notes"]  # noqa: E731
+    notes_of = lambda ctx: ctx.face_notes  # noqa: E731
     ctx = run(stages, {s: blank for s in CAMS}, 10)
     assert all(notes_of(ctx)[s] == "no face" for s in CAMS)
     assert ctx.gaze.source in ("held", "none") and "no face in any camera" in ctx.gaze.reason

@@ -1,8 +1,8 @@
-"""AttentionStage caches what only changes with the map, the objects or the saliency (issue 9 item 3).
+"""Attention's inputs are cached where they only change with the map, the objects or the saliency.
 
-A stage that keeps its caches across FrameSets must answer exactly like a fresh stage that
-computes everything from scratch for each one, while the map array, the objects and the gaze
-change under it.
+Stages that keep their caches across FrameSets (the map labels, the saliency, attention's
+per-target saliency) must answer exactly like fresh stages that compute everything from scratch
+for each one, while the map array, the objects and the gaze change under them.
 """
 
 from __future__ import annotations
@@ -13,6 +13,8 @@ from gazetable.core.rig import default_rig
 from gazetable.core.types import Frame, FrameSet, GazeRay, TableObject
 from gazetable.drivers.twin.observation import Box, BoxScene
 from gazetable.service.attention import AttentionStage
+from gazetable.service.attention.prepared import MapLabelsStage
+from gazetable.service.attention.saliency_stage import SaliencyStage
 from gazetable.service.attention.stages import static_targets
 from gazetable.service.stage import FrameContext
 
@@ -53,7 +55,7 @@ def test_cached_stage_answers_like_a_fresh_one_every_frame():
     img, depth, _ = BoxScene([Box(1, (-100.0, 120.0, 30.0), (60.0, 60.0, 60.0), (30, 30, 220))], seed=0).render(
         TOP.camera, TOP.T_table_sensor)
     eye = np.asarray(RIG.child_eye_mm, dtype=float)
-    kept = AttentionStage(saliency_period_s=10.0)
+    kept = (SaliencyStage(period_s=10.0), MapLabelsStage(), AttentionStage())
     objs_a, objs_b = _objects(-100.0), _objects(-60.0)  # the red box moves at frame 4
     map_a = _map(objs_a, rng)
     map_b = _map(objs_b, rng)
@@ -65,21 +67,22 @@ def test_cached_stage_answers_like_a_fresh_one_every_frame():
         d = (target - eye) / np.linalg.norm(target - eye)
         fs = FrameSet(i, i * 33_000_000, {"oak_table": Frame("oak_table", i, i * 33_000_000, img, depth)})
         outs = []
-        for stage in (kept, AttentionStage(saliency_period_s=10.0)):
+        for stages in (kept, (SaliencyStage(period_s=10.0), MapLabelsStage(), AttentionStage())):
             ctx = FrameContext(fs, RIG, child_code="C1")
             ctx.objects = list(objs)
-            ctx.extras["map_points_mm"] = pts
+            ctx.map_points_mm = pts
             ctx.gaze = GazeRay(fs.t_ref_ns, tuple(eye), tuple(d), 0.9, "face_centre", head_yaw_deg=5.0)
-            stage.process(fs, ctx)
+            for stage in stages:
+                stage.process(fs, ctx)
             outs.append(ctx)
         a, b = outs
         assert a.attention.posterior == b.attention.posterior and a.attention.map_target == b.attention.map_target
-        assert a.extras["attention_reason"] == "ok"
-        if "map_weights" in b.extras:
+        assert a.attention.error == ""
+        if b.attention_map is not None:
             checked += 1
-            assert np.array_equal(a.extras["attention_points_mm"], b.extras["attention_points_mm"])
-            assert np.array_equal(a.extras["map_weights"], b.extras["map_weights"])
-            assert a.extras["attention_mass"] == b.extras["attention_mass"]
-            assert float(b.extras["map_weights"].max()) > 0
+            assert np.array_equal(a.attention_map.points_mm, b.attention_map.points_mm)
+            assert np.array_equal(a.attention_map.weights, b.attention_map.weights)
+            assert a.attention_map.mass == b.attention_map.mass
+            assert float(b.attention_map.weights.max()) > 0
     assert checked == 7
-    assert kept._map_version == 2  # the map filter ran once per map array, not once per frame
+    assert kept[1].prepared == 3  # the map filter ran once per map array or objects change, not once per frame

@@ -35,11 +35,11 @@ class Probe(threads.Probe):
             ctx.objects = [TableObject(f"obj{frameset.seq}", "cup", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0),
                                        (0.5, 0.5), 60.0, frameset.t_ref_ns)]
         elif self.name == "map":
-            ctx.extras["map_points_mm"] = np.full((4, 3), float(frameset.seq))
+            ctx.map_points_mm = np.full((4, 3), float(frameset.seq))
         elif self.name == "attention":
-            self.seen.append((frameset.seq, [o.object_id for o in ctx.objects], ctx.extras.get("map_points_mm"),
-                              ctx.extras.get("map_age_ms"), frameset.t_ref_ns - ctx.objects[0].last_seen_ns
-                              if ctx.objects else 0))
+            mapped = [o for o in ctx.objects if o.kind == "object"]  # before a snapshot: the rig's static targets
+            self.seen.append((frameset.seq, [o.object_id for o in mapped], ctx.map_points_mm,
+                              ctx.map_age_ms, frameset.t_ref_ns - mapped[0].last_seen_ns if mapped else 0))
         super().process(frameset, ctx)  # records, then sleeps or blocks as asked
 
 
@@ -127,7 +127,7 @@ def test_objects_of_the_snapshot_are_stale_while_the_table_depth_unit_is_missing
                                   published_ns=time.monotonic_ns())
     ok = _ctx(daemon, 11, with_table=True)
     daemon._apply_snapshot(ok)  # the mapping thread is a frame behind: the tracker's verdict stands
-    assert [o.stale for o in ok.objects] == [False, False] and ok.extras["map_age_ms"] > 0
+    assert [o.stale for o in ok.objects] == [False, False] and ok.map_age_ms > 0
     lost = _ctx(daemon, 12, with_table=False)
     daemon._apply_snapshot(lost)  # unit lost: frozen where last seen, flagged stale (static targets not)
     assert [(o.object_id, o.centroid_mm, o.stale) for o in lost.objects] == [

@@ -115,7 +115,7 @@ class Probe:
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         self.seqs.append(frameset.seq)
         self.threads.add(threading.current_thread().name)
-        ctx.extras[self.name] = frameset.seq
+        ctx.stamps_ns[f"seq:{self.name}"] = frameset.seq
         if self.sleep_s:
             time.sleep(self.sleep_s)
         if self.hang.is_set():
@@ -138,7 +138,7 @@ def test_two_threads_keep_order_and_count_every_drop(tmp_path):
     fast, slow = Probe("selector"), Probe("attention", sleep_s=0.1)  # analysis far slower than 30 Hz
     seen: list[tuple[int, object]] = []
     daemon = _daemon(tmp_path, [fast, slow], on_frameset=lambda ctx: seen.append((ctx.frameset.seq,
-                                                                                  ctx.extras.get("selector"))))
+                                                                                  ctx.stamps_ns.get("seq:selector"))))
     daemon.run(duration_s=2.0)
     st = daemon.status()
     assert fast.threads == {"stage-perception"} and slow.threads == {"stage-analysis"}

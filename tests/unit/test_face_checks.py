@@ -86,7 +86,7 @@ def test_selector_switches_on_a_clearly_better_checked_view_from_the_next_frames
     chosen, reason = sel.update({"face_centre": obs("face_centre", 10)}, ran=["face_centre"],
                                 checked={"face_left": obs("face_left", 2)})
     assert chosen == "face_centre" and sel.chosen == "face_left" and reason.startswith("background check")
-    assert sel.cameras_to_run(list(CAMS), t_ns=0) == ["face_left"]
+    assert sel.cameras_to_run(list(CAMS), t_ns=0).run == ["face_left"]
     # past the tracked camera's limit any better checked view wins (no margin)
     sel.update({"face_left": obs("face_left", 30)}, ran=["face_left"], checked={"face_right": obs("face_right", 28)})
     assert sel.chosen == "face_right"

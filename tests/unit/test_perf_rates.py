@@ -33,7 +33,7 @@ def _depth_frames(t_ns: int, depth_mm: int) -> FrameSet:
 def _map_points(stage: MapStage, t_ns: int, depth_mm: int) -> np.ndarray:
     ctx = FrameContext(frameset=_depth_frames(t_ns, depth_mm), rig=RIG)
     stage.process(ctx.frameset, ctx)
-    return ctx.extras["map_points_mm"]
+    return ctx.map_points_mm
 
 
 def test_map_stage_every_frame_by_default_follows_the_scene() -> None:
@@ -105,29 +105,28 @@ def test_depth_cache_stops_at_a_broken_png_which_still_names_the_file(tmp_path) 
     assert (path / ".oak_x.depth.u16").stat().st_size == 5 * 160 * 100 * 2
 
 
-def _attention_saliency(stage, t_ns: int, image: np.ndarray) -> np.ndarray:
-    from gazetable.service.attention.stages import static_targets
-
+def _saliency(stage, t_ns: int, image: np.ndarray) -> np.ndarray:
     fs = _depth_frames(t_ns, 800)
     table = next(s for s in RIG.sensors.values() if s.role == "table_depth").sensor_id
     fs.frames[table] = Frame(table, 0, t_ns, image, fs.frames[table].depth_mm)
-    stage._saliency(fs, RIG, static_targets(RIG, t_ns))
-    return stage._sal
+    ctx = FrameContext(frameset=fs, rig=RIG)
+    stage.process(fs, ctx)
+    return ctx.saliency.image
 
 
-def test_attention_saliency_at_5_hz_is_reused_within_the_period() -> None:
-    from gazetable.service.attention import AttentionStage
+def test_saliency_at_5_hz_is_reused_within_the_period() -> None:
+    from gazetable.service.attention.saliency_stage import SaliencyStage
 
     rng = np.random.default_rng(1)
     spec = next(s for s in RIG.sensors.values() if s.role == "table_depth")
     img_a = rng.integers(0, 255, (spec.camera.height, spec.camera.width, 3), dtype=np.uint8)
     img_b = np.zeros_like(img_a)
     img_b[100:200, 100:300] = 255
-    every = AttentionStage()
-    a = _attention_saliency(every, T0, img_a)
-    assert _attention_saliency(every, T0 + 33 * MS, img_b) is not a
-    slow = AttentionStage(saliency_period_s=0.2)
-    a = _attention_saliency(slow, T0, img_a)
-    assert _attention_saliency(slow, T0 + 100 * MS, img_b) is a
-    c = _attention_saliency(slow, T0 + 210 * MS, img_b)
+    every = SaliencyStage(period_s=0.0)
+    a = _saliency(every, T0, img_a)
+    assert _saliency(every, T0 + 33 * MS, img_b) is not a
+    slow = SaliencyStage(period_s=0.2)
+    a = _saliency(slow, T0, img_a)
+    assert _saliency(slow, T0 + 100 * MS, img_b) is a
+    c = _saliency(slow, T0 + 210 * MS, img_b)
     assert c is not a and not np.allclose(a, c)

@@ -26,12 +26,13 @@ class Recorder:
         self.log = log
         self.truths: list[object] = []
         self.closed = False
+        self.last = 0
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         self.log.append(self.name)
         self.truths += [f.truth for f in frameset.frames.values()]
         self.truths += [f.truth for f in ctx.frameset.frames.values()]
-        ctx.extras[self.name] = len(self.log)
+        self.last = len(self.log)
 
     def close(self) -> None:
         self.closed = True
@@ -73,7 +74,7 @@ def test_exceptions_isolated_counted_logged_once(caplog):
     with caplog.at_level(logging.WARNING, logger="gazetable.service.pipeline"):
         for i in range(6):
             ctx = p.run(_frameset(i), session_id=3)
-    assert log == ["a", "b"] * 6 and ctx.extras["b"] == 12 and ctx.session_id == 3
+    assert log == ["a", "b"] * 6 and b.last == 12 and ctx.session_id == 3
     st = p.stage_stats()
     assert st["boom"]["errors"] == 6 and st["boom"]["calls"] == 6 and st["a"]["errors"] == 0
     assert p.stats["boom"].error_kinds == {"ValueError": 3, "KeyError": 3}

@@ -43,4 +43,4 @@ def test_no_hold_without_a_tracked_camera_or_a_time():
     sel = CameraSelector(CAMS, hold_s=1.0)
     ran, chosen, _ = frameset(sel, {"face_left": 10.0}, ("face_right", "face_left"), 0)
     assert ran == ["face_right", "face_left"] and chosen == "face_left"
-    assert sel.cameras_to_run(["face_right"]) == ["face_right"]  # no FrameSet time given: no hold
+    assert sel.cameras_to_run(["face_right"]).run == ["face_right"]  # no FrameSet time given: no hold
