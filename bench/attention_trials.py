@@ -16,7 +16,7 @@ attempts with gaze only vs about 2 after 20 trials with the learned prior.
 
 Noise levels: seed 002's Table II, and the project's own measured error: ``OWN_MEASURED`` below,
 the calibrated per-fixation mean |horizontal| / |vertical| errors per head yaw that
-``bench/gaze_accuracy.py --seed 0,1,2,3,4 --fps 2`` measured on 2026-12-14 (docs/PIPELINE.md,
+``bench/gaze_accuracy.py --seed 0,1,2,3,4 --fps 2`` measured on 2026-12-14 (docs/BENCHMARKS.md "Perception",
 "Perception" figures, 4.62 deg at yaw 0-30); ``--own-noise FILE`` (JSON of NoiseModel.from_json)
 replaces it with a newer measurement. Both arms that use gaze take their likelihood from the system's error model for the
 level being run (seed 002's table, or the measured one); the ceiling uses the twin's true noise,
@@ -45,7 +45,7 @@ from gazetable.service.attention.prior import PRIOR_EXPONENT, ObjectPrior, featu
 PREF_W = np.array([0.5, 0.3, 0.2])
 PREF_MU = np.array([[-0.10, 0.25, np.log(70.0)], [0.25, -0.10, np.log(200.0)], [-0.15, -0.15, np.log(120.0)]])
 PREF_SD = np.array([[0.05, 0.05, 0.2], [0.05, 0.05, 0.2], [0.05, 0.05, 0.2]])
-# bench/gaze_accuracy.py --seed 0,1,2,3,4 --fps 2 of 2026-12-14 (third wave, docs/PIPELINE.md "Perception": calibrated,
+# bench/gaze_accuracy.py --seed 0,1,2,3,4 --fps 2 of 2026-12-14 (third wave, docs/BENCHMARKS.md "Perception": calibrated,
 # per fixation, mean |h| / |v| per yaw; 3D mean 3.18 / 5.23 / 5.55 / 5.08 deg at yaw 0 / 15 / 30 / 45, 4.62 at
 # yaw 0-30). The second wave's run (2026-12-13, 5.78 deg): h 1.92 / 3.89 / 3.74 / 3.24, v 3.56 / 3.33 / 4.84 / 6.45.
 OWN_MEASURED = NoiseModel(yaw_deg=(0.0, 15.0, 30.0, 45.0), mae_h_deg=(1.94, 3.84, 3.36, 3.06),

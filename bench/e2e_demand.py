@@ -26,7 +26,6 @@ from typing import Any
 
 logger = logging.getLogger("bench.e2e_demand")
 FPS = 30.0
-PERCEPTION = ("face", "selector")  # the stages of the daemon's perception thread
 
 
 @dataclass
@@ -104,6 +103,7 @@ def measure(session: Path, *, rig_path: str | None, framesets: int, warmup: int 
     from gazetable.service.attention import EventInbox
     from gazetable.service.config import Config
     from gazetable.service.pipeline import Pipeline, StoreStage
+    from gazetable.service.pipeline_spec import PERCEPTION, PipelineSpec
     from gazetable.service.store import open_store
     from gazetable.service.synchronizer import Synchronizer
 
@@ -116,7 +116,9 @@ def measure(session: Path, *, rig_path: str | None, framesets: int, warmup: int 
         rig = cfg.load_rig()
         store = open_store(data)
         try:
-            stages: list[Any] = analysis_stages(cfg, rig=rig, store=store, inbox=EventInbox())
+            spec = PipelineSpec(tuple(analysis_stages(cfg, rig=rig, store=store, inbox=EventInbox())))
+            stages: list[Any] = [s.stage for s in spec.stages]  # with the periods the spec gives them
+            perception = {s.name for s in spec.stages if s.thread == PERCEPTION}
             if stages[0].checks is not None:  # the selector's checks inline: their CPU counts in the face stage
                 stages[0].checks.close()
                 stages[0].checks = None
@@ -154,10 +156,10 @@ def measure(session: Path, *, rig_path: str | None, framesets: int, warmup: int 
             store.close()
     stage_ms = {k: (v.cpu_ns - marks["cpu0"][k][0]) / framesets / 1e6 for k, v in pipe.stats.items()}
     native_ms = native_s * 1e3 / framesets
-    perception = sum(stage_ms[k] for k in PERCEPTION if k in stage_ms) + native_ms
-    analysis = sum(v for k, v in stage_ms.items() if k not in PERCEPTION)
+    perception_ms = sum(stage_ms[k] for k in perception if k in stage_ms) + native_ms
+    analysis = sum(v for k, v in stage_ms.items() if k not in perception)
     return Demand(framesets=framesets, decode_ms=(decode_ns - marks["decode0"]) / framesets / 1e6,
-                  perception_ms=perception, native_ms=native_ms, analysis_ms=analysis, stage_ms=stage_ms,
+                  perception_ms=perception_ms, native_ms=native_ms, analysis_ms=analysis, stage_ms=stage_ms,
                   face_cameras_per_frameset=(runs - marks["runs0"]) / framesets)
 
 

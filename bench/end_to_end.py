@@ -132,15 +132,19 @@ def sensor_devices(session: Path, *, lead_s: float = 2.0, depth_cache: bool = Tr
 
 def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s: float, selector: bool = True,
                depth_cache: bool = True, heavy_period_s: float | None = None, mapping_thread: bool = True,
-               sync_wait_for: str = "reference", thread_nice: dict[str, int] | None = None, gc_freeze: bool = True,
-               inline_checks: bool = False, encoded: bool = True, records: bool = True,
-               mp_direct: bool = True, sync_backlog: int | None = None, map_after_analysis: bool = True,
+               spec: dict[str, Any] | None = None, inline_checks: bool = False, encoded: bool = True,
+               records: bool = True, mp_direct: bool = True,
                sample: Callable[[float], None] | None = None, sample_period_s: float = 1.0) -> RunResult:
     """Serve the looped replay of ``session`` for ``warmup_s + seconds``; measure the last ``seconds``.
 
-    ``sample(elapsed_s)`` (soak) is called every ``sample_period_s`` from a helper thread.
+    ``spec``: :class:`PipelineSpec` options of an alternative spec (its defaults are the
+    product's); ``mapping_thread=False``: the mapping stages inline in the analysis thread;
+    ``heavy_period_s``: the objects and map stages' period. ``sample(elapsed_s)`` (soak) is
+    called every ``sample_period_s`` from a helper thread.
     """
-    from gazetable.cli.compose import analysis_stages, make_daemon, replay_config
+    import dataclasses
+
+    from gazetable.cli.compose import analysis_stages, make_daemon, pipeline_for, replay_config
     from gazetable.cli.run_cmd import open_bus
     from gazetable.core.models import default_data_dir
     from gazetable.service.attention import EventInbox
@@ -148,6 +152,7 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
     from gazetable.service.bus.config import TableKeys
     from gazetable.service.config import Config, SessionOptions, ZenohConfig
     from gazetable.service.perception import landmarker
+    from gazetable.service.pipeline_spec import ANALYSIS, MAPPING, bus_stage
     from gazetable.service.store import open_store
 
     landmarker.DIRECT_CALL = mp_direct  # read as each camera's landmarker is built
@@ -168,27 +173,24 @@ def run_daemon(session: Path, *, rig_path: str | None, seconds: float, warmup_s:
             inbox = EventInbox()
             before = analysis_stages(cfg, rig=rig, store=store, inbox=inbox)
             if heavy_period_s is not None:  # objects and map update period (None: as wired)
-                for st in before:
-                    if st.name in ("objects", "map"):
-                        st.period_ns = int(heavy_period_s * 1e9)
-            if inline_checks and before[0].checks is not None:  # the selector's checks in the perception thread
-                before[0].checks.close()
-                before[0].checks = None
+                before = [dataclasses.replace(s, period_s=heavy_period_s or None) if s.name in ("objects", "map") else s
+                          for s in before]
+            face, sel_stage = before[0].stage, before[1].stage
+            if inline_checks and face.checks is not None:  # the selector's checks in the perception thread
+                face.checks.close()
+                face.checks = None
             if not selector:
-                sel = _all_cameras_selector(before[0].selector)
-                before[0].selector = sel
-                before[1].selector = sel
+                sel = _all_cameras_selector(face.selector)
+                face.selector = sel
+                sel_stage.selector = sel
             holder: dict[str, Any] = {}
             bus = open_bus(cfg, store=store, inbox=inbox,
                            session_id=lambda: holder["d"].session_id if "d" in holder else None)
+            pipeline = pipeline_for(store=store, before=before, sinks=[bus_stage(BusStage(bus))], **(spec or {}))
+            if not mapping_thread:
+                pipeline = pipeline.with_thread(MAPPING, ANALYSIS)
             daemon = make_daemon(cfg, devices=sensor_devices(session, depth_cache=depth_cache, encoded=encoded),
-                                 store=store, before=before,
-                                 sinks=[BusStage(bus)], close_store=False, sync_wait_for=sync_wait_for,
-                                 thread_nice=thread_nice, gc_freeze=gc_freeze,
-                                 **({} if mapping_thread else {"mapping_stages": ()}))
-            if sync_backlog is not None:  # read by the perception thread's loop
-                daemon.sync_backlog = int(sync_backlog)
-            daemon.map_after_analysis = map_after_analysis  # read by the analysis thread's loop
+                                 store=store, spec=pipeline, close_store=False)
             holder["d"] = daemon
             sub = Subscriber(endpoint, TableKeys("bench").attention, data / "recv.npy")  # after the bus listens
             sub.wait_ready()
@@ -324,14 +326,15 @@ def _result(marks: dict[str, Any], done_ns: Any, capture: dict[int, int], rows: 
 # (argument, label, run_daemon keywords): the daemon with one of the third session's latency
 # changes undone, for the ratio against the default wiring in the same process
 ABLATIONS: tuple[tuple[str, str, dict[str, Any]], ...] = (
-    ("sync_baseline", "the synchronizer waiting for every sensor", {"sync_wait_for": "all"}),
+    ("sync_baseline", "the synchronizer waiting for every sensor", {"spec": {"sync_wait_for": "all"}}),
     ("decode_baseline", "every frame decoded in its capture thread", {"encoded": False}),
     ("checks_baseline", "the selector's checks inline", {"inline_checks": True}),
-    ("freeze_baseline", "no GC heap freeze", {"gc_freeze": False}),
-    ("nice_mapping", "the mapping thread at nice +10 (a default dropped)", {"thread_nice": {"mapping": 10}}),
+    ("freeze_baseline", "no GC heap freeze", {"spec": {"gc_freeze": False}}),
+    ("nice_mapping", "the mapping thread at nice +10", {"spec": {"nice": {"mapping": 10}}}),
     ("mp_api_baseline", "the landmarker through mediapipe's public API", {"mp_direct": False}),
-    ("backlog1_baseline", "a synchronizer backlog of 1 FrameSet (the previous default)", {"sync_backlog": 1}),
-    ("map_before_baseline", "the mapping thread handed each FrameSet before attention", {"map_after_analysis": False}),
+    ("backlog1_baseline", "a synchronizer backlog of 1 FrameSet", {"spec": {"sync_backlog": 1}}),
+    ("map_before_baseline", "the mapping thread handed each FrameSet before attention",
+     {"spec": {"map_after_analysis": False}}),
 )
 
 

@@ -65,6 +65,7 @@ from pathlib import Path
 from gazetable.cli.compose import make_daemon, replay_config
 from gazetable.core.types import GazeRay
 from gazetable.service.config import Config
+from gazetable.service.pipeline_spec import ANALYSIS, StageSpec
 
 class Gaze:  # one stored sample per FrameSet (perception is not what is measured)
     name = "gaze"
@@ -74,7 +75,7 @@ class Gaze:  # one stored sample per FrameSet (perception is not what is measure
         pass
 
 cfg = replay_config(Config(data_dir=Path(sys.argv[2])), Path(sys.argv[1]), realtime=True, loop=True)
-d = make_daemon(cfg, before=[Gaze()])
+d = make_daemon(cfg, before=[StageSpec(Gaze(), ANALYSIS, writes=("gaze",))])
 d.start()
 print("running", flush=True)
 d.wait()

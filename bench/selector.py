@@ -26,6 +26,7 @@ from bench import perception_twin as pt  # noqa: E402
 from gazetable.core.rig import default_rig, load_rig  # noqa: E402
 from gazetable.service.perception.face_stage import FaceStage  # noqa: E402
 from gazetable.service.perception.selector import CameraSelector, SelectorStage  # noqa: E402
+from gazetable.service.pipeline_spec import start_workers  # noqa: E402
 from gazetable.service.stage import FrameContext  # noqa: E402
 
 TIE_DEG = 5.0
@@ -71,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             sess = pt.ensure_session(name, rig=rig, seed=seed, fps=fps, seconds=None)
             track_sel = CameraSelector(pt.FACE_CAMS, check_period=args.check_period)
             track = FaceStage(rig, track_sel, background_checks=args.background_checks)
+            start_workers(track.workers())  # the face-check worker, as the daemon starts it
             track_stage = SelectorStage(track_sel)
             prev = None
             every_sel = CameraSelector(pt.FACE_CAMS, check_period=1)

@@ -1,16 +1,16 @@
-"""What joins the daemon's two stage threads: a one-slot "latest" handoff and liveness beats.
+"""What joins the daemon's stage threads: a "latest" handoff and liveness beats.
 
-The frame loop runs in two threads (perception: face -> selector -> gaze; analysis: objects ->
-... -> bus), so on two cores throughput is limited by the slower half rather than the sum.
-Between them sits :class:`LatestSlot`: the producer never waits, and a context the consumer
-had no time for is replaced by the newer one and counted (never dropped silently), so a
-consumer that falls behind works on fresh data and latency stays bounded. ``depth`` > 1 keeps
-the newest few instead of one: a second place absorbs a slow analysis FrameSet instead of
-dropping the one behind it, at the cost of at most one period of extra latency. The mapping
-thread (objects, map) is fed through a depth-1 slot: it only ever wants the newest FrameSet.
+The frame loop runs in several threads (pipeline_spec.py: perception, analysis, mapping), so on
+two cores throughput is limited by the slowest rather than the sum. Between two of them sits a
+:class:`LatestSlot`: the producer never waits, and a context the consumer had no time for is
+replaced by the newer one and counted (never dropped silently), so a consumer that falls
+behind works on fresh data and latency stays bounded. ``depth`` > 1 keeps the newest few
+instead of one: a second place absorbs a slow analysis FrameSet instead of dropping the one
+behind it, at the cost of at most one period of extra latency. The mapping thread is fed
+through a depth-1 slot: it only ever wants the newest FrameSet.
 
 :class:`Heartbeats` says whether every thread has come round its loop recently; the daemon
-sends systemd's WATCHDOG only then, so a stage hung in either thread silences it.
+sends systemd's WATCHDOG only then, so a stage hung in any thread silences it.
 """
 
 from __future__ import annotations

@@ -17,13 +17,24 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from gazetable.core.types import TableObject
+from gazetable.core.rig import Rig
+from gazetable.core.types import TableObject, vec3
 from gazetable.service.stage import FrameContext, MapLabels, SaliencyMap
 
 logger = logging.getLogger(__name__)
 
 # the FrameContext fields a snapshot carries: what stages of the mapping thread may write
 MAPPED_FIELDS = ("objects", "map_points_mm", "saliency", "map_labels")
+
+
+def static_targets(rig: Rig, t_ns: int) -> list[TableObject]:
+    """The rig's robot head, therapist and named areas as TableObjects."""
+    out = []
+    for t in rig.targets.values():
+        ext = np.asarray(t.size_mm, dtype=float)
+        out.append(TableObject(t.target_id, t.label or t.target_id, vec3(t.position_mm), vec3(ext), (0.0, 0.0),
+                               float(np.linalg.norm(ext)), t_ns, t.kind if t.kind != "object" else "area"))
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -49,8 +60,6 @@ def apply_snapshot(ctx: FrameContext, snap: MapSnapshot | None, *, table_depth_i
     the rig's static targets as its objects."""
     t = ctx.frameset.t_ref_ns
     if snap is None:
-        from gazetable.service.attention.stages import static_targets  # only a daemon with mapping stages gets here
-
         ctx.objects = static_targets(ctx.rig, t)
         return
     # The tracker's verdict lags by the mapping thread's delay; a FrameSet without the table's

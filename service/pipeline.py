@@ -79,7 +79,7 @@ class Pipeline:
         ctx = FrameContext(frameset=clean, rig=self.rig, session_id=session_id, child_code=child_code)
         if health:
             ctx.health.update(health)
-        ctx.stage_faults.update({name: st.fault() for name, st in self.stats.items() if st.errors})
+        ctx.stage_faults.update(self.faults())
         self.framesets += 1
         return ctx
 
@@ -128,6 +128,10 @@ class Pipeline:
                 on_error(ctx.frameset, ctx, st.last_error)
             except Exception:  # noqa: BLE001 - the fallback of a failed stage must not stop the loop either
                 logger.exception("stage %s: on_error failed", name)
+
+    def faults(self) -> dict[str, StageFault]:
+        """The stages that raised so far (errors, the last one, whether recently)."""
+        return {name: st.fault() for name, st in self.stats.items() if st.errors}
 
     def stage_stats(self) -> dict[str, dict[str, Any]]:
         """Per stage: calls, errors, mean CPU and wall ms, total CPU s, last error."""

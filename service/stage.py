@@ -75,6 +75,9 @@ class StageFault:
     last_error: str
     recent: bool
 
+    def as_dict(self) -> dict[str, object]:
+        return {"errors": int(self.errors), "last_error": self.last_error, "recent": bool(self.recent)}
+
 
 @dataclass(slots=True)
 class FrameContext:

@@ -1,8 +1,8 @@
 """Wiring for the daemon commands: config -> devices, stages, store, Daemon.
 
 This is the composition root's one place that knows which driver class serves which device
-kind (the twin included, which only ``gazetable.cli`` may import) and which stages run in
-which order. Drivers still being written elsewhere are imported lazily, so a missing one is a
+kind (the twin included, which only ``gazetable.cli`` may import) and which stages it builds;
+where each runs and what it reads and writes is their spec (service/pipeline_spec.py). Drivers still being written elsewhere are imported lazily, so a missing one is a
 clear message naming the device rather than an import error at start-up.
 """
 
@@ -13,22 +13,21 @@ import importlib.util
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from gazetable.core.rig import Rig
 from gazetable.drivers.base import Device
 from gazetable.drivers.replay import ReplayDevice
 from gazetable.service.config import Config, DeviceConfig
-from gazetable.service.daemon import MAPPING_STAGES, SYNC_WAIT_FOR, Daemon
+from gazetable.service.daemon import Daemon
 from gazetable.service.pipeline import StoreStage
-from gazetable.service.stage import Stage
+from gazetable.service.pipeline_spec import PipelineSpec, StageSpec, store_stage, table_stages
 from gazetable.service.store import Store, open_store
 
 logger = logging.getLogger(__name__)
 
 TWIN_MODULE = "gazetable.drivers.twin.device"
 DEFAULT_SCENARIO = "demo"
-HEAVY_PERIOD_S = 0.2  # objects, voxel-map and table-saliency update period (bench/end_to_end.py measured why)
 
 
 class WiringError(RuntimeError):
@@ -96,10 +95,10 @@ def sensor_ids_for(config: Config, devices: Sequence[Device], rig: Rig) -> list[
     return list(dict.fromkeys(ids))
 
 
-def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None) -> list[Stage]:
-    """Perception and attention in pipeline order: face -> selector -> gaze -> objects -> map ->
-    attention -> episodes. Per-child object priors come from the store; cues and markers reach
-    the episode stage through ``inbox`` (an ``EventInbox``, shared with the bus).
+def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None) -> list[StageSpec]:
+    """Perception and attention, declared as the table's spec says (pipeline_spec.table_stages).
+    Per-child object priors come from the store; cues and markers reach the episode stage through
+    ``inbox`` (an ``EventInbox``, shared with the bus).
     """
     try:
         from gazetable.core.models import model_path, verify_model
@@ -116,47 +115,37 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True)
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
-    # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
-    # The daemon runs these four in its stage-mapping thread (service/daemon.py MAPPING_STAGES).
-    return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
-            MapStage(period_s=HEAVY_PERIOD_S), SaliencyStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
-            MapLabelsStage(),
-            AttentionStage(priors=priors), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
+    return table_stages(face=face, selector=selector, gaze=gaze, objects=ObjectsStage(sensor_id=table[0] if table else None),
+                        map_=MapStage(), saliency=SaliencyStage(sensor_id=table[0] if table else None),
+                        map_labels=MapLabelsStage(), attention=AttentionStage(priors=priors),
+                        episodes=EpisodeStage(inbox=inbox or EventInbox(), priors=priors))
 
 
-def build_stages(config: Config, *, rig: Rig, store: Store | None, before: Sequence[Stage] = (),
-                 sinks: Sequence[Stage] = ()) -> list[Stage]:
-    """The pipeline in its order: ``before`` (perception, attention), the store, then ``sinks``."""
-    stages: list[Stage] = [*before]
-    if store is not None:
-        stages.append(StoreStage(store))
-    return stages + [*sinks]
+def pipeline_for(*, store: Store | None, before: Sequence[StageSpec] = (), sinks: Sequence[StageSpec] = (),
+                 **options: Any) -> PipelineSpec:
+    """The daemon's spec: ``before`` (perception, attention), the store, then ``sinks``; ``options``
+    are :class:`PipelineSpec`'s thread options (its defaults are the product's)."""
+    stored = [store_stage(StoreStage(store))] if store is not None else []
+    return PipelineSpec((*before, *stored, *sinks), **options)
 
 
 def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, store: Store | None = None,
-                before: Sequence[Stage] = (), sinks: Sequence[Stage] = (), open_db: bool = True,
-                close_store: bool = True, mapping_stages: Sequence[str] = MAPPING_STAGES,
-                sync_wait_for: Literal["all", "reference"] = SYNC_WAIT_FOR,
-                thread_nice: dict[str, int] | None = None, gc_freeze: bool = True) -> Daemon:
-    """A daemon wired from ``config``: its rig, devices, stages and the data directory's store.
-
-    ``mapping_stages``: the stages of the daemon's third thread (``()``: all in the analysis thread,
-    the benchmarks' baseline). ``sync_wait_for``: the synchronizer's policy (``"all"``: the
-    benchmarks' baseline). ``thread_nice``: the daemon's per-thread-kind nice increments (None:
-    its defaults; {}: none, the benchmarks' baseline). ``gc_freeze``: as the daemon's (False: the
-    benchmarks' baseline).
-    """
+                before: Sequence[StageSpec] = (), sinks: Sequence[StageSpec] = (), close_store: bool = True,
+                spec: PipelineSpec | None = None) -> Daemon:
+    """A daemon wired from ``config``: its rig, devices, the data directory's store and the
+    pipeline ``spec`` (default: :func:`pipeline_for` of the store, ``before`` and ``sinks``)."""
+    if spec is not None and (before or sinks):
+        raise ValueError("make_daemon: give the stages either as a spec or as before/sinks, not both")
     rig = config.load_rig()
-    owns_store = store is None and open_db
+    owns_store = store is None
     if owns_store:
         store = open_store(config.data_dir)
     try:
         devs = list(devices) if devices is not None else build_devices(config, rig=rig)
         ids = sensor_ids_for(config, devs, rig)
-        stages = build_stages(config, rig=rig, store=store, before=before, sinks=sinks)
-        return Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
-                      close_store=close_store, mapping_stages=mapping_stages, sync_wait_for=sync_wait_for,
-                      thread_nice=thread_nice, gc_freeze=gc_freeze)
+        spec = spec if spec is not None else pipeline_for(store=store, before=before, sinks=sinks)
+        return Daemon(config, devices=devs, spec=spec, store=store, rig=rig, sensor_ids=ids,
+                      close_store=close_store)
     except BaseException:
         if owns_store and store is not None:
             store.close()

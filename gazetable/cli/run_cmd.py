@@ -17,7 +17,7 @@ from gazetable.core.rig import Rig, RigError
 from gazetable.service.config import Config, ConfigError, load_config
 from gazetable.service.daemon import Daemon
 from gazetable.service.exit_guard import ExitGuard, process_guard
-from gazetable.service.stage import Stage
+from gazetable.service.pipeline_spec import ANALYSIS, StageSpec
 from gazetable.service.store import Store, StoreError, open_store
 
 logger = logging.getLogger(__name__)
@@ -47,7 +47,7 @@ def _web_module() -> Any:
     return web if hasattr(web, "start_web") else None
 
 
-def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, list[Stage]]:
+def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, list[StageSpec]]:
     """The dashboard (viser on loopback) and its pipeline sink, or ``(None, [])`` without the web part."""
     web = _web_module()
     if web is None or not hasattr(web, "make_dashboard"):
@@ -55,7 +55,8 @@ def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, lis
     from gazetable.web.dashboard.live import DashboardStage
 
     dashboard = web.make_dashboard(config, store, rig)
-    return dashboard, [DashboardStage(dashboard)]
+    return dashboard, [StageSpec(DashboardStage(dashboard), ANALYSIS,
+                                 may_read=("faces", "selected_sensor", "selection_reason", "gaze", "objects", "attention"))]
 
 
 def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None,
@@ -153,7 +154,7 @@ def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = 
 
 
 def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
-                       noise_scale: float) -> tuple[list[Any], list[Stage]]:
+                       noise_scale: float) -> tuple[list[Any], list[StageSpec]]:
     """Twin devices wrapped in truth taps and the stages with perception bypassed (see twin_gaze)."""
     from gazetable.cli.compose import build_devices
     from gazetable.cli.twin_gaze import TruthTap, TwinGazeStage
@@ -161,12 +162,13 @@ def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
     from gazetable.service.attention import AttentionStage, EpisodeStage
     from gazetable.service.attention.prior import PriorBook
     from gazetable.service.attention.saliency_stage import SaliencyStage
+    from gazetable.service.pipeline_spec import observation_stages as spec_of
 
     devices = [TruthTap(d) if isinstance(d, TwinDevice) else d for d in build_devices(config, rig=rig)]
     taps = [d for d in devices if isinstance(d, TruthTap)]
     priors = PriorBook(store)
-    return devices, [TwinGazeStage(taps, rig=rig, noise_scale=noise_scale), SaliencyStage(period_s=0.0),
-                     AttentionStage(priors=priors), EpisodeStage(inbox=inbox, priors=priors)]
+    return devices, spec_of(gaze_source=TwinGazeStage(taps, rig=rig, noise_scale=noise_scale), saliency=SaliencyStage(),
+                            attention=AttentionStage(priors=priors), episodes=EpisodeStage(inbox=inbox, priors=priors))
 
 
 def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,
@@ -198,8 +200,8 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             rig = config.load_rig()
             store = open_store(config.data_dir)
             stack.callback(during("store close", store.close))
-            sinks: list[Stage] = []
-            before: list[Stage] = []
+            sinks: list[StageSpec] = []
+            before: list[StageSpec] = []
             inbox = None
             devices = None
             if gaze not in ("perception", "observation"):
@@ -217,11 +219,12 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             cue_sinks: list[Callable[[Any], None]] = []
             if with_bus:
                 from gazetable.service.bus import BusStage
+                from gazetable.service.pipeline_spec import bus_stage
 
                 bus = open_bus(config, store=store, inbox=inbox, cue_sinks=cue_sinks,
                                session_id=lambda: holder["d"].session_id if "d" in holder else None)
                 stack.callback(during("bus close", bus.close))
-                sinks.append(BusStage(bus))
+                sinks.append(bus_stage(BusStage(bus)))
             dashboard = None
             web_stops_dashboard = False
             if with_web:

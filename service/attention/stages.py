@@ -16,7 +16,7 @@ from typing import Mapping
 import numpy as np
 
 from gazetable.core.rig import Rig, SensorSpec
-from gazetable.core.types import ELSEWHERE, AttentionEstimate, FrameSet, TableObject, vec3
+from gazetable.core.types import ELSEWHERE, AttentionEstimate, FrameSet, TableObject
 from gazetable.service.attention.episodes import EpisodeTracker
 from gazetable.service.attention.events import EventInbox
 from gazetable.service.attention.heatmap import attention_heatmap, mean_in_boxes
@@ -27,19 +27,10 @@ from gazetable.service.attention.table import TablePlane, segment_objects, table
 from gazetable.service.attention.tracker import ObjectTracker
 from gazetable.service.attention.visibility import attended_points
 from gazetable.service.attention.voxelmap import VoxelMap
+from gazetable.service.mapping import static_targets
 from gazetable.service.stage import AttentionMap, FrameContext, Periodic, SaliencyMap
 
 logger = logging.getLogger(__name__)
-
-
-def static_targets(rig: Rig, t_ns: int) -> list[TableObject]:
-    """The rig's robot head, therapist and named areas as TableObjects."""
-    out = []
-    for t in rig.targets.values():
-        ext = np.asarray(t.size_mm, dtype=float)
-        out.append(TableObject(t.target_id, t.label or t.target_id, vec3(t.position_mm), vec3(ext), (0.0, 0.0),
-                               float(np.linalg.norm(ext)), t_ns, t.kind if t.kind != "object" else "area"))
-    return out
 
 
 def object_mass(points_mm: np.ndarray, weights: np.ndarray, objs: list[TableObject], *,

@@ -7,6 +7,8 @@ were most of the perception thread's slow FrameSets. Here they run in one worker
 ("face-check") on the same frames, and their observations reach the selector with a later
 FrameSet, which may then switch cameras from the FrameSet after. A lost face, or a head turned
 past the tracked camera's limit, still runs the other cameras inline (the switch cannot wait).
+The worker's thread is started by the pipeline spec (a :class:`~gazetable.service.stage.Worker`
+of the face stage).
 
 One request at a time: a check asked for while the worker is busy replaces the one waiting
 (the newest frames matter), and is counted.
@@ -37,9 +39,10 @@ class CheckResult:
 
 
 class BackgroundChecks:
-    """A worker thread that runs ``observe`` on the cameras of a check request."""
+    """A worker that runs ``observe`` on the cameras of a check request, in its own thread (``name``)."""
 
     def __init__(self, observe: Observe, *, name: str = "face-check") -> None:
+        self.name = name
         self._observe = observe
         self._cv = threading.Condition()
         self._request: tuple[tuple[str, ...], FrameSet] | None = None
@@ -50,8 +53,6 @@ class BackgroundChecks:
         self.replaced = 0  # requests dropped for a newer one before the worker took them
         self.done = 0
         self.errors = 0
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
 
     def submit(self, sensor_ids: Sequence[str], frameset: FrameSet) -> None:
         """Check ``sensor_ids`` on their frames in ``frameset`` (never blocks)."""
@@ -83,20 +84,19 @@ class BackgroundChecks:
         with self._cv:
             return self._cv.wait_for(lambda: not self._busy and self._request is None, timeout=timeout_s)
 
-    def close(self, timeout_s: float = 2.0) -> None:
+    def close(self) -> None:
+        """No more requests; the worker ends once the check it is running (if any) is done."""
         with self._cv:
             self._closed = True
             self._request = None
             self._cv.notify_all()
-        self._thread.join(timeout_s)
-        if self._thread.is_alive():
-            logger.error("face-check thread still running after %.1f s", timeout_s)
 
     def stats(self) -> dict[str, int]:
         with self._cv:
             return {"submitted": self.submitted, "replaced": self.replaced, "done": self.done, "errors": self.errors}
 
-    def _run(self) -> None:
+    def run(self) -> None:
+        """The worker's body: one request at a time until closed."""
         while True:
             with self._cv:
                 self._cv.wait_for(lambda: self._closed or self._request is not None)

@@ -97,6 +97,10 @@ class FaceStage:
         self._locks = {sid: threading.Lock() for sid in selector.sensor_ids}
         self.checks = BackgroundChecks(self.observe) if background_checks else None
 
+    def workers(self) -> list[BackgroundChecks]:
+        """The check worker (with ``background_checks``), whose thread the pipeline spec starts."""
+        return [self.checks] if self.checks is not None else []
+
     @property
     def model_mm(self) -> np.ndarray:
         """The head model (468 x 3, mm) the head pose is fitted against; the gaze stage uses it too."""

@@ -124,8 +124,7 @@ class CameraSelector:
             self._past_checked = None
         elif last is not None and last[0] == self.chosen and obs.frontalness_deg < last[1] + self.switch_margin_deg:
             # checked at this turn already and no view was better: again only at the periodic
-            # cadence or once the head turns further by the margin (it otherwise re-ran the same
-            # camera every FrameSet while the head stayed there: 5 % of FrameSets on the demo)
+            # cadence or once the head turns further by the margin, not on every FrameSet it stays
             past = False
         if past:
             self._past_checked = (self.chosen, obs.frontalness_deg)

@@ -21,6 +21,7 @@ import pytest
 from gazetable.cli.compose import make_daemon, replay_config
 from gazetable.core.types import FrameSet, GazeRay
 from gazetable.service.config import Config
+from gazetable.service.pipeline_spec import ANALYSIS, StageSpec
 from gazetable.service.stage import FrameContext
 from gazetable.service.store import open_store
 from tests.procs import signal_thread
@@ -54,7 +55,7 @@ class SpotGaze:
 def test_daemon_ten_seconds_on_replay(five_sensor_session, tmp_path):
     cfg = replay_config(Config(data_dir=tmp_path / "data"), five_sensor_session, realtime=True, loop=True)
     spot = SpotGaze()
-    daemon = make_daemon(cfg, before=[spot])
+    daemon = make_daemon(cfg, before=[StageSpec(spot, ANALYSIS, writes=("gaze",))])
     code = daemon.run(duration_s=10.0)
     assert code == 0
     status = daemon.status()
@@ -93,7 +94,7 @@ def test_store_full_stops_daemon_with_message(five_sensor_session, tmp_path):
     pages = sqlite3.connect(data / "gazetable.db").execute("PRAGMA page_count").fetchone()[0]
     store = open_store(data, max_page_count=pages + 3, commit_interval_s=0.1)
     cfg = replay_config(Config(data_dir=data), five_sensor_session, realtime=False, loop=True)
-    daemon = make_daemon(cfg, store=store, before=[AlwaysGaze()])
+    daemon = make_daemon(cfg, store=store, before=[StageSpec(AlwaysGaze(), ANALYSIS, writes=("gaze",))])
     t0 = time.monotonic()
     code = daemon.run(duration_s=60.0)
     assert code == 1 and time.monotonic() - t0 < 60.0
@@ -160,7 +161,7 @@ def test_signal_stops_within_two_seconds(five_sensor_session, tmp_path, sig, to_
 def test_replay_end_finishes_the_session(five_sensor_session, tmp_path):
     cfg = replay_config(Config(data_dir=tmp_path / "data"), five_sensor_session, realtime=False, loop=False)
     spot = SpotGaze()
-    daemon = make_daemon(cfg, before=[spot])
+    daemon = make_daemon(cfg, before=[StageSpec(spot, ANALYSIS, writes=("gaze",))])
     assert daemon.run(duration_s=60.0) == 0
     assert daemon.stop_reason == "every device reached its end"
     # 60 recorded instants; a loaded machine delivers some late (listed missing), never none.
@@ -185,7 +186,7 @@ def test_stop_order_is_reverse_of_start(five_sensor_session, tmp_path):
 
     cfg = replay_config(Config(data_dir=tmp_path / "data"), five_sensor_session, realtime=True, loop=True)
     store = open_store(tmp_path / "data")
-    daemon = make_daemon(cfg, store=store, before=[Probe()], close_store=False)
+    daemon = make_daemon(cfg, store=store, before=[StageSpec(Probe(), ANALYSIS)], close_store=False)
     daemon.start()
     time.sleep(1.0)
     t0 = time.monotonic()

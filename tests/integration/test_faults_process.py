@@ -24,6 +24,7 @@ from gazetable.core.rig import default_rig
 from gazetable.drivers.base import StreamInfo
 from gazetable.drivers.fault import write_synthetic_session
 from gazetable.service.config import Config
+from gazetable.service.pipeline_spec import ANALYSIS, StageSpec
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.store import open_store
 from tests import procs
@@ -39,6 +40,7 @@ from pathlib import Path
 from gazetable.cli.compose import make_daemon, replay_config
 from gazetable.core.types import GazeRay
 from gazetable.service.config import Config
+from gazetable.service.pipeline_spec import ANALYSIS, StageSpec
 
 class Gaze:
     name = "gaze"
@@ -49,7 +51,7 @@ class Gaze:
 
 logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s")
 cfg = replay_config(Config(data_dir=Path(sys.argv[2])), Path(sys.argv[1]), realtime=True, loop=True)
-sys.exit(make_daemon(cfg, before=[Gaze()]).run())
+sys.exit(make_daemon(cfg, before=[StageSpec(Gaze(), ANALYSIS, writes=("gaze",))]).run())
 """
 
 
@@ -184,7 +186,7 @@ def test_hung_stage_stops_watchdog_pings(session, tmp_path, monkeypatch):
     from gazetable.cli.compose import make_daemon, replay_config
 
     cfg = replay_config(Config(data_dir=tmp_path / "d"), session, realtime=True, loop=True)
-    daemon = make_daemon(cfg, before=[stage])
+    daemon = make_daemon(cfg, before=[StageSpec(stage, ANALYSIS)])
     daemon.notifier = Notifier(socket_path=path)
 
     def pings(seconds: float) -> list[str]:

@@ -38,6 +38,7 @@ from gazetable.service.config import Config
 from gazetable.service.daemon import Daemon
 from gazetable.service.perception import build_perception_stages
 from gazetable.service.attention import ObjectsStage
+from gazetable.service.pipeline_spec import MAPPING, PipelineSpec, StageSpec, perception_stages
 from gazetable.service.stage import FrameContext
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -127,7 +128,7 @@ def run_daemon(devs: dict[str, Device], stages: list, tmp: Path, *, fps: float, 
     rig = default_rig()
     records: list[Record] = []
     t0 = time.monotonic()
-    daemon = Daemon(Config(data_dir=tmp), devices=list(devs.values()), stages=stages, store=None, rig=rig,
+    daemon = Daemon(Config(data_dir=tmp), devices=list(devs.values()), spec=PipelineSpec(tuple(stages)), store=None, rig=rig,
                     sensor_ids=list(devs), period_ns=int(1e9 / fps), on_frameset=record(records, t0))
     timer = threading.Timer(action[0], action[1], args=(records,)) if action else None
     if timer is not None:
@@ -164,8 +165,9 @@ def faces_run(tmp_path_factory):
         sid = next(r.selected for r in reversed(records) if r.selected in faces)
         faces[sid].faults = [Fault("disconnect", at_frame=faces[sid]._n, duration_s=2.0)]
         unplugged.append(sid)
-    run = run_daemon(devs, list(build_perception_stages(rig)), tmp_path_factory.mktemp("faces"), fps=FPS,
-                     run_s=9.5, action=(5.5, unplug_selected))
+    face, selector, gaze = build_perception_stages(rig)
+    run = run_daemon(devs, perception_stages(face=face, selector=selector, gaze=gaze), tmp_path_factory.mktemp("faces"),
+                     fps=FPS, run_s=9.5, action=(5.5, unplug_selected))
     run["unplugged"] = unplugged[0]
     run["other"] = next(s for s in faces if s != unplugged[0])
     return run
@@ -183,8 +185,8 @@ def table_run(tmp_path_factory):
     devs: dict[str, Device] = {"oak_table": FaultDevice(StillDevice(info, img, depth),
                                                         faults=[Fault("disconnect", at_frame=int(2 * FPS),
                                                                       duration_s=2.5)])}
-    return run_daemon(devs, [ObjectsStage(sensor_id="oak_table")], tmp_path_factory.mktemp("table"), fps=FPS,
-                      run_s=8.0)
+    return run_daemon(devs, [StageSpec(ObjectsStage(sensor_id="oak_table"), MAPPING, writes=("objects",))],
+                      tmp_path_factory.mktemp("table"), fps=FPS, run_s=8.0)
 
 
 def window(records: list[Record], start_s: float, end_s: float) -> list[Record]:
@@ -276,7 +278,7 @@ def test_stalled_sensor_is_noticed_within_one_second(tmp_path):
             for i, sid in enumerate(["face_right", "face_left"])]
     stalled = FaultDevice(streams=[StreamInfo("face_centre", "face_cam", 64, 48, 30.0)], device_id="face_centre",
                           faults=[Fault("stall", at_frame=30, duration_s=4.0)])
-    daemon = Daemon(Config(data_dir=tmp_path), devices=[*fine, stalled], stages=[], store=None, rig=rig,
+    daemon = Daemon(Config(data_dir=tmp_path), devices=[*fine, stalled], spec=PipelineSpec(()), store=None, rig=rig,
                     sensor_ids=["face_right", "face_centre", "face_left"])
     daemon.start()
     try:

@@ -175,7 +175,7 @@ def test_bad_direction_is_a_clear_error():
 
 def test_stage_point_labels_mark_object_boxes_only():
     from gazetable.core.types import TableObject
-    from gazetable.service.attention.stages import point_labels
+    from gazetable.service.attention.prepared import point_labels
     ball = TableObject("obj1", "red ball", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0), (-0.1, 0.3), 100.0, 0)
     robot = TableObject("robot", "robot", (400.0, 0.0, 300.0), (200.0, 200.0, 200.0), (0.0, 0.0), 300.0, 0,
                         kind="robot")

@@ -12,7 +12,8 @@ import numpy as np
 
 from gazetable.core.types import Frame, FrameSet, TableObject
 from gazetable.drivers.base import StreamInfo
-from gazetable.service.daemon import Daemon, MapSnapshot
+from gazetable.service.daemon import Daemon
+from gazetable.service.mapping import MapSnapshot, apply_snapshot
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext
 from tests.unit import test_daemon_threads as threads
@@ -78,7 +79,7 @@ def test_without_mapping_stages_there_is_no_third_thread(tmp_path):
     p = {n: Probe(n) for n in ("selector", "attention")}
     daemon = _daemon(tmp_path, list(p.values()))
     daemon.run(duration_s=0.8)
-    assert [t.name for t in daemon._loops] == ["stage-perception", "stage-analysis"]
+    assert [t.name for t in daemon.stage_threads.stage_threads] == ["stage-perception", "stage-analysis"]
     assert daemon.status()["mapping_slot"]["put"] == 0 and daemon.framesets > 0
 
 
@@ -123,16 +124,16 @@ def test_objects_of_the_snapshot_are_stale_while_the_table_depth_unit_is_missing
     obj = TableObject("obj1", "cup", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0), (0.5, 0.5), 60.0, seen_ns)
     robot = TableObject("robot", "robot", (0.0, 300.0, 0.0), (100.0, 100.0, 100.0), (0.5, 0.5), 100.0, seen_ns,
                         "robot")
-    daemon.snapshot = MapSnapshot(t_ref_ns=seen_ns, objects=(obj, robot), map_points_mm=np.zeros((2, 3)),
-                                  published_ns=time.monotonic_ns())
+    snapshot = MapSnapshot(t_ref_ns=seen_ns, objects=(obj, robot), map_points_mm=np.zeros((2, 3)),
+                           published_ns=time.monotonic_ns())
     ok = _ctx(daemon, 11, with_table=True)
-    daemon._apply_snapshot(ok)  # the mapping thread is a frame behind: the tracker's verdict stands
+    apply_snapshot(ok, snapshot, table_depth_ids=["oak_table"])  # the mapping thread is a frame behind: the tracker's verdict stands
     assert [o.stale for o in ok.objects] == [False, False] and ok.map_age_ms > 0
     lost = _ctx(daemon, 12, with_table=False)
-    daemon._apply_snapshot(lost)  # unit lost: frozen where last seen, flagged stale (static targets not)
+    apply_snapshot(lost, snapshot, table_depth_ids=["oak_table"])  # unit lost: frozen where last seen, flagged stale (static targets not)
     assert [(o.object_id, o.centroid_mm, o.stale) for o in lost.objects] == [
         ("obj1", obj.centroid_mm, True), ("robot", robot.centroid_mm, False)]
-    assert daemon.snapshot.objects[0].stale is False  # the snapshot itself is never changed
+    assert snapshot.objects[0].stale is False  # the snapshot itself is never changed
 
 
 class Timed(Probe):
@@ -153,7 +154,7 @@ def test_mapping_gets_a_frameset_only_once_its_attention_is_done(tmp_path):
     p = {n: Timed(n, sleep_s=0.01 if n == "attention" else 0.0)
          for n in ("selector", "gaze", "objects", "map", "attention")}
     daemon = _daemon(tmp_path, list(p.values()))
-    assert daemon.map_after_analysis  # the default
+    assert daemon.spec.map_after_analysis  # the default
     daemon.run(duration_s=1.5)
     mapped = p["objects"].span_ns
     assert len(mapped) > 10
@@ -167,7 +168,7 @@ def test_mapping_gets_a_frameset_only_once_its_attention_is_done(tmp_path):
 def test_handed_over_before_attention_when_asked(tmp_path):
     p = {n: Timed(n, sleep_s=0.01 if n == "attention" else 0.0)
          for n in ("selector", "gaze", "objects", "map", "attention")}
-    daemon = _daemon(tmp_path, list(p.values()), map_after_analysis=False)
+    daemon = _daemon(tmp_path, list(p.values()), spec_options={"map_after_analysis": False})
     daemon.run(duration_s=1.5)
     early = [seq for seq, (start, _) in p["objects"].span_ns.items()
              if start < p["attention"].span_ns[seq][1]]

@@ -19,6 +19,7 @@ from gazetable.drivers.fault import FaultDevice
 from gazetable.service.config import Config
 from gazetable.service.daemon import Daemon
 from gazetable.service.handoff import Heartbeats, LatestSlot
+from gazetable.service.pipeline_spec import ANALYSIS, MAPPING, PERCEPTION, PipelineSpec, StageSpec
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext
 from gazetable.service.synchronizer import Synchronizer
@@ -126,12 +127,24 @@ class Probe:
         self.release.set()
 
 
-def _daemon(tmp_path, stages, *, streams: list[StreamInfo] = STREAMS, **kw) -> Daemon:
+# probes stand in for the table's stages of their name: that stage's thread and (some of) its fields
+_THREAD = {"selector": PERCEPTION, "gaze": ANALYSIS, "objects": MAPPING, "map": MAPPING, "attention": ANALYSIS}
+_WRITES = {"objects": ("objects",), "map": ("map_points_mm",)}
+_MAY_READ = {"attention": ("objects", "map_points_mm")}
+
+
+def probe_spec(stages: list, **options) -> PipelineSpec:
+    return PipelineSpec(tuple(StageSpec(p, _THREAD[p.name], writes=_WRITES.get(p.name, ()),
+                                        may_read=_MAY_READ.get(p.name, ())) for p in stages), **options)
+
+
+def _daemon(tmp_path, stages, *, streams: list[StreamInfo] = STREAMS, spec_options: dict | None = None,
+            **kw) -> Daemon:
     """A daemon on synthetic realtime FaultDevices, one per stream, with ``stages`` and no store."""
     devices = [FaultDevice(streams=[s], realtime=True, device_id=f"synthetic:{s.sensor_id}", seed=i)
                for i, s in enumerate(streams)]
-    return Daemon(Config(data_dir=tmp_path / "d"), devices=devices, stages=stages, store=None,
-                  sensor_ids=[s.sensor_id for s in streams], period_ns=PERIOD_NS, **kw)
+    return Daemon(Config(data_dir=tmp_path / "d"), devices=devices, spec=probe_spec(stages, **(spec_options or {})),
+                  store=None, sensor_ids=[s.sensor_id for s in streams], period_ns=PERIOD_NS, **kw)
 
 
 def test_two_threads_keep_order_and_count_every_drop(tmp_path):

@@ -10,6 +10,7 @@ import numpy as np
 from gazetable.core.types import FaceObservation, Frame, FrameSet
 from gazetable.service.perception.face_checks import BackgroundChecks
 from gazetable.service.perception.selector import CameraSelector
+from gazetable.service.pipeline_spec import start_workers
 
 CAMS = ("face_right", "face_centre", "face_left")
 IMG = np.zeros((8, 10, 3), np.uint8)
@@ -32,6 +33,7 @@ def test_checks_run_in_their_own_thread_and_hand_back_each_view_once():
         seen.append((sid, frame.seq, threading.current_thread().name))
         return (obs(sid, 10.0), "") if sid != "face_left" else (None, "no face")
     checks = BackgroundChecks(observe)
+    (thread,) = start_workers([checks])  # as the daemon starts the face stage's worker
     try:
         checks.submit(["face_left", "face_right", "not_in_set"], frameset(3))
         assert checks.wait_idle(2.0)
@@ -44,6 +46,7 @@ def test_checks_run_in_their_own_thread_and_hand_back_each_view_once():
         assert checks.stats() == {"submitted": 1, "replaced": 0, "done": 1, "errors": 0}
     finally:
         checks.close()
+        thread.join(2.0)
     assert not any(t.name == "face-check" and t.is_alive() for t in threading.enumerate())
 
 
@@ -58,6 +61,7 @@ def test_a_busy_worker_keeps_only_the_newest_request_and_errors_are_counted():
             raise RuntimeError("broken frame")
         return obs(sid, 5.0), ""
     checks = BackgroundChecks(observe)
+    (thread,) = start_workers([checks])
     try:
         checks.submit(["face_left"], frameset(1))
         assert started.wait(2.0)  # the worker is inside the first request
@@ -72,6 +76,7 @@ def test_a_busy_worker_keeps_only_the_newest_request_and_errors_are_counted():
         assert checks.stats() == {"submitted": 3, "replaced": 1, "done": 2, "errors": 1}
     finally:
         checks.close()
+        thread.join(2.0)
 
 
 def test_selector_switches_on_a_clearly_better_checked_view_from_the_next_frameset():

@@ -43,3 +43,16 @@ def test_contracts_catch_a_violation(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode != 0
     assert "gazetable.core.bad_import" in proc.stdout + proc.stderr
+
+
+def test_only_the_pipeline_spec_builds_the_stage_threads(tmp_path):
+    """A module other than service/pipeline_spec.py importing the stage loops is reported."""
+    _installed_layout(tmp_path)
+    (tmp_path / "gazetable" / "service" / "own_loops.py").write_text("from gazetable.service import frame_loops\n")
+    lint = Path(sys.executable).with_name("lint-imports")
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    proc = subprocess.run([str(lint), str(ROOT / "pyproject.toml")], cwd=tmp_path, env=env,
+                          capture_output=True, text=True)
+    out = proc.stdout + proc.stderr
+    assert proc.returncode != 0 and "Only the pipeline spec builds the stage threads BROKEN" in out, out
+    assert "gazetable.service.own_loops" in out
