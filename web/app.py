@@ -93,15 +93,18 @@ def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | N
 
     @app.get("/health", response_model=HealthResponse, tags=["system"])
     def health() -> HealthResponse:
-        """Liveness probe (no login): overall status and each sensor's state."""
+        """Liveness probe (no login): overall status, each sensor's state, the stages that raised
+        (degraded while a sensor is not ok or a stage raised within the last 10 s)."""
         try:
             state = state_provider()
         except Exception:  # the probe must answer even when the pipeline is broken
             logger.exception("state provider failed")
             return HealthResponse(status="degraded")
         sensors = {k: str(v.get("state", "unknown")) for k, v in (state.get("health") or {}).items()}
-        ok = all(s == "ok" for s in sensors.values())
-        return HealthResponse(status="ok" if ok else "degraded", sensors=sensors)
+        faults = state.get("stage_faults") or {}
+        ok = all(s == "ok" for s in sensors.values()) and not any(f.get("recent") for f in faults.values())
+        return HealthResponse(status="ok" if ok else "degraded", sensors=sensors,
+                              stages={k: int(f.get("errors", 0)) for k, f in faults.items()})
 
     @app.get("/login", response_class=HTMLResponse, include_in_schema=False)
     def login_page(next: str = "/dashboard/", error: str = "") -> HTMLResponse:

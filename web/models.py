@@ -38,6 +38,8 @@ class PasswordChange(_Strict):
 class HealthResponse(_Strict):
     status: Literal["ok", "degraded"]
     sensors: dict[str, str] = Field(default_factory=dict, description="Sensor id -> state.")
+    stages: dict[str, int] = Field(default_factory=dict,
+                                   description="Stage name -> errors so far, for the stages that raised.")
 
 
 class ChildCreate(_Strict):
@@ -123,6 +125,8 @@ class StateOut(_Strict):
     map_target: str | None = None
     health: dict[str, dict[str, Any]] = Field(default_factory=dict)
     objects: list[dict[str, Any]] = Field(default_factory=list)
+    stage_faults: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="Stages that raised: errors so far, the last error, whether within 10 s.")
 
 
 @dataclass(slots=True)

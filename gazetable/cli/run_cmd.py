@@ -137,8 +137,9 @@ def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | Non
                     on_marker=keep(store.add_marker, inbox.put_marker if inbox is not None else None)).open()
 
 
-def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = None, bus: Any = None) -> Any:
-    """The serial event box: its markers go to the store (running session), the episode stage and the bus."""
+def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = None, sender: Any = None) -> Any:
+    """The serial event box: its markers go to the store (running session), the episode stage and the
+    bus (through the bus stage's ``sender``)."""
     from gazetable.drivers.eventbox import EventBox
 
     assert config.eventbox is not None
@@ -148,8 +149,8 @@ def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = 
             store.add_marker(daemon.session_id, marker)
         if inbox is not None:
             inbox.put_marker(marker)
-        if bus is not None:
-            bus.publish_marker(marker)
+        if sender is not None:
+            sender.marker(marker)
     return EventBox(config.eventbox.url, on_marker=on_marker, baudrate=config.eventbox.baudrate).start()
 
 
@@ -224,7 +225,8 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
                 bus = open_bus(config, store=store, inbox=inbox, cue_sinks=cue_sinks,
                                session_id=lambda: holder["d"].session_id if "d" in holder else None)
                 stack.callback(during("bus close", bus.close))
-                sinks.append(bus_stage(BusStage(bus)))
+                bus_sink = BusStage(bus)
+                sinks.append(bus_stage(bus_sink))
             dashboard = None
             web_stops_dashboard = False
             if with_web:
@@ -239,7 +241,7 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             cue_sinks += [d.handle_cue for d in daemon.devices if callable(getattr(d, "handle_cue", None))]
             if config.eventbox is not None:
                 box = open_eventbox(config, store=store, daemon=daemon, inbox=inbox,
-                                    bus=bus if with_bus else None)
+                                    sender=bus_sink.sender if with_bus else None)
                 stack.callback(during("event box stop", box.stop))
             if with_web:
                 handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox)

@@ -22,6 +22,7 @@ from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Mark
 from gazetable.service.bus.config import BusConfig, TableKeys, zenoh_config
 from gazetable.service.bus.inputs import InputDecoder
 from gazetable.service.bus.payloads import objects_payload, session_payload, state_payload
+from gazetable.service.stage import StageFault
 
 logger = logging.getLogger(__name__)
 
@@ -64,7 +65,7 @@ class TableBus:
         self._published: dict[str, int] = {}
         self._state: dict[str, Any] = {"objects": [], "tracking_sensor": None,
                                        "selection_reason": "", "health": {},
-                                       "attention": None, "t_ns": 0}
+                                       "attention": None, "t_ns": 0, "stage_faults": {}}
         self._sess_info: dict[str, Any] = {"session_id": None, "child_code": None,
                                            "started_ns": None, "running": False, "frames": 0}
 
@@ -197,7 +198,8 @@ class TableBus:
     def update_state(self, *, t_ns: int, objects: Sequence[TableObject] | None = None,
                      tracking_sensor: str | None = None, selection_reason: str = "",
                      health: Mapping[str, SensorHealth] | None = None,
-                     attention: AttentionEstimate | None = None) -> None:
+                     attention: AttentionEstimate | None = None,
+                     stage_faults: Mapping[str, StageFault] | None = None) -> None:
         """Replace the snapshot the ``state`` queryable answers with (None keeps a part)."""
         with self._lock:
             st = self._state
@@ -210,6 +212,8 @@ class TableBus:
                 st["health"] = dict(health)
             if attention is not None:
                 st["attention"] = attention
+            if stage_faults is not None:
+                st["stage_faults"] = dict(stage_faults)
             if self._sess_info["running"]:
                 self._sess_info["frames"] += 1
 

@@ -13,6 +13,7 @@ from typing import Any, Mapping, Sequence
 from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, SensorHealth,
                                   TableObject)
 from gazetable.core.wire import WireMessage
+from gazetable.service.stage import StageFault
 
 logger = logging.getLogger(__name__)
 
@@ -37,14 +38,16 @@ def session_payload(*, table_id: str, session_id: int | None, child_code: str | 
 def state_payload(*, table_id: str, t_ns: int, objects: Sequence[TableObject],
                   tracking_sensor: str | None, selection_reason: str,
                   health: Mapping[str, SensorHealth], session: Mapping[str, Any],
-                  attention: AttentionEstimate | None) -> dict[str, Any]:
+                  attention: AttentionEstimate | None,
+                  stage_faults: Mapping[str, StageFault] | None = None) -> dict[str, Any]:
     """The ``state`` queryable's answer: what a client joining late needs to know."""
     return {"schema": STATE_SCHEMA, "table_id": table_id, "t_ns": int(t_ns),
             "objects": [o.to_dict() for o in objects], "tracking_sensor": tracking_sensor,
             "selection_reason": selection_reason,
             "health": {k: h.to_dict() for k, h in health.items()},
             "session": dict(session),
-            "attention": attention.to_dict() if attention is not None else None}
+            "attention": attention.to_dict() if attention is not None else None,
+            "stages": {k: f.as_dict() for k, f in (stage_faults or {}).items()}}
 
 
 def _envelope(schema_id: str, title: str, description: str, props: dict[str, Any],
@@ -80,6 +83,12 @@ def envelope_schemas() -> dict[str, dict[str, Any]]:
         "health": {"type": "object", "additionalProperties": {"$ref": "#/$defs/SensorHealth"}},
         "session": {"$ref": "#/$defs/SessionInfo"},
         "attention": {"anyOf": [{"$ref": "#/$defs/AttentionEstimate"}, {"type": "null"}]},
+        "stages": {"type": "object", "description": "Stages that raised: errors so far, the last one, recently.",
+                   "additionalProperties": {"type": "object", "additionalProperties": False,
+                                            "required": ["errors", "last_error", "recent"],
+                                            "properties": {"errors": {"type": "integer"},
+                                                           "last_error": {"type": "string"},
+                                                           "recent": {"type": "boolean"}}}},
     }
     session_inner = dict(session)
     for k in ("$schema", "$id", "$defs"):

@@ -17,6 +17,7 @@ from gazetable.core.types import (AttentionEstimate, Cue, Episode, Frame, FrameS
                                   Marker, SensorHealth, TableObject)
 from gazetable.service.bus import BusConfig, BusStage, TableBus, client_config
 from gazetable.service.bus.schemas import load_schema
+from gazetable.service.pipeline_spec import start_workers
 from gazetable.service.stage import FrameContext
 from tests.integration.bus_helpers import free_port, read_lines, start_listener
 
@@ -58,6 +59,7 @@ def test_listener_in_other_process_gets_valid_messages(bus_port: int) -> None:
     with TableBus(BusConfig(table_id="t1", listen=(f"tcp/127.0.0.1:{bus_port}",), extra_json5=dict([_DROP_WAIT])),
                   on_cue=cues.append) as bus:
         stage = BusStage(bus)
+        (sender,) = start_workers(stage.workers())  # as the daemon starts it
         # 5 gaze + 5 attention + 1 episode + 1 objects + 1 health (both change-only) = 13
         proc = start_listener("gazetable/t1/**", f"tcp/127.0.0.1:{bus_port}", count=13)
         assert bus.wait_for_subscribers("attention", timeout_s=10)
@@ -65,6 +67,8 @@ def test_listener_in_other_process_gets_valid_messages(bus_port: int) -> None:
         for i in range(5):
             stage.process(*_ctx(i, t0 + i * 33_000_000))
         lines = read_lines(proc)
+        stage.close()
+        sender.join(5.0)
     kinds: dict[str, int] = {}
     for line in lines:
         key = line["key"].split("/")[2]
@@ -83,7 +87,8 @@ def test_queryables_answer_and_inputs_reach_callback(bus_port: int) -> None:
     with TableBus(BusConfig(table_id="t2", listen=(ep,)), on_cue=cues.append,
                   on_marker=markers.append) as bus:
         stage = BusStage(bus)
-        stage.process(*_ctx(0, time.monotonic_ns()))
+        stage.process(*_ctx(0, time.monotonic_ns()))  # the queryables' state (the messages are not looked at here)
+        stage.close()
         with zenoh.open(client_config([ep], mode="peer")) as other:
             state = [json.loads(r.ok.payload.to_bytes()) for r in
                      other.get("gazetable/t2/state", timeout=5.0) if r.ok is not None]

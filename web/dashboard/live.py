@@ -39,6 +39,7 @@ class LiveFrame:
     posterior: dict[str, float] = field(default_factory=dict)
     objects: list[dict[str, Any]] = field(default_factory=list)
     health: dict[str, dict[str, Any]] = field(default_factory=dict)
+    stage_faults: dict[str, dict[str, Any]] = field(default_factory=dict)  # stages that raised (errors, last one)
     gaze_origin_mm: np.ndarray | None = None
     gaze_direction: np.ndarray | None = None
     gaze_confidence: float = 0.0
@@ -51,7 +52,8 @@ def live_frame(ctx: FrameContext, *, with_thumbnail: bool) -> LiveFrame:
     """Extract a LiveFrame from a filled context (the head pose is moved into the table frame)."""
     fr = LiveFrame(t_ns=int(ctx.frameset.t_ref_ns), selected_sensor=ctx.selected_sensor,
                    selection_reason=ctx.selection_reason,
-                   objects=[o.to_dict() for o in ctx.objects], health={k: h.to_dict() for k, h in ctx.health.items()})
+                   objects=[o.to_dict() for o in ctx.objects], health={k: h.to_dict() for k, h in ctx.health.items()},
+                   stage_faults={k: f.as_dict() for k, f in ctx.stage_faults.items()})
     if ctx.attention is not None:
         fr.map_target = ctx.attention.map_target
         fr.posterior = dict(ctx.attention.posterior)
@@ -108,7 +110,8 @@ class LiveState:
             out: dict[str, Any] = {"session_id": self.session_id, "child_code": self.child_code}
             if fr is not None:
                 out.update(tracking_sensor=fr.selected_sensor, tracking_reason=fr.selection_reason,
-                           map_target=fr.map_target, health=dict(fr.health), objects=list(fr.objects))
+                           map_target=fr.map_target, health=dict(fr.health), objects=list(fr.objects),
+                           stage_faults=dict(fr.stage_faults))
             return out
 
     def dwell(self) -> dict[str, float]:

@@ -200,15 +200,22 @@ class Dashboard:
         self._tracking_md.content = (f"**{fr.selected_sensor or 'no camera'}** tracks"
                                      f"{': ' + fr.selection_reason if fr.selection_reason else ''}.  \n"
                                      f"Looking at: **{fr.map_target or '-'}**")
-        self._health_md.content = health_markdown(fr.health)
+        self._health_md.content = health_markdown(fr.health, fr.stage_faults)
 
 
-def health_markdown(health: dict[str, dict[str, Any]]) -> str:
+def health_markdown(health: dict[str, dict[str, Any]], stage_faults: dict[str, dict[str, Any]] | None = None) -> str:
+    """The sensors' states and, when a stage raised, the stages with their error counts and last error."""
     if not health:
-        return "_no sensor reports yet_"
-    rows = [f"| {sid} | {h.get('state')} | {float(h.get('fps', 0.0)):.1f} | {h.get('drops', 0)} |"
-            for sid, h in sorted(health.items())]
-    return "| sensor | state | fps | drops |\n|---|---|---|---|\n" + "\n".join(rows)
+        out = "_no sensor reports yet_"
+    else:
+        rows = [f"| {sid} | {h.get('state')} | {float(h.get('fps', 0.0)):.1f} | {h.get('drops', 0)} |"
+                for sid, h in sorted(health.items())]
+        out = "| sensor | state | fps | drops |\n|---|---|---|---|\n" + "\n".join(rows)
+    if stage_faults:
+        rows = [f"| {name} | {f.get('errors', 0)}{' (now)' if f.get('recent') else ''} | "
+                f"{str(f.get('last_error', '')).replace('|', '/')[:80]} |" for name, f in sorted(stage_faults.items())]
+        out += "\n\n| stage | errors | last error |\n|---|---|---|\n" + "\n".join(rows)
+    return out
 
 
 def dwell_markdown(dwell: dict[str, float], objects: list[dict[str, Any]]) -> str:
