@@ -33,26 +33,26 @@ def test_import_contracts_hold(tmp_path):
     assert "0 broken" in out and "broken" in out
 
 
-def test_contracts_catch_a_violation(tmp_path):
-    """The check can fail: a core module importing the service layer is reported."""
+def _lint_with(tmp_path: Path, module: str, text: str) -> subprocess.CompletedProcess[str]:
+    """import-linter on the installed layout with one extra module (``gazetable/<module>.py``)."""
     _installed_layout(tmp_path)
-    (tmp_path / "gazetable" / "core" / "bad_import.py").write_text("import gazetable.service\n")
+    (tmp_path / "gazetable" / f"{module}.py").write_text(text)
     lint = Path(sys.executable).with_name("lint-imports")
     env = dict(os.environ, PYTHONPATH=str(tmp_path))
-    proc = subprocess.run([str(lint), str(ROOT / "pyproject.toml")], cwd=tmp_path, env=env,
+    return subprocess.run([str(lint), str(ROOT / "pyproject.toml")], cwd=tmp_path, env=env,
                           capture_output=True, text=True)
+
+
+def test_contracts_catch_a_violation(tmp_path):
+    """The check can fail: a core module importing the service layer is reported."""
+    proc = _lint_with(tmp_path, "core/bad_import", "import gazetable.service\n")
     assert proc.returncode != 0
     assert "gazetable.core.bad_import" in proc.stdout + proc.stderr
 
 
 def test_only_the_pipeline_spec_builds_the_stage_threads(tmp_path):
     """A module other than service/pipeline_spec.py importing the stage loops is reported."""
-    _installed_layout(tmp_path)
-    (tmp_path / "gazetable" / "service" / "own_loops.py").write_text("from gazetable.service import frame_loops\n")
-    lint = Path(sys.executable).with_name("lint-imports")
-    env = dict(os.environ, PYTHONPATH=str(tmp_path))
-    proc = subprocess.run([str(lint), str(ROOT / "pyproject.toml")], cwd=tmp_path, env=env,
-                          capture_output=True, text=True)
+    proc = _lint_with(tmp_path, "service/own_loops", "from gazetable.service import frame_loops\n")
     out = proc.stdout + proc.stderr
     assert proc.returncode != 0 and "Only the pipeline spec builds the stage threads BROKEN" in out, out
     assert "gazetable.service.own_loops" in out
