@@ -100,14 +100,15 @@ class RunResult:
 
 def _all_cameras_selector(sel: Any) -> Any:
     """A selector that runs the face stage on every available camera (the 'selector off' baseline)."""
-    from gazetable.service.perception.selector import CameraSelector
+    from gazetable.service.perception.selector import CameraPlan, CameraSelector, ExtraCameras
 
     class AllCameras(CameraSelector):
-        def cameras_to_run(self, available: tuple[str, ...] | list[str], *, t_ns: int | None = None) -> list[str]:
-            return [s for s in self.sensor_ids if s in available]
+        def cameras_to_run(self, available: tuple[str, ...] | list[str], *, t_ns: int | None = None) -> CameraPlan:
+            return CameraPlan([s for s in self.sensor_ids if s in available])
 
-        def extra_cameras(self, faces: Any, predicted_deg: Any, available: Any) -> list[str]:
-            return []
+        def extra_cameras(self, faces: Any, predicted_deg: Any, available: Any, *, holding: bool = False,
+                          can_defer: bool = False) -> ExtraCameras:
+            return ExtraCameras([])
     return AllCameras(sel.sensor_ids, check_period=sel.check_period, frontal_limit_deg=dict(sel.frontal_limit_deg))
 
 
