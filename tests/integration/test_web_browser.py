@@ -66,14 +66,14 @@ pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not
 class CDP:
     """A minimal Chrome DevTools Protocol client over one page's WebSocket."""
 
-    def __init__(self, ws: websockets.ClientConnection) -> None:
-        self.ws, self.n = ws, 0
+    def __init__(self, ws: websockets.ClientConnection, *, timeout_s: float = 30.0) -> None:
+        self.ws, self.n, self.timeout_s = ws, 0, timeout_s
 
     async def __call__(self, method: str, **params: object) -> dict:
         self.n += 1
         await self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
         while True:
-            msg = json.loads(await asyncio.wait_for(self.ws.recv(), 30.0))
+            msg = json.loads(await asyncio.wait_for(self.ws.recv(), self.timeout_s))
             if msg.get("id") == self.n:
                 if "error" in msg:
                     raise RuntimeError(f"CDP {method}: {msg['error']}")
@@ -81,6 +81,20 @@ class CDP:
 
     async def eval(self, expr: str) -> object:
         return (await self(method="Runtime.evaluate", expression=expr, returnByValue=True))["result"].get("value")
+
+
+async def log_in(cdp: CDP, url: str, password: str) -> None:
+    """Open the dashboard (redirected to the login page) and log in as the first-run therapist."""
+    await cdp("Page.enable")
+    await cdp("Emulation.setDeviceMetricsOverride", width=W, height=H, deviceScaleFactor=1, mobile=False)
+    await cdp("Page.navigate", url=url + "dashboard/")
+    for _ in range(100):
+        if await cdp.eval("!!document.getElementById('password')"):
+            break
+        await asyncio.sleep(0.1)
+    await cdp.eval(f"document.getElementById('username').value='therapist';"
+                   f"document.getElementById('password').value={json.dumps(password)};"
+                   f"document.getElementById('login').click();1")
 
 
 def _launch(user_dir: str) -> tuple[subprocess.Popen, str]:
@@ -147,16 +161,7 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
     async def drive() -> tuple[np.ndarray, str, object]:
         async with websockets.connect(page_ws, max_size=None) as ws:
             cdp = CDP(ws)
-            await cdp("Page.enable")
-            await cdp("Emulation.setDeviceMetricsOverride", width=W, height=H, deviceScaleFactor=1, mobile=False)
-            await cdp("Page.navigate", url=url + "dashboard/")  # -> redirected to the login page
-            for _ in range(100):
-                if await cdp.eval("!!document.getElementById('password')"):
-                    break
-                await asyncio.sleep(0.1)
-            await cdp.eval(f"document.getElementById('username').value='therapist';"
-                           f"document.getElementById('password').value={json.dumps(password)};"
-                           f"document.getElementById('login').click();1")
+            await log_in(cdp, url, password)
             for _ in range(300):  # wait for viser's client to connect and report its camera
                 clients = dash.server.get_clients()
                 if clients and next(iter(clients.values())).camera.image_width > 0:
