@@ -35,7 +35,6 @@ from gazetable.service.synchronizer import Synchronizer
 
 logger = logging.getLogger(__name__)
 
-_HEALTH_PERIOD_S = 0.5
 SIGNAL_POLL_S = 0.1  # the main thread's longest wait, so a signal taken by another thread acts within it
 
 
@@ -110,8 +109,9 @@ class Daemon:
         for dev in self.devices:
             self._captures.append(CaptureThread(dev, self.synchronizer.push, stall_s=self.stall_s,
                                                 nice=int(self.spec.nice.get("capture", 0))))
-        logger.info("daemon running: table %s, %d device(s), sensors %s, session %s; stages:\n  %s", self.config.table_id,
-                    len(self.devices), self.synchronizer.sensor_ids, self.session_id, "\n  ".join(self.spec.describe()))
+        logger.info("daemon running: table %s, %d device(s), sensors %s, session %s; stages:\n  %s",
+                    self.config.table_id, len(self.devices), self.synchronizer.sensor_ids, self.session_id,
+                    "\n  ".join(self.spec.describe()))
         self.notifier.ready(f"table {self.config.table_id}: running")
 
     def request_stop(self, reason: str, *, state: Literal["finished", "interrupted"] = "finished") -> None:
@@ -227,7 +227,7 @@ class Daemon:
 
     def health(self) -> dict[str, SensorHealth]:
         """Every sensor's health, refreshed at most every 0.5 s (capture threads compute it)."""
-        if time.monotonic() - self._health_at >= _HEALTH_PERIOD_S:
+        if time.monotonic() - self._health_at >= 0.5:
             self._health = {k: h for cap in self._captures for k, h in cap.health().items()}
             self._health_at = time.monotonic()
         return dict(self._health)

@@ -145,7 +145,8 @@ def _problems(spec: PipelineSpec) -> list[str]:
     names = [s.name for s in spec.stages]
     out += [f"two stages are named {n}" for n in sorted({n for n in names if names.count(n) > 1})]
     if spec.sync_backlog < 0 or spec.handoff_depth < 1:
-        out.append(f"sync_backlog must be >= 0 and handoff_depth >= 1, got {spec.sync_backlog} and {spec.handoff_depth}")
+        out.append(f"sync_backlog must be >= 0 and handoff_depth >= 1, "
+                   f"got {spec.sync_backlog} and {spec.handoff_depth}")
     writer: dict[str, StageSpec] = {}
     for s in spec.stages:
         if s.thread not in get_args(ThreadName):
@@ -285,7 +286,8 @@ class StageThreads:
 
 def build(spec: PipelineSpec, *, pipeline: Pipeline, synchronizer: Synchronizer, host: LoopHost) -> StageThreads:
     """The stage threads and workers of ``spec`` around ``pipeline`` (:meth:`StageThreads.start` starts them)."""
-    table_depth = [sp.sensor_id for sp in pipeline.rig.by_role("table_depth") if sp.sensor_id in synchronizer.sensor_ids]
+    ids = synchronizer.sensor_ids
+    table_depth = [sp.sensor_id for sp in pipeline.rig.by_role("table_depth") if sp.sensor_id in ids]
     loops = FrameLoops(pipeline=pipeline, synchronizer=synchronizer, host=host,
                        perception=spec.stages_in(PERCEPTION), analysis=spec.stages_in(ANALYSIS),
                        snapshot_at=spec.snapshot_point(), mapping=spec.stages_in(MAPPING),

@@ -2,8 +2,9 @@
 
 This is the composition root's one place that knows which driver class serves which device
 kind (the twin included, which only ``gazetable.cli`` may import) and which stages it builds;
-where each runs and what it reads and writes is their spec (service/pipeline_spec.py). Drivers still being written elsewhere are imported lazily, so a missing one is a
-clear message naming the device rather than an import error at start-up.
+where each runs and what it reads and writes is their spec (service/pipeline_spec.py). Drivers
+still being written elsewhere are imported lazily, so a missing one is a clear message naming
+the device rather than an import error at start-up.
 """
 
 from __future__ import annotations
@@ -115,8 +116,9 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True)
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
-    return table_stages(face=face, selector=selector, gaze=gaze, objects=ObjectsStage(sensor_id=table[0] if table else None),
-                        map_=MapStage(), saliency=SaliencyStage(sensor_id=table[0] if table else None),
+    table_id = table[0] if table else None
+    return table_stages(face=face, selector=selector, gaze=gaze, objects=ObjectsStage(sensor_id=table_id),
+                        map_=MapStage(), saliency=SaliencyStage(sensor_id=table_id),
                         map_labels=MapLabelsStage(), attention=AttentionStage(priors=priors),
                         episodes=EpisodeStage(inbox=inbox or EventInbox(), priors=priors))
 

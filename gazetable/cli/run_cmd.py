@@ -55,8 +55,8 @@ def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, lis
     from gazetable.web.dashboard.live import DashboardStage
 
     dashboard = web.make_dashboard(config, store, rig)
-    return dashboard, [StageSpec(DashboardStage(dashboard), ANALYSIS,
-                                 may_read=("faces", "selected_sensor", "selection_reason", "gaze", "objects", "attention"))]
+    reads = ("faces", "selected_sensor", "selection_reason", "gaze", "objects", "attention")
+    return dashboard, [StageSpec(DashboardStage(dashboard), ANALYSIS, may_read=reads)]
 
 
 def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None,

@@ -27,7 +27,7 @@ logger = logging.getLogger(__name__)
 
 PRIOR_KEY = "object_prior"
 _SCALE = np.array([0.05, 0.05, 0.25])  # feature units: UV chroma steps, log-size (~28 %)
-_REG = np.array([3.0, 3.0, 2.0])  # variance floor per feature (U, V, log size) in scaled units: EM stays stable on few samples
+_REG = np.array([3.0, 3.0, 2.0])  # variance floor per feature (U, V, log size), scaled units: EM stable on few samples
 _T_NU = 5.0  # degrees of freedom of the robust (Student-t-weighted) means
 PRIOR_EXPONENT = 1.0  # the power the fitted density enters the posterior with
 PRIOR_ALPHA = 10.0  # symmetric Dirichlet MAP prior on the conditional-logit weights

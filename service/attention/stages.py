@@ -77,7 +77,8 @@ class ObjectsStage(Periodic):
         t = frameset.t_ref_ns
         objs = self.tracker.objects(t)
         frame = frameset.frames.get(spec.sensor_id) if spec is not None else None
-        if self.due(t, self._last_update_ns) and frame is not None and frame.depth_mm is not None and frame.depth_mm.ndim == 2:
+        has_depth = frame is not None and frame.depth_mm is not None and frame.depth_mm.ndim == 2
+        if has_depth and self.due(t, self._last_update_ns):
             self._last_update_ns = t
             pts, rc = table_points(frame.depth_mm, spec.camera, spec.T_table_sensor, stride=self.stride)
             img = frame.image
@@ -160,7 +161,7 @@ class AttentionStage:
         """Each target's mean saliency in the table camera's view (1 each without a saliency map)."""
         if sal is None:
             return np.ones(len(objs))
-        key = (id(sal), boxes_key(objs))
+        key = boxes_key(objs)
         if sal is self._sal and key == self._sal_key:
             return self._sal_targets.copy()
         self._sal = sal

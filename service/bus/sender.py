@@ -36,12 +36,14 @@ class BusSender:
 
     def __init__(self, bus: TableBus, *, lossy_depth: int = 4, backlog_warn: int = 1000, drain_s: float = 1.0) -> None:
         if lossy_depth < 1 or backlog_warn < 1:
-            raise ValueError(f"bus sender: lossy_depth and backlog_warn must be >= 1, got {lossy_depth}, {backlog_warn}")
+            raise ValueError(f"bus sender: lossy_depth and backlog_warn must be >= 1, "
+                             f"got {lossy_depth} and {backlog_warn}")
         self.bus = bus
         self.backlog_warn = int(backlog_warn)
         self.drain_s = float(drain_s)
         self._cv = threading.Condition()
-        self._lossy: dict[str, collections.deque[_Item]] = {k: collections.deque(maxlen=lossy_depth) for k in LOSSY_KEYS}
+        self._lossy: dict[str, collections.deque[_Item]] = {k: collections.deque(maxlen=lossy_depth)
+                                                             for k in LOSSY_KEYS}
         self._sure: collections.deque[_Item] = collections.deque()
         self._seq = itertools.count()
         self._closed = False
