@@ -16,7 +16,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from types import FrameType
-from typing import Any, Literal
+from typing import Any
 
 from gazetable.core.rig import Rig, rig_to_dict
 from gazetable.core.types import FrameSet, SensorHealth
@@ -30,7 +30,7 @@ from gazetable.service.pipeline import Pipeline
 from gazetable.service.pipeline_spec import PipelineSpec
 from gazetable.service.sdnotify import Notifier
 from gazetable.service.stage import FrameContext
-from gazetable.service.store import Store
+from gazetable.service.store import SessionEnd, Store
 from gazetable.service.synchronizer import Synchronizer
 
 logger = logging.getLogger(__name__)
@@ -79,7 +79,7 @@ class Daemon:
         self.session_id: int | None = None
         self.child_code: str | None = config.session.child_code
         self.stop_reason = ""
-        self._stop_state: Literal["finished", "interrupted"] = "finished"
+        self._stop_state: SessionEnd = "finished"
         self._stop_requested = threading.Event()
         self._captures: list[CaptureThread] = []
         self._health: dict[str, SensorHealth] = {}
@@ -114,7 +114,7 @@ class Daemon:
                     "\n  ".join(self.spec.describe()))
         self.notifier.ready(f"table {self.config.table_id}: running")
 
-    def request_stop(self, reason: str, *, state: Literal["finished", "interrupted"] = "finished") -> None:
+    def request_stop(self, reason: str, *, state: SessionEnd = "finished") -> None:
         """Ask for a stop (from any thread or a signal handler); :meth:`wait` then returns."""
         if not self._stop_requested.is_set():
             self.stop_reason, self._stop_state = reason, state

@@ -13,7 +13,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from typing import Literal, Protocol
+from typing import Protocol
 
 from gazetable.core.types import FrameSet
 from gazetable.drivers.capture import lower_thread_priority
@@ -21,6 +21,7 @@ from gazetable.service.handoff import LatestSlot
 from gazetable.service.mapping import MapSnapshot, apply_snapshot, freeze_heap
 from gazetable.service.pipeline import Pipeline
 from gazetable.service.stage import FrameContext, Stage
+from gazetable.service.store import SessionEnd
 from gazetable.service.synchronizer import Synchronizer
 
 logger = logging.getLogger(__name__)
@@ -40,7 +41,7 @@ class LoopHost(Protocol):
 
     def sources_ended(self) -> bool: ...
 
-    def request_stop(self, reason: str, *, state: Literal["finished", "interrupted"] = "finished") -> None: ...
+    def request_stop(self, reason: str, *, state: SessionEnd = "finished") -> None: ...
 
     def finished(self, ctx: FrameContext) -> None: ...
 

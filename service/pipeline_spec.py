@@ -34,7 +34,7 @@ from gazetable.service.frame_loops import FrameLoops, LoopHost
 from gazetable.service.mapping import MAPPED_FIELDS
 from gazetable.service.pipeline import Pipeline
 from gazetable.service.stage import Stage, Worker
-from gazetable.service.synchronizer import Synchronizer
+from gazetable.service.synchronizer import SyncPolicy, Synchronizer
 
 logger = logging.getLogger(__name__)
 
@@ -94,7 +94,7 @@ class PipelineSpec:
     stages: tuple[StageSpec, ...]
     sync_backlog: int = 2
     handoff_depth: int = 2
-    sync_wait_for: Literal["all", "reference"] = "reference"
+    sync_wait_for: SyncPolicy = "reference"
     map_after_analysis: bool = True
     nice: Mapping[str, int] = field(default_factory=dict)
     gc_freeze: bool = True

@@ -46,6 +46,7 @@ from gazetable.drivers.capture import frame_problem
 logger = logging.getLogger(__name__)
 
 _SKEW_HISTORY = 2048
+SyncPolicy = Literal["all", "reference"]  # decide a FrameSet when every sensor is in / the reference is
 
 
 @dataclass(slots=True)
@@ -86,7 +87,7 @@ class Synchronizer:
     def __init__(self, sensor_ids: list[str], *, period_ns: int, tolerance_ns: int | None = None,
                  grace_ns: int | None = None, host_slack_ns: int | None = None, reference_sensor: str | None = None,
                  streams: Mapping[str, StreamInfo] | None = None, buffer_len: int = 8,
-                 wait_for: Literal["all", "reference"] = "all", lookback_ns: int | None = None) -> None:
+                 wait_for: SyncPolicy = "all", lookback_ns: int | None = None) -> None:
         if not sensor_ids:
             raise ValueError("Synchronizer needs at least one sensor id")
         if period_ns <= 0:

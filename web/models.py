@@ -8,7 +8,7 @@ from typing import Any, Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from gazetable.core.types import Marker
+from gazetable.core.types import Marker, MarkerKind
 
 logger = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ class SessionDetail(SessionOut):
 
 
 class MarkerIn(_Strict):
-    kind: Literal["trial_start", "prompt", "reward", "trial_end", "sync_flash"]
+    kind: MarkerKind
     note: str = Field(default="", max_length=500)
     target_id: str | None = Field(default=None, max_length=64)
     t_ns: int | None = Field(default=None, ge=0, description="Host-monotonic time; now when omitted.")

@@ -11,13 +11,14 @@ import json
 import logging
 import re
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import zenoh
 
+from gazetable.service.config import ZenohMode
+
 logger = logging.getLogger(__name__)
 
-ZenohMode = Literal["peer", "client", "router"]
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 _TABLE_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _ENDPOINT_RE = re.compile(r"^(tcp|udp|tls|quic|ws|unixsock-stream)/\S+$")
