@@ -32,7 +32,7 @@ import websockets  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from tests.integration.test_web_browser import CDP, _close, _launch, log_in  # noqa: E402
+from tests.integration.test_web_browser import CDP, H, W, _close, _launch, log_in  # noqa: E402
 from tests.procs import free_port  # noqa: E402
 
 
@@ -48,7 +48,9 @@ async def shoot(url: str, password: str, *, wait_s: float, profile: str) -> np.n
     try:
         async with websockets.connect(page_ws, max_size=None) as ws:
             cdp = CDP(ws, timeout_s=180.0)  # software WebGL on a loaded machine draws slowly
-            await log_in(cdp, url, password)
+            await cdp("Page.enable")
+            await cdp("Emulation.setDeviceMetricsOverride", width=W, height=H, deviceScaleFactor=1, mobile=False)
+            await log_in(cdp, url + "dashboard/", password)
             await asyncio.sleep(wait_s)  # software WebGL fades the scene in; the pipeline fills it
             for _ in range(60):  # a moment when a camera tracks the face and attention has a target
                 text = str(await cdp.eval("document.body.innerText"))
