@@ -2,7 +2,10 @@
 
 A rig is TOML, versioned (``version = 1``). Sensor poses are ``T_table_sensor`` given as
 ``position_mm`` (the optical centre) and ``rotation`` (3x3, columns = the sensor's x, y, z axes
-in table coordinates). Errors name the file and the field so a clinic's IT person can fix them.
+in table coordinates). A sensor may also record the ``serial`` of the device it was calibrated
+with and its measured ``latency`` (``gazetable calibrate sync``: how far its frame stamps lag the
+exposure, with spread, flash count and date), which the synchronizer subtracts from every stamp.
+Errors name the file and the field so a clinic's IT person can fix them.
 """
 
 from __future__ import annotations
@@ -30,6 +33,16 @@ class RigError(ValueError):
 
 
 @dataclass(frozen=True, slots=True)
+class SensorLatency:
+    """A sensor's measured lag of its frame stamps behind the exposure (the event box's flash)."""
+
+    offset_ns: int
+    spread_ns: int
+    flashes: int
+    date: str
+
+
+@dataclass(frozen=True, slots=True)
 class SensorSpec:
     """One sensor of the rig."""
 
@@ -41,6 +54,8 @@ class SensorSpec:
     has_depth: bool = False
     rms_px: float = 0.0
     date: str = ""
+    serial: str = ""
+    latency: SensorLatency | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,6 +97,10 @@ class Rig:
         missing = [s for s in sensor_ids if s not in self.sensors]
         if missing:
             raise RigError(f"rig {self.name!r} lacks configured sensor(s) {missing}; has {sorted(self.sensors)}")
+
+    def latency_offsets_ns(self) -> dict[str, int]:
+        """The measured latency of every sensor that has one (sensor id -> ns)."""
+        return {sid: s.latency.offset_ns for sid, s in self.sensors.items() if s.latency is not None}
 
 
 def _num(d: dict[str, Any], key: str, where: str, *, default: float | None = None) -> float:
@@ -129,7 +148,20 @@ def _sensor(sid: str, d: Any, where: str) -> SensorSpec:
         raise RigError(f"{where}.rotation: not a rotation matrix (orthonormal, det +1)")
     pose = Pose(R, _vec(d, "position_mm", where, 3))
     return SensorSpec(sid, str(d.get("model", "unknown")), role, cam, pose, bool(d.get("has_depth", False)),
-                      _num(d, "rms_px", where, default=0.0), str(d.get("date", "")))
+                      _num(d, "rms_px", where, default=0.0), str(d.get("date", "")), str(d.get("serial", "")),
+                      _latency(d["latency"], f"{where}.latency") if "latency" in d else None)
+
+
+def _latency(d: Any, where: str) -> SensorLatency:
+    if not isinstance(d, dict):
+        raise RigError(f"{where}: expected a table (ms, spread_ms, flashes, date)")
+    ms, spread = _num(d, "ms", where), _num(d, "spread_ms", where)
+    if not -1000.0 < ms < 1000.0 or spread < 0:
+        raise RigError(f"{where}: ms must be within +-1000 and spread_ms >= 0, got {ms} and {spread}")
+    flashes = _num(d, "flashes", where)
+    if flashes < 1 or flashes != int(flashes):
+        raise RigError(f"{where}.flashes: expected a whole number >= 1, got {flashes}")
+    return SensorLatency(int(round(ms * 1e6)), int(round(spread * 1e6)), int(flashes), str(d.get("date", "")))
 
 
 def _target(tid: str, d: Any, where: str) -> Target:
@@ -192,6 +224,11 @@ def rig_to_dict(rig: Rig) -> dict[str, Any]:
             "rotation": [[float(x) for x in row] for row in s.T_table_sensor.R],
             "rms_px": s.rms_px, "date": s.date,
         }
+        if s.serial:
+            sensors[sid]["serial"] = s.serial
+        if s.latency is not None:
+            sensors[sid]["latency"] = {"ms": s.latency.offset_ns / 1e6, "spread_ms": s.latency.spread_ns / 1e6,
+                                       "flashes": s.latency.flashes, "date": s.latency.date}
     targets = {tid: {"kind": t.kind, "label": t.label, "position_mm": [float(x) for x in t.position_mm],
                      "size_mm": [float(x) for x in t.size_mm]} for tid, t in rig.targets.items()}
     return {
@@ -203,7 +240,11 @@ def rig_to_dict(rig: Rig) -> dict[str, Any]:
 
 
 def save_rig(rig: Rig, path: str | Path) -> None:
-    Path(path).write_text(tomli_w.dumps(rig_to_dict(rig)), encoding="utf-8")
+    """Write the rig file whole: to a temporary file beside it, then renamed over it."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.tmp")
+    tmp.write_text(tomli_w.dumps(rig_to_dict(rig)), encoding="utf-8")
+    tmp.replace(p)
 
 
 def default_rig() -> Rig:

@@ -102,10 +102,16 @@ class _Clock:
 
 
 class EventBoxParser:
-    """Turns lines into markers; bad lines are counted by kind and logged once per kind."""
+    """Turns lines into markers; bad lines are counted by kind and logged once per kind.
 
-    def __init__(self, *, buttons: Mapping[int, MarkerKind] = DEFAULT_BUTTONS) -> None:
+    ``on_line`` (optional) gets every valid line's fields and arrival time (ns): the sync
+    measurement pairs the box's own times with the host's send and arrival times.
+    """
+
+    def __init__(self, *, buttons: Mapping[int, MarkerKind] = DEFAULT_BUTTONS,
+                 on_line: Callable[[list[str], int], object] | None = None) -> None:
         self.buttons = dict(buttons)
+        self.on_line = on_line
         self.clock = _Clock()
         self.counts: Counter[str] = Counter()
         self._logged: set[str] = set()
@@ -116,6 +122,11 @@ class EventBoxParser:
         try:
             fields = parse_line(line)
             kind = fields[0]
+            if self.on_line is not None and kind in ("HB", "BTN", "LED"):
+                try:
+                    self.on_line(fields, rx_ns)
+                except Exception:  # a listener's bug must not stop the reader
+                    logger.exception("event box line listener failed on %s", fields)
             if kind == "HB":
                 self.clock.observe(_int_field(fields, 1, "box_ms"), rx_ns)
                 self.last_heartbeat_ns = rx_ns
@@ -152,14 +163,16 @@ class EventBox:
     """Reads the box on its own thread, hands markers to ``on_marker``, reconnects.
 
     ``url`` is anything ``serial.serial_for_url`` opens: ``/dev/ttyACM0``, ``loop://``, a pty.
+    ``on_line``: see :class:`EventBoxParser` (called on the reader thread).
     """
 
     def __init__(self, url: str, *, on_marker: Callable[[Marker], object],
                  baudrate: int = 115200, buttons: Mapping[int, MarkerKind] = DEFAULT_BUTTONS,
-                 backoff_max_s: float = 1.0, heartbeat_timeout_s: float = 3.0) -> None:
+                 backoff_max_s: float = 1.0, heartbeat_timeout_s: float = 3.0,
+                 on_line: Callable[[list[str], int], object] | None = None) -> None:
         self.url = url
         self.baudrate = baudrate
-        self.parser = EventBoxParser(buttons=buttons)
+        self.parser = EventBoxParser(buttons=buttons, on_line=on_line)
         self._on_marker = on_marker
         self._backoff_max_s = backoff_max_s
         self._hb_timeout_ns = int(heartbeat_timeout_s * 1e9)

@@ -25,6 +25,7 @@ DeviceKind = Literal["webcam", "oak", "replay", "twin"]
 StreamRole = Literal["face_cam", "child_depth", "table_depth"]
 ZenohMode = Literal["peer", "client", "router"]
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
+TWIN_EVENTBOX = "twin"  # eventbox.url of the twin's emulated box
 
 
 class ConfigError(ValueError):
@@ -116,7 +117,8 @@ class SessionOptions(_Model):
 class EventBoxConfig(_Model):
     """The serial event box on the table (buttons/pedal for trial markers, LED for sync flashes)."""
 
-    url: str = Field(description="Serial port or pyserial URL, e.g. /dev/gazetable/eventbox or loop://.")
+    url: str = Field(description="Serial port or pyserial URL, e.g. /dev/gazetable-eventbox or loop://; "
+                                 "`twin`: the twin's emulated box on a socat pty pair (needs a twin device).")
     baudrate: int = Field(default=115200, ge=1200, le=4_000_000, description="Serial speed in baud.")
 
 
@@ -143,6 +145,9 @@ class Config(_Model):
                 if s.sensor_id in seen:
                     raise ValueError(f"sensor {s.sensor_id!r} is configured twice (devices {seen[s.sensor_id]} and {i})")
                 seen[s.sensor_id] = i
+        if self.eventbox is not None and self.eventbox.url == TWIN_EVENTBOX and not any(
+                d.kind == "twin" for d in self.devices):
+            raise ValueError(f"eventbox.url = {TWIN_EVENTBOX!r} emulates the twin's box: it needs a twin device")
         return self
 
     def sensor_ids(self) -> list[str]:

@@ -16,6 +16,10 @@ are skipped and counted as dropped; :meth:`Synchronizer.next_latest` hands a con
 behind the newest FrameSets and counts the older ones as superseded. ``push`` only appends under
 a short lock: it never blocks a capture thread.
 
+Every sensor's measured latency (``offsets_ns``, the rig's ``calibrate sync`` figures) is
+subtracted from its frames' stamps as they are pushed, so FrameSets pair frames by exposure
+time, not by when each sensor's frame reached the host; FrameSets carry the corrected frames.
+
 ``wait_for="reference"`` is the low-latency policy of the daemon: a tick is decided as soon as
 the reference sensor's frame for it arrives (the selector makes that the tracked face camera,
 :meth:`Synchronizer.set_reference`), and every other sensor contributes its frame nearest to the
@@ -32,6 +36,7 @@ bench/end_to_end.py, each a side camera or depth unit, never the reference).
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import threading
 import time
@@ -82,12 +87,14 @@ class Synchronizer:
             the reference sensor's frame is there; see the module doc).
         lookback_ns: in ``"reference"`` mode, how much older than the reference time another
             sensor's frame may be (default 2 periods).
+        offsets_ns: per-sensor latency subtracted from every frame's stamp (see the module doc).
     """
 
     def __init__(self, sensor_ids: list[str], *, period_ns: int, tolerance_ns: int | None = None,
                  grace_ns: int | None = None, host_slack_ns: int | None = None, reference_sensor: str | None = None,
                  streams: Mapping[str, StreamInfo] | None = None, buffer_len: int = 8,
-                 wait_for: Literal["all", "reference"] = "all", lookback_ns: int | None = None) -> None:
+                 wait_for: Literal["all", "reference"] = "all", lookback_ns: int | None = None,
+                 offsets_ns: Mapping[str, int] | None = None) -> None:
         if not sensor_ids:
             raise ValueError("Synchronizer needs at least one sensor id")
         if period_ns <= 0:
@@ -128,6 +135,19 @@ class Synchronizer:
         self._unknown = 0
         self._reused = 0
         self._reference_changes = 0
+        self.offsets_ns: dict[str, int] = {}
+        self.set_offsets(offsets_ns or {})
+
+    def set_offsets(self, offsets_ns: Mapping[str, int]) -> None:
+        """Replace the per-sensor latencies subtracted from frame stamps (before frames flow)."""
+        unknown = sorted(set(offsets_ns) - set(self._s))
+        if unknown:
+            raise ValueError(f"latency offsets for sensor(s) {unknown} not synchronised here ({self.sensor_ids})")
+        big = {k: v for k, v in offsets_ns.items() if abs(int(v)) >= 1_000_000_000}
+        if big:
+            raise ValueError(f"latency offsets of 1 s or more are not a sensor latency: {big} ns")
+        with self._cv:
+            self.offsets_ns = {k: int(v) for k, v in offsets_ns.items() if int(v) != 0}
 
     # -- producer side -------------------------------------------------------------------
     def push(self, frame: Frame) -> int:
@@ -137,6 +157,9 @@ class Synchronizer:
             if s is None:
                 self._unknown += 1
                 return 0
+            offset = self.offsets_ns.get(frame.sensor_id)
+            if offset:
+                frame = dataclasses.replace(frame, t_ns=frame.t_ns - offset)
             problem = frame_problem(frame, s.info, s.last_t_ns)
             if problem is not None:
                 s.bad += 1
@@ -356,4 +379,4 @@ class Synchronizer:
                     "bad_frames": sum(s.bad for s in self._s.values()), "unknown_sensor_frames": self._unknown,
                     "wait_for": self.wait_for, "reference_sensor": self.reference_sensor,
                     "reference_changes": self._reference_changes, "reused_frames": self._reused,
-                    "sensors": per}
+                    "offsets_ms": {k: v / 1e6 for k, v in self.offsets_ns.items()}, "sensors": per}

@@ -2,8 +2,11 @@
 
 All sensors come from one scene clock: each ``read`` renders one instant for every sensor and
 returns their frames (truth filled). ``realtime=True`` paces reads to the scenario's fps on the
-host clock (a slow renderer then skips scene time rather than falling behind); ``realtime=False``
-renders every frame as fast as possible. The GL context belongs to the thread that reads, so
+host clock (a slow renderer then skips scene time rather than falling behind, unless
+``skip_late=False``: then every instant is rendered in order, stamped with its capture time and
+delivered late, like a camera whose frames queue up); ``realtime=False`` renders every frame as
+fast as possible. :meth:`TwinDevice.flash` lights the event box's LED in the scene now (the
+emulated box, ``drivers/twin/eventbox.py``). The GL context belongs to the thread that reads, so
 it is (re)created on first read in a new thread.
 """
 
@@ -29,7 +32,7 @@ class TwinDevice(Device):
 
     def __init__(self, scenario: Scenario | str | Path, *, rig: Rig, seed: int = 0, realtime: bool = True,
                  fps: float | None = None, loop: bool = True, sensor_ids: list[str] | None = None,
-                 with_ids: bool = True, device_id: str = "twin") -> None:
+                 with_ids: bool = True, device_id: str = "twin", skip_late: bool = True) -> None:
         self.device_id = device_id
         self.rig = rig
         try:
@@ -38,6 +41,7 @@ class TwinDevice(Device):
             raise DeviceError(f"{device_id}: {exc}") from exc
         self.seed = seed
         self.realtime = realtime
+        self.skip_late = skip_late
         self.fps = float(fps or self.scenario.fps)
         self.loop = loop
         self.sensor_ids = list(sensor_ids or rig.sensors)
@@ -48,6 +52,7 @@ class TwinDevice(Device):
         self._t0_ns = 0
         self._lock = threading.Lock()
         self._pending_cues: list[Cue] = []
+        self._pending_flashes: list[tuple[int, int]] = []  # (host on ns, duration ns)
 
     def _make_world(self) -> None:
         if self._world is not None:
@@ -82,6 +87,17 @@ class TwinDevice(Device):
         with self._lock:
             self._pending_cues.append(cue)
 
+    def flash(self, duration_ns: int) -> int:
+        """Light the LED from now for ``duration_ns``; returns the host time it went on.
+
+        The time is taken under the lock a read takes before rendering, so an instant rendered
+        after it has the LED on and one rendered before has it off (as the box's own stamp says).
+        """
+        with self._lock:
+            on_ns = time.monotonic_ns()
+            self._pending_flashes.append((on_ns, int(duration_ns)))
+        return on_ns
+
     def read(self, timeout_s: float = 1.0) -> list[Frame]:
         if self._world is None:
             raise DeviceError(f"{self.device_id}: read before open")
@@ -103,8 +119,15 @@ class TwinDevice(Device):
                 return []
             if due > now:
                 time.sleep((due - now) / 1e9)
-            else:  # behind: skip to the current instant instead of queueing up lag
+            elif self.skip_late:  # behind: skip to the current instant instead of queueing up lag
                 self._seq = max(self._seq, int((now - self._t0_ns) // period_ns))
+        with self._lock:
+            flashes, self._pending_flashes = self._pending_flashes, []
+        for on_ns, dur_ns in flashes:
+            t_on = self.scene_time_s(on_ns)
+            if self.loop:
+                t_on %= self.scenario.duration_s
+            self._world.timeline.add_flash(t_on, dur_ns / 1e9)
         t_s = self._seq / self.fps
         if t_s >= self.scenario.duration_s:
             if not self.loop:

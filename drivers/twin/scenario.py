@@ -1,8 +1,9 @@
 """Scenario files: a TOML script of the child over time (see ``scenarios/*.toml``).
 
 Top level: ``name``, ``description``, ``duration_s``, ``fps``; tables ``[child]`` (``ipd_mm``,
-``position_mm`` eye midpoint), ``[led]`` (``period_s``, ``on_s``, ``offset_s``, ``latency_ms``
-per sensor), ``[blinks]`` (``rate_per_min``), ``[cue_response]`` (``mode`` react|ignore,
+``position_mm`` eye midpoint), ``[led]`` (``period_s``, ``on_s``, ``offset_s``; ``period_s = 0``:
+the LED lights only when the emulated event box is told to flash; ``latency_ms`` per sensor, or
+``"drawn"``: per seed from fixed ranges, see ``world.py``), ``[blinks]`` (``rate_per_min``), ``[cue_response]`` (``mode`` react|ignore,
 ``delay_s``, ``hold_s``); arrays ``[[objects]]`` (``id``, ``shape`` box|cylinder|sphere,
 ``size_mm``, ``colour`` 0..255, ``position_mm`` [x, y] on the table), ``[[occluders]]``
 (``centre_mm``, ``size_mm``), ``[[script]]`` fixations in order (``look_at`` = object id, target
@@ -91,6 +92,7 @@ class Scenario:
     cue_delay_s: float = 0.8
     cue_hold_s: float = 2.0
     source: str = ""
+    led_latency_drawn: bool = False
 
 
 class _Ctx:
@@ -243,6 +245,13 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
         events.append(ev)
     led = doc.get("led", {})
     lat = led.get("latency_ms", {})
+    drawn = lat == "drawn"
+    if drawn:
+        lat = {}
+    elif not isinstance(lat, dict):
+        raise ctx.fail("led", None, "latency_ms", f"expected a table of sensor = ms or \"drawn\", got {lat!r}")
+    if _get(ctx, led, "period_s", float, table="led", default=4.0) < 0:
+        raise ctx.fail("led", None, "period_s", "must be >= 0 (0: only commanded flashes)")
     for sid in lat:
         if sid not in rig.sensors:
             raise ctx.fail("led", None, "latency_ms", f"unknown sensor {sid!r} (rig has {sorted(rig.sensors)})")
@@ -258,7 +267,7 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
         {k: float(v) for k, v in lat.items()},
         _get(ctx, doc.get("blinks", {}), "rate_per_min", float, table="blinks", default=12.0),
         mode, _get(ctx, cue, "delay_s", float, table="cue_response", default=0.8),
-        _get(ctx, cue, "hold_s", float, table="cue_response", default=2.0), source)
+        _get(ctx, cue, "hold_s", float, table="cue_response", default=2.0), source, drawn)
 
 
 def scenario_names() -> list[str]:

@@ -219,7 +219,9 @@ class SceneRenderer:
             self._draw_object(obj)
         for centre, size in state.occluders:
             self._draw(self.unit_box, _translate(centre, size), oid=ids.OCCLUDER, colour=(0.55, 0.55, 0.6))
-        # Event box with its LED on a post behind the child, in view of every face camera.
+        # Event box with its LED on a post behind the child, in view of every face camera and the
+        # child's depth unit; a second light wired to it, flush in the table top by the child's
+        # right hand, is the table camera's view of each flash (dark when off: plain table).
         led = rig.child_eye_mm + np.array([-170.0, 0.0, 250.0])
         self._draw(self.unit_box, _translate(led + [0.0, 0.0, -20.0], [36.0, 50.0, 40.0]), oid=ids.EVENT_BOX,
                    colour=(0.15, 0.15, 0.15))
@@ -227,6 +229,10 @@ class SceneRenderer:
         # A lit LED saturates the sensor: near-white core (a camera's view of a bright red LED).
         self._draw(self.small_sphere, _translate(led + [20.0, 0.0, 0.0], 12.0), mode=5 if on else 0, oid=ids.LED,
                    colour=(1.0, 0.8, 0.75) if on else (0.3, 0.06, 0.05))
+        if on:
+            half = np.asarray(rig.table_size_mm) / 2.0
+            self._draw(self.small_sphere, _translate([-half[0] + 80.0, -half[1] + 70.0, 0.5], [16.0, 16.0, 1.0]),
+                       mode=5, oid=ids.LED, colour=(1.0, 0.8, 0.75))
         if state.board is not None:
             T_b, rgb, size = state.board
             if self._board_tex is None or self._board_tex[0] != id(rgb):

@@ -1,8 +1,9 @@
 """Evaluates a :class:`~.scenario.Scenario` at any scene time: head, eyes, lids, objects, LED.
 
 Deterministic from the seed: blinks (Poisson at the scenario's rate), head sway and the
-default head share of a gaze shift are drawn once in the constructor. Cue reactions are the
-only state added later (:meth:`Timeline.add_cue`).
+default head share of a gaze shift are drawn once in the constructor. Cue reactions and the
+emulated event box's commanded LED flashes are the only state added later
+(:meth:`Timeline.add_cue`, :meth:`Timeline.add_flash`).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class Timeline:
         self.fix_starts = np.array([s for s, _ in starts])
         self.fixations = [f for _, f in starts]
         self.cue_fixations: list[tuple[float, Fixation, dict]] = []
+        self.flashes: list[tuple[float, float]] = []  # commanded (on, off) scene times, in order
         for e in scenario.events:
             if e.kind == "cue":
                 self.add_cue(e.t_s, who=e.who, target=e.target, cue_id=f"script-{e.t_s:g}")
@@ -82,6 +84,17 @@ class Timeline:
         info = {"t_s": t_s, "who": who, "target": target, "cue_id": cue_id, "reacts": self.sc.cue_mode == "react"}
         self.cue_fixations.append((t_s, Fixation(target, self.sc.cue_hold_s), info))
         self.cue_fixations.sort(key=lambda c: c[0])
+
+    def add_flash(self, t_on_s: float, duration_s: float) -> None:
+        """The LED lit from ``t_on_s`` for ``duration_s`` (the emulated event box's ``$FLASH``)."""
+        if duration_s <= 0:
+            raise ValueError(f"flash duration must be > 0 s, got {duration_s}")
+        self.flashes.append((t_on_s, t_on_s + duration_s))
+        self.flashes.sort()
+
+    def led_commanded(self, t_s: float) -> bool:
+        """Whether a commanded flash lights the LED at ``t_s`` (a few flashes: a short scan)."""
+        return any(on <= t_s < off for on, off in self.flashes)
 
     # -- pieces -------------------------------------------------------------------------------
     def objects_at(self, t_s: float) -> list[SceneObject]:
@@ -141,8 +154,10 @@ class Timeline:
         objs = self.objects_at(t_s)
         by_id = {o.object_id: o for o in objs}
         state = SceneState(t_s, None, objects=objs, occluders=list(self.sc.occluders), led_on={})
-        led_phase = (t_s - self.sc.led_offset_s) % self.sc.led_period_s
-        on = t_s >= self.sc.led_offset_s and led_phase < self.sc.led_on_s
+        on = self.led_commanded(t_s)
+        if self.sc.led_period_s > 0:
+            led_phase = (t_s - self.sc.led_offset_s) % self.sc.led_period_s
+            on |= t_s >= self.sc.led_offset_s and led_phase < self.sc.led_on_s
         state.led_on = {sid: on for sid in self.rig.sensors}
         present = self.present_at(t_s)
         i, start, fix, cue = self._active(t_s)

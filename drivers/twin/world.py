@@ -48,6 +48,22 @@ def simulate_depth(z_mm: np.ndarray, *, fx_px: float, rng: np.random.Generator, 
 
 
 DEFAULT_LATENCY_MS = {"face_right": 45.0, "face_centre": 38.0, "face_left": 52.0, "oak_child": 70.0, "oak_table": 66.0}
+# A scenario's ``latency_ms = "drawn"``: per seed, uniform in these ranges (ms) by sensor role;
+# an OAK's colour and depth are one synced frame, so they share one latency.
+DRAWN_LATENCY_MS = {"face_cam": (20.0, 120.0), "child_depth": (30.0, 80.0), "table_depth": (30.0, 80.0)}
+
+
+def sensor_latencies_ns(scenario: Scenario, rig: Rig, sensor_ids: list[str], *, seed: int) -> dict[str, int]:
+    """Each sensor's lag of its frame stamps behind the exposure: the scenario's, drawn, or the default."""
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x1A7E]))
+    drawn = {sid: float(rng.uniform(*DRAWN_LATENCY_MS[rig.sensor(sid).role])) for sid in sorted(rig.sensors)}
+    out = {}
+    for sid in sensor_ids:
+        ms = scenario.led_latency_ms.get(sid)
+        if ms is None:
+            ms = drawn[sid] if scenario.led_latency_drawn else DEFAULT_LATENCY_MS.get(sid, 40.0)
+        out[sid] = int(round(1e6 * ms))
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,8 +89,7 @@ class TwinWorld:
         self.renderer = SceneRenderer(rig, seed=self.seed, ipd_mm=self.scenario.ipd_mm, sensor_ids=self.sensor_ids,
                                       depth_gain=depth_gain)
         self.timeline = Timeline(self.scenario, rig=rig, head=self.renderer.head, looks=self.renderer.looks, seed=self.seed)
-        self.latency_ns = {sid: int(1e6 * self.scenario.led_latency_ms.get(sid, DEFAULT_LATENCY_MS.get(sid, 40.0)))
-                           for sid in self.sensor_ids}
+        self.latency_ns = sensor_latencies_ns(self.scenario, rig, self.sensor_ids, seed=self.seed)
         self._rng = np.random.default_rng(np.random.SeedSequence([self.seed, 0xDE77]))
 
     def close(self) -> None:

@@ -395,3 +395,8 @@ def capture_cmd(config: Optional[Path] = typer.Option(None, "--config", help="Se
         for d in opened:
             d.close()
     console.print(f"{len(found)} detections saved under [bold]{out}[/]; next: gazetable calibrate run --from {out}")
+
+
+from gazetable.cli import calibrate_sync  # noqa: E402  (its `sync` command joins this group)
+
+calibrate_sync.register(app)

@@ -8,9 +8,14 @@ clear message naming the device rather than an import error at start-up.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import importlib.util
 import logging
+import shutil
+import subprocess
+import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -18,7 +23,7 @@ from typing import Any, Literal
 from gazetable.core.rig import Rig
 from gazetable.drivers.base import Device
 from gazetable.drivers.replay import ReplayDevice
-from gazetable.service.config import Config, DeviceConfig
+from gazetable.service.config import TWIN_EVENTBOX, Config, DeviceConfig
 from gazetable.service.daemon import MAPPING_STAGES, SYNC_WAIT_FOR, Daemon
 from gazetable.service.pipeline import StoreStage
 from gazetable.service.stage import Stage
@@ -52,8 +57,12 @@ def _driver(module: str, cls: str, what: str) -> Any:
         raise
 
 
-def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
-    """One device from its config entry (``name`` is its id in logs and health)."""
+def build_device(dev: DeviceConfig, *, name: str, rig: Rig, twin_skip_late: bool = True) -> Device:
+    """One device from its config entry (``name`` is its id in logs and health).
+
+    ``twin_skip_late=False``: a live twin renders every instant in order, late, instead of
+    skipping to the present (the sync measurement needs every frame at the scenario's rate).
+    """
     what = f"devices[{name}] ({dev.kind})"
     if dev.kind == "replay":
         assert dev.file is not None  # the config model requires it
@@ -67,7 +76,7 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
         twin = _driver(TWIN_MODULE, "TwinDevice", what)
         return twin(dev.scenario or DEFAULT_SCENARIO, rig=rig, seed=dev.seed, realtime=dev.realtime,
                     loop=dev.loop is not False, sensor_ids=[s.sensor_id for s in dev.streams] or None,
-                    device_id=name)
+                    device_id=name, skip_late=twin_skip_late)
     s = dev.streams[0]  # webcams and OAKs have exactly one stream (the config model checks it)
     if dev.kind == "webcam":
         cls = _driver("gazetable.drivers.webcam", "WebcamDevice", what)
@@ -80,8 +89,38 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
                device_id=name)
 
 
-def build_devices(config: Config, *, rig: Rig) -> list[Device]:
-    return [build_device(d, name=config.device_name(i), rig=rig) for i, d in enumerate(config.devices)]
+def build_devices(config: Config, *, rig: Rig, twin_skip_late: bool = True) -> list[Device]:
+    return [build_device(d, name=config.device_name(i), rig=rig, twin_skip_late=twin_skip_late)
+            for i, d in enumerate(config.devices)]
+
+
+def eventbox_url(config: Config, devices: Sequence[Device], stack: contextlib.ExitStack) -> str:
+    """The serial URL of the configured event box; for ``twin``, the host end of a socat pty pair
+    whose other end the twin's emulated box serves (stopped with ``stack``)."""
+    assert config.eventbox is not None
+    if config.eventbox.url != TWIN_EVENTBOX:
+        return config.eventbox.url
+    box_cls = _driver("gazetable.drivers.twin.eventbox", "TwinEventBox", "eventbox (twin)")
+    twin_cls = _driver(TWIN_MODULE, "TwinDevice", "eventbox (twin)")
+    twins = [getattr(d, "twin", d) for d in devices]
+    twins = [d for d in twins if isinstance(d, twin_cls)]
+    socat = shutil.which("socat")
+    if not twins or socat is None:
+        raise WiringError("eventbox.url = 'twin' needs a twin device and socat (deploy/apt-packages.txt)")
+    folder = Path(tempfile.mkdtemp(prefix="gazetable-eventbox-"))
+    stack.callback(shutil.rmtree, folder, ignore_errors=True)
+    host, box = folder / "host", folder / "box"
+    proc = subprocess.Popen([socat, f"pty,raw,echo=0,link={host}", f"pty,raw,echo=0,link={box}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    stack.callback(lambda: (proc.terminate(), proc.wait(5)))
+    deadline = time.monotonic() + 5.0
+    while not (host.exists() and box.exists()):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            raise WiringError("eventbox (twin): socat did not create its pty pair")
+        time.sleep(0.01)
+    seed = next((d.seed for d in config.devices if d.kind == "twin"), 0)
+    stack.callback(box_cls(str(box), twins=twins, seed=seed).start().stop)
+    return str(host)
 
 
 def sensor_ids_for(config: Config, devices: Sequence[Device], rig: Rig) -> list[str]:
@@ -154,9 +193,12 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
         devs = list(devices) if devices is not None else build_devices(config, rig=rig)
         ids = sensor_ids_for(config, devs, rig)
         stages = build_stages(config, rig=rig, store=store, before=before, sinks=sinks)
-        return Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
-                      close_store=close_store, mapping_stages=mapping_stages, sync_wait_for=sync_wait_for,
-                      thread_nice=thread_nice, gc_freeze=gc_freeze)
+        daemon = Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
+                        close_store=close_store, mapping_stages=mapping_stages, sync_wait_for=sync_wait_for,
+                        thread_nice=thread_nice, gc_freeze=gc_freeze)
+        # the rig's measured sensor latencies (gazetable calibrate sync) correct every frame stamp
+        daemon.synchronizer.set_offsets({k: v for k, v in rig.latency_offsets_ns().items() if k in ids})
+        return daemon
     except BaseException:
         if owns_store and store is not None:
             store.close()

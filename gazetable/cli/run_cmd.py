@@ -12,7 +12,8 @@ from typing import Any, Optional
 
 import typer
 
-from gazetable.cli.compose import WiringError, analysis_stages, make_daemon, replay_config, twin_available
+from gazetable.cli.compose import (WiringError, analysis_stages, eventbox_url, make_daemon, replay_config,
+                                   twin_available)
 from gazetable.core.rig import Rig, RigError
 from gazetable.service.config import Config, ConfigError, load_config
 from gazetable.service.daemon import Daemon
@@ -136,8 +137,9 @@ def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | Non
                     on_marker=keep(store.add_marker, inbox.put_marker if inbox is not None else None)).open()
 
 
-def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = None, bus: Any = None) -> Any:
-    """The serial event box: its markers go to the store (running session), the episode stage and the bus."""
+def open_eventbox(config: Config, *, store: Store, daemon: Daemon, url: str, inbox: Any = None,
+                  bus: Any = None) -> Any:
+    """The serial event box at ``url``: its markers go to the store (running session), the episode stage and the bus."""
     from gazetable.drivers.eventbox import EventBox
 
     assert config.eventbox is not None
@@ -149,7 +151,7 @@ def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = 
             inbox.put_marker(marker)
         if bus is not None:
             bus.publish_marker(marker)
-    return EventBox(config.eventbox.url, on_marker=on_marker, baudrate=config.eventbox.baudrate).start()
+    return EventBox(url, on_marker=on_marker, baudrate=config.eventbox.baudrate).start()
 
 
 def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
@@ -234,8 +236,8 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             # The composition root hands each live cue to the twin (a replay cannot react).
             cue_sinks += [d.handle_cue for d in daemon.devices if callable(getattr(d, "handle_cue", None))]
             if config.eventbox is not None:
-                box = open_eventbox(config, store=store, daemon=daemon, inbox=inbox,
-                                    bus=bus if with_bus else None)
+                box = open_eventbox(config, store=store, daemon=daemon, inbox=inbox, bus=bus if with_bus else None,
+                                    url=eventbox_url(config, daemon.devices, stack))
                 stack.callback(during("event box stop", box.stop))
             if with_web:
                 handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox)

@@ -69,3 +69,27 @@ def test_bad_rotation_is_refused(tmp_path):
 def test_require_names_missing_sensors():
     with pytest.raises(RigError, match=r"lacks configured sensor\(s\) \['face_top'\]"):
         default_rig().require(["face_left", "face_top"])
+
+
+def test_serial_and_latency_round_trip_and_errors(tmp_path):
+    import dataclasses
+
+    from gazetable.core.rig import SensorLatency
+
+    rig = default_rig()
+    s = dataclasses.replace(rig.sensors["face_left"], serial="A1B2C3D4",
+                            latency=SensorLatency(45_250_000, 1_100_000, 20, "2026-12-21"))
+    rig = dataclasses.replace(rig, sensors={**rig.sensors, "face_left": s})
+    save_rig(rig, tmp_path / "rig.toml")
+    back = load_rig(tmp_path / "rig.toml")
+    assert back.sensors["face_left"].serial == "A1B2C3D4"
+    assert back.sensors["face_left"].latency == SensorLatency(45_250_000, 1_100_000, 20, "2026-12-21")
+    assert back.latency_offsets_ns() == {"face_left": 45_250_000}
+    assert default_rig().latency_offsets_ns() == {}
+    d = rig_to_dict(rig)
+    d["sensors"]["face_left"]["latency"]["spread_ms"] = -1
+    with pytest.raises(RigError, match=r"sensors\.face_left\.latency: ms must be within"):
+        load_rig(_write(tmp_path, tomli_w.dumps(d)))
+    d["sensors"]["face_left"]["latency"] = 45
+    with pytest.raises(RigError, match=r"sensors\.face_left\.latency: expected a table"):
+        load_rig(_write(tmp_path, tomli_w.dumps(d)))

@@ -202,3 +202,27 @@ def test_reference_mode_reuses_a_side_frame_up_to_two_periods_old():
     sync.push(_f("a", 1, t + P))  # 2.6 periods after b's frame
     fs = sync.next(0.05)
     assert fs is not None and fs.missing == ("b",)
+
+
+def test_latency_offsets_pair_frames_by_exposure_time():
+    # b's frames reach the host 70 ms (two periods and a bit) after a's of the same exposure
+    lag = {"a": 0, "b": 70_000_000}
+    plain = Synchronizer(["a", "b"], period_ns=P, buffer_len=32)
+    fixed = Synchronizer(["a", "b"], period_ns=P, buffer_len=32, offsets_ns={"b": 70_000_000})
+    for sync in (plain, fixed):
+        _feed(sync, 20, lag)
+    before = [plain.next(0.1) for _ in range(12)]
+    after = [fixed.next(0.1) for _ in range(12)]
+    # paired by arrival, a's exposure k meets b's exposure k - 2; corrected, the same exposure
+    assert {fs.frames["a"].seq - fs.frames["b"].seq for fs in before if "b" in fs.frames} == {2}
+    assert all(fs is not None and fs.frames["a"].seq == fs.frames["b"].seq for fs in after)
+    assert after[0].frames["b"].t_ns == after[0].frames["a"].t_ns  # the stamp itself is corrected
+    assert fixed.stats()["offsets_ms"] == {"b": 70.0} and fixed.stats()["sensors"]["b"]["skew_p95_ms"] == 0.0
+
+
+def test_latency_offsets_refuse_unknown_sensors_and_absurd_values():
+    sync = Synchronizer(["a", "b"], period_ns=P)
+    with pytest.raises(ValueError, match=r"sensor\(s\) \['c'\]"):
+        sync.set_offsets({"c": 1})
+    with pytest.raises(ValueError, match="1 s or more"):
+        sync.set_offsets({"a": 2_000_000_000})

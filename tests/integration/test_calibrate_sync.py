@@ -1,0 +1,149 @@
+"""``gazetable calibrate sync`` on the twin: an emulated event box on a socat pty pair (its own
+clock seconds off the host's, drifting, 1-3 ms per reply) flashes the twin's LED on command; the
+twin's sensors lag by per-seed latencies (webcams 20-120 ms, depth units 30-80 ms). The command
+recovers them within a quarter frame period and writes them into the rig; the daemon that
+`gazetable run` builds then pairs frames by exposure time (the FrameSet skew against the twin's
+scene clock drops). Bad input: a box that never answers, flashes no camera sees."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gazetable.core.rig import default_rig, load_rig, save_rig
+
+pytestmark = pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (deploy/apt-packages.txt)")
+
+SEED = 5
+FPS = 30.0
+
+
+def small_rig(path: Path) -> Path:
+    """The default rig at a quarter of the pixels (same views): the twin renders it ~3x faster."""
+    rig = default_rig()
+    sensors = {k: dataclasses.replace(v, camera=v.camera.scaled(640, 360) if v.role == "face_cam"
+                                      else v.camera.scaled(320, 200)) for k, v in rig.sensors.items()}
+    save_rig(dataclasses.replace(rig, sensors=sensors), path)
+    return path
+
+
+def write_config(folder: Path, *, eventbox: str = "twin", seed: int = SEED) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    if not (folder / "rig.toml").exists():
+        small_rig(folder / "rig.toml")
+    cfg = folder / "config.toml"
+    cfg.write_text(f'data_dir = "data"\nrig = "rig.toml"\n[[devices]]\nkind = "twin"\nname = "twin"\n'
+                   f'scenario = "led_sync"\nseed = {seed}\n[eventbox]\nurl = "{eventbox}"\n')
+    return cfg
+
+
+def run_sync(cfg: Path, *args: str, timeout_s: float = 240.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "gazetable", "calibrate", "sync", "--config", str(cfg), *args],
+                          capture_output=True, text=True, timeout=timeout_s, check=False)
+
+
+def truth_latencies_ns(rig_path: Path) -> dict[str, int]:
+    from gazetable.drivers.twin.scenario import load_scenario
+    from gazetable.drivers.twin.world import sensor_latencies_ns
+
+    rig = load_rig(rig_path)
+    return sensor_latencies_ns(load_scenario("led_sync", rig=rig), rig, list(rig.sensors), seed=SEED)
+
+
+@pytest.fixture(scope="module")
+def synced(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    cfg = write_config(tmp_path_factory.mktemp("sync"))
+    p = run_sync(cfg, "--flashes", "8", "--json")
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert "Traceback" not in p.stderr
+    return cfg, json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def test_recovers_the_drawn_latencies_within_a_quarter_frame(synced: tuple[Path, dict]) -> None:
+    cfg, result = synced
+    rig = load_rig(cfg.parent / "rig.toml")
+    truth = truth_latencies_ns(cfg.parent / "rig.toml")
+    assert len(set(truth.values())) == 5 and max(truth.values()) - min(truth.values()) > 1e9 / FPS  # > a frame apart
+    for sid, spec in rig.sensors.items():
+        lat = spec.latency
+        assert lat is not None, sid
+        err_ms = (lat.offset_ns - truth[sid]) / 1e6
+        print(f"{sid}: measured {lat.offset_ns / 1e6:.2f} ms, true {truth[sid] / 1e6:.2f} ms, error {err_ms:+.2f}")
+        assert abs(err_ms) < 1000.0 / FPS / 4, (sid, err_ms)
+        assert lat.flashes >= 4 and 0 < lat.spread_ns < 15e6 and lat.date == time.strftime("%Y-%m-%d", time.gmtime())
+        assert result["sensors"][sid]["problem"] == ""
+    clock = result["clock"]
+    assert clock["offset_s"] != 0 and clock["jitter_ms"] > 0 and clock["pings"] >= 60
+
+
+def test_the_service_daemon_applies_them(synced: tuple[Path, dict]) -> None:
+    """make_daemon (what `gazetable run` builds) subtracts the rig's latencies from every stamp:
+    the twin's scene time of the frames in one FrameSet then agrees."""
+    from gazetable.cli.compose import make_daemon
+    from gazetable.service.config import load_config
+
+    cfg, _ = synced
+    config = load_config(cfg)
+    rig = config.load_rig()
+
+    def skew_p95_ms(apply: bool) -> float:
+        daemon = make_daemon(config, open_db=False, gc_freeze=False)
+        assert daemon.synchronizer.offsets_ns == rig.latency_offsets_ns()
+        if not apply:
+            daemon.synchronizer.set_offsets({})
+        skews: list[float] = []
+
+        def on_frameset(ctx) -> None:  # noqa: ANN001
+            frames = ctx.frameset.frames
+            ref = frames.get(daemon.synchronizer.reference_sensor)
+            if ref is not None:
+                skews.extend(abs(f.device_t_ns - ref.device_t_ns) / 1e6 for f in frames.values())
+        daemon.on_frameset = on_frameset
+        assert daemon.run(duration_s=5.0) == 0
+        assert len(skews) > 40, len(skews)
+        return float(np.percentile(skews, 95))
+
+    before, after = skew_p95_ms(False), skew_p95_ms(True)
+    print(f"FrameSet skew against the twin's scene clock, p95: {before:.1f} ms raw, {after:.1f} ms corrected")
+    assert before >= 1000.0 / FPS and after <= before / 3
+
+
+def test_a_box_that_never_answers_writes_nothing(tmp_path: Path) -> None:
+    a, b = tmp_path / "host", tmp_path / "nobody"
+    socat = subprocess.Popen(["socat", f"pty,raw,echo=0,link={a}", f"pty,raw,echo=0,link={b}"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 5
+        while not a.exists() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        cfg = write_config(tmp_path / "cfg", eventbox=str(a))
+        before = (cfg.parent / "rig.toml").read_bytes()
+        p = run_sync(cfg, "--flashes", "3")
+        out = " ".join((p.stdout + p.stderr).split())
+        assert p.returncode == 2 and "Traceback" not in out, out
+        assert "no $HB answer to $PING" in out and "What to do" in out
+        assert (cfg.parent / "rig.toml").read_bytes() == before
+    finally:
+        socat.terminate()
+        socat.wait(5)
+
+
+def test_flashes_no_camera_sees_are_a_row_each_and_nothing_is_written(tmp_path: Path) -> None:
+    cfg = write_config(tmp_path)
+    before = (tmp_path / "rig.toml").read_bytes()
+    p = run_sync(cfg, "--flashes", "3", "--min-rise", "250", "--json")  # no lit pixel rises that far
+    assert p.returncode == 1, p.stdout + p.stderr
+    result = json.loads(p.stdout.strip().splitlines()[-1])
+    assert not result["ok"] and set(result["sensors"]) == set(default_rig().sensors)
+    for sid, row in result["sensors"].items():
+        assert "never saw the LED" in row["problem"] or "not located" in row["problem"], (sid, row)
+    assert "nothing written" in p.stderr
+    assert (tmp_path / "rig.toml").read_bytes() == before
