@@ -19,6 +19,10 @@ a short lock: it never blocks a capture thread.
 Every sensor's measured latency (``offsets_ns``, the rig's ``calibrate sync`` figures) is
 subtracted from its frames' stamps as they are pushed, so FrameSets pair frames by exposure
 time, not by when each sensor's frame reached the host; FrameSets carry the corrected frames.
+A sensor slower than the reference then delivers its frame of the reference's exposure later
+than the reference does, so in ``"reference"`` mode a tick also waits for it: until that frame
+is in or the data clock (the newest uncorrected stamp, i.e. arrival) is past the instant it was
+due, at most ``lookback`` after the reference's frame. Without offsets nothing waits.
 
 ``wait_for="reference"`` is the low-latency policy of the daemon: a tick is decided as soon as
 the reference sensor's frame for it arrives (the selector makes that the tracked face camera,
@@ -122,6 +126,7 @@ class Synchronizer:
         self._t_ref: int | None = None
         self._snapped = False
         self._newest_ns = 0
+        self._newest_raw_ns = 0  # newest stamp before the latency correction: the data clock of arrivals
         self._seq = 0
         self._emitted = 0
         self._complete = 0
@@ -157,6 +162,7 @@ class Synchronizer:
             if s is None:
                 self._unknown += 1
                 return 0
+            self._newest_raw_ns = max(self._newest_raw_ns, frame.t_ns)
             offset = self.offsets_ns.get(frame.sensor_id)
             if offset:
                 frame = dataclasses.replace(frame, t_ns=frame.t_ns - offset)
@@ -227,11 +233,20 @@ class Synchronizer:
     def _ready(self) -> bool:
         assert self._t_ref is not None
         t = self._t_ref
-        if self.wait_for == "reference":  # the reference frame of this tick is in: nothing else waits
+        if self.wait_for == "reference":  # the reference frame of this tick is in; slower sensors: see module doc
             ref = self._s[self.reference_sensor].buf
-            return self._snapped and bool(ref) and ref[-1].t_ns >= t
-        return all(s.buf and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
-                   for s in self._s.values())
+            if not (self._snapped and ref and ref[-1].t_ns >= t):
+                return False
+            if not self.offsets_ns:
+                return True
+            due = t + self.offsets_ns.get(self.reference_sensor, 0) + self.lookback_ns
+            return all(self._settled(s, t) or self._newest_raw_ns >= min(t + self.offsets_ns.get(sid, 0), due)
+                       for sid, s in self._s.items())
+        return all(self._settled(s, t) for s in self._s.values())
+
+    @staticmethod
+    def _settled(s: _Sensor, t: int) -> bool:
+        return bool(s.buf) and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
 
     def _decided_by_data(self) -> bool:
         """Whether the frames already buffered decide the current tick (not the host clock)."""

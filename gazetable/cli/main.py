@@ -27,6 +27,7 @@ COMMAND_MODULES: list[tuple[str, str, str]] = [
     ("gazetable.cli.dream_cmd", "commands", "import-dream/export"),
     ("gazetable.cli.web_cmd", "commands", "user/child/report"),
     ("gazetable.cli.calibrate_cmd", "group", "calibrate"),
+    ("gazetable.cli.devices_cmd", "group", "devices"),
 ]
 
 

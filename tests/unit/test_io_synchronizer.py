@@ -226,3 +226,24 @@ def test_latency_offsets_refuse_unknown_sensors_and_absurd_values():
         sync.set_offsets({"c": 1})
     with pytest.raises(ValueError, match="1 s or more"):
         sync.set_offsets({"a": 2_000_000_000})
+
+
+def test_reference_mode_waits_for_a_slower_sensors_frame_of_the_same_exposure():
+    """Frames pushed as they arrive (stamp order): b lags a by 50 ms. Decided on a's frame alone,
+    corrected b would be an older exposure; waiting until b's frame of that exposure is due pairs them."""
+    def run(offsets: dict[str, int]) -> list:
+        sync = Synchronizer(["a", "b"], period_ns=P, buffer_len=32, wait_for="reference", reference_sensor="a",
+                            offsets_ns=offsets, host_slack_ns=10**15)
+        arrivals = sorted((t0, sid, k) for k in range(30) for sid, t0 in
+                          (("a", 10**12 + k * P), ("b", 10**12 + k * P + 50_000_000)))
+        out = []
+        for t, sid, k in arrivals:
+            sync.push(_f(sid, k, t))
+            while (fs := sync.next(0.0)) is not None:
+                out.append(fs)
+        return out
+    raw, fixed = run({}), run({"b": 50_000_000})
+    # by arrival, a's frame k meets the b frame that had arrived, two exposures older
+    assert {fs.frames["a"].seq - fs.frames["b"].seq for fs in raw[3:] if "b" in fs.frames} == {2}
+    assert all(fs.frames["a"].seq == fs.frames["b"].seq for fs in fixed[3:]), [
+        (fs.frames["a"].seq, fs.frames.get("b") and fs.frames["b"].seq) for fs in fixed]
