@@ -76,6 +76,7 @@ class WebcamDevice(Device):
         self._period_ns = int(1e9 / fps)
         self.encoded = encoded
         self._raw = False  # raw MJPG granted by the driver (checked on every frame too)
+        self.granted_fourcc = ""  # the pixel format the camera granted (cameras, after open)
 
     def _describe(self) -> str:
         return f"{self.device_id} ({self.kind} {self.source!r})"
@@ -115,6 +116,7 @@ class WebcamDevice(Device):
         if camera:
             code = int(cap.get(cv2.CAP_PROP_FOURCC))
             got_cc = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
+            self.granted_fourcc = got_cc
             if (got_w, got_h) != self.want[:2] or abs(got_fps - self.want[2]) > 0.5 or got_cc != self.fourcc:
                 logger.warning("%s: asked %dx%d@%.0f %s, got %dx%d@%.1f %s", self._describe(), *self.want,
                                self.fourcc, got_w, got_h, got_fps, got_cc)

@@ -136,3 +136,4 @@ class Controls:
     on_session_stop: Callable[[int], None] | None = None
     on_marker: Callable[[Marker], None] | None = None
     on_object_label: Callable[[str, str], None] | None = None
+    doctor_report: Callable[[], dict[str, Any]] | None = None  # GET /doctor: the running service's checks

@@ -25,29 +25,12 @@ from rich.table import Table
 from gazetable.calibration.errors import CalibrationError
 from gazetable.calibration.sync import SyncPlan, SyncResult, measure_sync, rig_with_latencies
 from gazetable.calibration.sync_box import BoxLink
-from gazetable.cli.compose import WiringError, build_devices, eventbox_url, sensor_ids_for
+from gazetable.cli.compose import WiringError, build_devices, device_serials, eventbox_url, sensor_ids_for
 from gazetable.core.rig import RigError, save_rig
-from gazetable.drivers.base import Device
-from gazetable.service.config import Config, ConfigError, load_config
+from gazetable.service.config import ConfigError, load_config
 
 logger = logging.getLogger(__name__)
 console = Console(stderr=True)
-
-
-def device_serials(config: Config, devices: list[Device]) -> dict[str, str]:
-    """Sensor id -> the serial of the device it comes from (webcams by udev, OAKs by mxid)."""
-    from gazetable.drivers.discovery.udev import serial_for_path
-
-    out = {}
-    for dev_cfg in config.devices:
-        serial = ""
-        if dev_cfg.kind == "oak":
-            serial = dev_cfg.mxid or ""
-        elif dev_cfg.kind == "webcam" and dev_cfg.path:
-            serial = serial_for_path(dev_cfg.path)
-        if serial:
-            out.update({s.sensor_id: serial for s in dev_cfg.streams})
-    return out
 
 
 def _table(result: SyncResult) -> Table:
@@ -119,5 +102,5 @@ def register(app: typer.Typer) -> None:
             console.print("[red]nothing written: every sensor must be measured[/]")
             raise typer.Exit(1)
         date = _dt.datetime.now(_dt.timezone.utc).date().isoformat()
-        save_rig(rig_with_latencies(rig, result, date=date, serials=device_serials(cfg, devices)), target)
+        save_rig(rig_with_latencies(rig, result, date=date, serials=device_serials(cfg)), target)
         console.print(f"latencies written to [bold]{target}[/]; `gazetable run` applies them to every frame")

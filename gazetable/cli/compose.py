@@ -94,6 +94,22 @@ def build_devices(config: Config, *, rig: Rig, twin_skip_late: bool = True) -> l
             for i, d in enumerate(config.devices)]
 
 
+def device_serials(config: Config) -> dict[str, str]:
+    """Sensor id -> the serial of the configured device it comes from (webcams by udev, OAKs by MXID)."""
+    from gazetable.drivers.discovery.udev import serial_for_path
+
+    out = {}
+    for dev in config.devices:
+        serial = ""
+        if dev.kind == "oak":
+            serial = dev.mxid or ""
+        elif dev.kind == "webcam" and dev.path:
+            serial = serial_for_path(dev.path)
+        if serial:
+            out.update({s.sensor_id: serial for s in dev.streams})
+    return out
+
+
 def eventbox_url(config: Config, devices: Sequence[Device], stack: contextlib.ExitStack) -> str:
     """The serial URL of the configured event box; for ``twin``, the host end of a socat pty pair
     whose other end the twin's emulated box serves (stopped with ``stack``)."""

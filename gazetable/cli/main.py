@@ -28,6 +28,7 @@ COMMAND_MODULES: list[tuple[str, str, str]] = [
     ("gazetable.cli.web_cmd", "commands", "user/child/report"),
     ("gazetable.cli.calibrate_cmd", "group", "calibrate"),
     ("gazetable.cli.devices_cmd", "group", "devices"),
+    ("gazetable.cli.doctor_cmd", "commands", "doctor"),
 ]
 
 

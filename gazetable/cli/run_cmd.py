@@ -12,8 +12,8 @@ from typing import Any, Optional
 
 import typer
 
-from gazetable.cli.compose import (WiringError, analysis_stages, eventbox_url, make_daemon, replay_config,
-                                   twin_available)
+from gazetable.cli.compose import (WiringError, analysis_stages, device_serials, eventbox_url, make_daemon,
+                                   replay_config, twin_available)
 from gazetable.core.rig import Rig, RigError
 from gazetable.service.config import Config, ConfigError, load_config
 from gazetable.service.daemon import Daemon
@@ -60,21 +60,28 @@ def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, lis
 
 
 def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None,
-              inbox: Any = None) -> WebHandle | None:
+              inbox: Any = None, box: Any = None, box_url: str = "") -> WebHandle | None:
     """The web hook: FastAPI (and the proxied dashboard) via ``gazetable.cli.web_cmd.start_web``.
 
-    Without a dashboard the API's live state comes from :meth:`Daemon.status`. Returns ``None``
-    (and serves nothing) when the web part is not installed.
+    Without a dashboard the API's live state comes from :meth:`Daemon.status`. ``GET /doctor``
+    reports on the daemon (its :class:`DoctorStage`, when the pipeline has one) and ``box`` (the
+    running event box at ``box_url``). Returns ``None`` (and serves nothing) when the web part is
+    not installed.
     """
     web = _web_module()
     if web is None:
         return None
+    from gazetable.service.doctor.live import DoctorStage, live_report
     from gazetable.web.models import Controls
 
+    stage = next((s for s in daemon.pipeline.stages if isinstance(s, DoctorStage)), None)
+    serials = device_serials(config)
     controls = Controls(on_session_start=lambda sid, code, _video: daemon.attach_session(sid, code),
                         on_session_stop=daemon.detach_session,
                         on_marker=inbox.put_marker if inbox is not None else None,
-                        on_object_label=_label_hook(daemon))
+                        on_object_label=_label_hook(daemon),
+                        doctor_report=lambda: live_report(config, daemon=daemon, stage=stage, serials=serials, box=box,
+                                                          box_url=box_url).to_dict())
     if dashboard is not None:  # the dashboard's own panels use the same hooks
         dashboard.controls = _merge_controls(dashboard.controls, controls)
     url, stop = web.start_web(config, store, dashboard if dashboard is not None else daemon.status, daemon.rig,
@@ -231,16 +238,23 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
                 stack.callback(during("dashboard stop", lambda: None if web_stops_dashboard or dashboard is None
                                          else dashboard.stop()))
                 sinks += dash_sinks
+            if with_web:  # GET /doctor's view of the frames (one per sensor and second)
+                from gazetable.service.doctor.live import DoctorStage
+
+                sinks.append(DoctorStage(rig))
             daemon = make_daemon(config, devices=devices, store=store, before=before, sinks=sinks, close_store=False)
             holder["d"] = daemon
             # The composition root hands each live cue to the twin (a replay cannot react).
             cue_sinks += [d.handle_cue for d in daemon.devices if callable(getattr(d, "handle_cue", None))]
+            box, box_url = None, ""
             if config.eventbox is not None:
+                box_url = eventbox_url(config, daemon.devices, stack)
                 box = open_eventbox(config, store=store, daemon=daemon, inbox=inbox, bus=bus if with_bus else None,
-                                    url=eventbox_url(config, daemon.devices, stack))
+                                    url=box_url)
                 stack.callback(during("event box stop", box.stop))
             if with_web:
-                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox)
+                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox, box=box,
+                                   box_url=box_url)
                 if handle is not None:
                     web_stops_dashboard = True
                     stack.callback(during("web stop", handle.stop))

@@ -7,6 +7,7 @@ the daemon's pipeline. Bound to 127.0.0.1 unless the config says otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 import threading
@@ -151,8 +152,7 @@ def _with_dashboard(controls: Controls, dash: "Dashboard") -> Controls:
         if stop is not None:
             stop(sid)
 
-    return Controls(on_session_start=on_start, on_session_stop=on_stop, on_marker=controls.on_marker,
-                    on_object_label=controls.on_object_label)
+    return dataclasses.replace(controls, on_session_start=on_start, on_session_stop=on_stop)
 
 
 def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict[str, Any]]", rig: Rig, *,

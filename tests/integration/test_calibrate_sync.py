@@ -2,8 +2,9 @@
 clock seconds off the host's, drifting, 1-3 ms per reply) flashes the twin's LED on command; the
 twin's sensors lag by per-seed latencies (webcams 20-120 ms, depth units 30-80 ms). The command
 recovers them within a quarter frame period and writes them into the rig; the daemon that
-`gazetable run` builds then pairs frames by exposure time (the FrameSet skew against the twin's
-scene clock drops). Bad input: a box that never answers, flashes no camera sees."""
+`gazetable run` builds then stamps every frame with its exposure time, and GET /doctor on the
+running service says so. (The FrameSet skew against truth before and after: bench/sync_latency.py
+and the synchronizer's unit tests.) Bad input: a box that never answers, flashes no camera sees."""
 
 from __future__ import annotations
 
@@ -36,7 +37,13 @@ def small_rig(path: Path) -> Path:
 
 
 def write_config(folder: Path, *, eventbox: str = "twin", seed: int = SEED) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
+    """A twin table config in ``folder`` (its rig beside it, its data directory with the user's model)."""
+    from gazetable.core.models import FACE_LANDMARKER, default_data_dir, model_path
+
+    (folder / "data" / "models").mkdir(parents=True, exist_ok=True)
+    model = model_path(data_dir=default_data_dir())
+    if model.exists() and not (folder / "data" / "models" / FACE_LANDMARKER.filename).exists():
+        (folder / "data" / "models" / FACE_LANDMARKER.filename).symlink_to(model)
     if not (folder / "rig.toml").exists():
         small_rig(folder / "rig.toml")
     cfg = folder / "config.toml"
@@ -85,35 +92,80 @@ def test_recovers_the_drawn_latencies_within_a_quarter_frame(synced: tuple[Path,
 
 
 def test_the_service_daemon_applies_them(synced: tuple[Path, dict]) -> None:
-    """make_daemon (what `gazetable run` builds) subtracts the rig's latencies from every stamp:
-    the twin's scene time of the frames in one FrameSet then agrees."""
+    """make_daemon (what `gazetable run` builds) subtracts the rig's latencies from every stamp: in its
+    FrameSets, stamp minus the twin's scene clock is then one constant for every sensor (raw, it is
+    that constant plus each sensor's own latency, which span more than a frame)."""
     from gazetable.cli.compose import make_daemon
     from gazetable.service.config import load_config
 
     cfg, _ = synced
     config = load_config(cfg)
     rig = config.load_rig()
+    daemon = make_daemon(config, open_db=False, gc_freeze=False)
+    assert daemon.synchronizer.offsets_ns == rig.latency_offsets_ns() and len(rig.latency_offsets_ns()) == 5
+    lead_ms: list[dict[str, float]] = []
 
-    def skew_p95_ms(apply: bool) -> float:
-        daemon = make_daemon(config, open_db=False, gc_freeze=False)
-        assert daemon.synchronizer.offsets_ns == rig.latency_offsets_ns()
-        if not apply:
-            daemon.synchronizer.set_offsets({})
-        skews: list[float] = []
+    def on_frameset(ctx) -> None:  # noqa: ANN001
+        lead_ms.append({sid: (f.t_ns - f.device_t_ns) / 1e6 for sid, f in ctx.frameset.frames.items()})
+    daemon.on_frameset = on_frameset
+    daemon.start()
+    try:
+        deadline = time.monotonic() + 90.0
+        while len(lead_ms) < 20 and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        daemon.stop()
+    assert len(lead_ms) >= 20, len(lead_ms)
+    truth = truth_latencies_ns(cfg.parent / "rig.toml")
+    per_sensor = {sid: float(np.median([d[sid] for d in lead_ms if sid in d])) for sid in truth
+                  if any(sid in d for d in lead_ms)}
+    spread = max(per_sensor.values()) - min(per_sensor.values())
+    print(f"stamp - scene time across sensors: spread {spread:.2f} ms corrected; raw latencies span "
+          f"{(max(truth.values()) - min(truth.values())) / 1e6:.1f} ms")
+    assert sorted(per_sensor) == sorted(truth) and spread < 1000.0 / FPS / 4
 
-        def on_frameset(ctx) -> None:  # noqa: ANN001
-            frames = ctx.frameset.frames
-            ref = frames.get(daemon.synchronizer.reference_sensor)
-            if ref is not None:
-                skews.extend(abs(f.device_t_ns - ref.device_t_ns) / 1e6 for f in frames.values())
-        daemon.on_frameset = on_frameset
-        assert daemon.run(duration_s=5.0) == 0
-        assert len(skews) > 40, len(skews)
-        return float(np.percentile(skews, 95))
 
-    before, after = skew_p95_ms(False), skew_p95_ms(True)
-    print(f"FrameSet skew against the twin's scene clock, p95: {before:.1f} ms raw, {after:.1f} ms corrected")
-    assert before >= 1000.0 / FPS and after <= before / 3
+def test_get_doctor_on_the_running_service_behind_the_login(synced: tuple[Path, dict]) -> None:
+    """`gazetable run` on the measured rig: GET /doctor (logged in) reports the latencies applied to
+    every frame, the emulated box's heartbeat and each sensor's frames; without a login it is refused."""
+    import httpx
+
+    from gazetable.cli.web_cmd import USERS_DB
+    from gazetable.web.users import UserDB
+    from tests.procs import free_port, read_until, running, stop
+
+    cfg, _ = synced
+    served = cfg.parent / "served.toml"
+    port = free_port()
+    served.write_text(cfg.read_text() + f'[web]\nport = {port}\n[zenoh]\nlisten = ["tcp/127.0.0.1:{free_port()}"]\n')
+    users = UserDB(cfg.parent / "data" / USERS_DB)
+    users.add("doc", "doctor-password-1")
+    users.close()
+    with running([sys.executable, "-m", "gazetable", "run", "--config", str(served), "--no-analysis", "--seconds", "90"],
+                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as proc:
+        read_until(proc, "dashboard and API at", stream="stdout", timeout_s=60, keep_draining=True)
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=30.0) as c:
+            assert c.get("/doctor").status_code in (401, 303)
+            assert c.post("/login", json={"username": "doc", "password": "doctor-password-1"}).status_code == 200
+            deadline = time.monotonic() + 60.0
+            while True:  # until every sensor has been sampled (the twin renders slowly here)
+                r = c.get("/doctor")
+                assert r.status_code == 200, r.text
+                report = r.json()
+                if not any(row["check"] == "frames" for row in report["rows"]) or time.monotonic() > deadline:
+                    break
+                time.sleep(1.0)
+        assert stop(proc, timeout_s=20) == 0
+    by = {(row["check"], row["subject"]): row for row in report["rows"]}
+    lat = by[("latencies", "rig")]
+    assert lat["status"] == "pass" and "applied to every frame" in lat["detail"], lat
+    assert by[("event box", next(s for c, s in by if c == "event box"))]["status"] == "pass"
+    for sid in ("face_left", "oak_table"):
+        assert by[("size", sid)]["status"] == "pass" and ("exposure", sid) in by, sid
+    assert by[("depth", "oak_table")]["status"] == "pass"
+    assert by[("zenoh listen", next(s for c, s in by if c == "zenoh listen"))]["detail"].startswith("this service")
+    # without the perception stages (--no-analysis) no face is looked for: those rows say so
+    assert {row["check"] for row in report["rows"] if row["status"] == "fail"} <= {"face"}
 
 
 def test_a_box_that_never_answers_writes_nothing(tmp_path: Path) -> None:
