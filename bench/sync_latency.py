@@ -69,7 +69,9 @@ def measure(rig_path: Path, *, scenario: str, seed: int, flashes: int) -> tuple[
     ids = sensor_ids_for(cfg, devices, rig)
     with contextlib.ExitStack() as stack:
         with BoxLink(eventbox_url(cfg, devices, stack)) as box:
-            result = measure_sync(devices, box, sensor_ids=ids, plan=SyncPlan(fps=sc.fps, flashes=flashes, seed=seed))
+            # the twin renders every instant late (full size: ~0.2 s each): give it time to catch up
+            plan = SyncPlan(fps=sc.fps, flashes=flashes, seed=seed, late_frames_s=1800.0)
+            result = measure_sync(devices, box, sensor_ids=ids, plan=plan)
     for sid, s in result.sensors.items():
         if s.problem:
             raise SystemExit(f"seed {seed}: {sid}: {s.problem}")
@@ -108,19 +110,19 @@ def skews(rig: Rig, *, scenario: str, seed: int, frames: int, offsets: dict[str,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="one seed, 8 flashes, half-size cameras (< 60 s)")
+    ap.add_argument("--quick", action="store_true", help="one seed, 6 flashes, half-size cameras (< 60 s)")
     ap.add_argument("--seed", type=int, default=0, help="first seed")
     ap.add_argument("--seeds", type=int, default=None, help="seeds measured (default 4, --quick 1)")
     ap.add_argument("--scenario", default="led_sync")
     ap.add_argument("--rig", type=Path, default=None, help="rig file (default: the embedded rig at --scale)")
     ap.add_argument("--scale", type=float, default=None, help="camera size factor of the default rig (default 1, --quick 0.5)")
-    ap.add_argument("--flashes", type=int, default=None, help="measured flashes per seed (default 20, --quick 8)")
-    ap.add_argument("--skew-frames", type=int, default=None, help="instants of the skew pass (default 300, --quick 60)")
+    ap.add_argument("--flashes", type=int, default=None, help="measured flashes per seed (default 20, --quick 6)")
+    ap.add_argument("--skew-frames", type=int, default=None, help="instants of the skew pass (default 300, --quick 45)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     seeds = range(args.seed, args.seed + (args.seeds or (1 if args.quick else 4)))
-    flashes = args.flashes or (8 if args.quick else 20)
-    skew_frames = args.skew_frames or (60 if args.quick else 300)
+    flashes = args.flashes or (6 if args.quick else 20)
+    skew_frames = args.skew_frames or (45 if args.quick else 300)
     cpu0, wall0 = time.process_time(), time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         rig_path = args.rig or Path(tmp) / "rig.toml"

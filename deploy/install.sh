@@ -22,11 +22,15 @@ GAZETABLE_DATA_DIR=/var/lib/gazetable "$PREFIX/venv/bin/gazetable" models fetch
 [[ -f $CONFIG ]] || install -m 0640 -g "$USER_NAME" "$SRC/deploy/example-config.toml" "$CONFIG"
 chown -R "$USER_NAME:$USER_NAME" /var/lib/gazetable
 
-install -m 0644 "$SRC/deploy/99-gazetable.rules" /etc/udev/rules.d/99-gazetable.rules
+ln -sf "$PREFIX/venv/bin/gazetable" /usr/local/bin/gazetable
+# the generic OAK rule; `gazetable devices udev` writes the table's own (kept on reinstall)
+[[ -f /etc/udev/rules.d/99-gazetable.rules ]] || install -m 0644 "$SRC/deploy/99-gazetable.rules" /etc/udev/rules.d/99-gazetable.rules
 udevadm control --reload-rules && udevadm trigger || true
 sed -e "s#@VENV@#$PREFIX/venv#g" -e "s#@CONFIG@#$CONFIG#g" -e "s#@USER@#$USER_NAME#g" \
   "$SRC/deploy/gazetable.service.in" > /etc/systemd/system/gazetable.service
 systemctl daemon-reload
 systemctl enable gazetable.service
 [[ "${1:-}" == "--start" ]] && systemctl restart gazetable.service
-echo "installed; edit $CONFIG, run 'gazetable calibrate', then 'systemctl start gazetable'"
+echo "installed; next (README, Operator's guide): gazetable devices, devices config --out $CONFIG, devices udev,"
+echo "the board wizard (gazetable calibrate board / capture / run), gazetable calibrate sync, gazetable doctor,"
+echo "then 'systemctl start gazetable'"

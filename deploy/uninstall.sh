@@ -4,7 +4,7 @@
 set -euo pipefail
 [[ $(id -u) -eq 0 ]] || { echo "uninstall.sh: run as root" >&2; exit 1; }
 systemctl disable --now gazetable.service 2>/dev/null || true
-rm -f /etc/systemd/system/gazetable.service /etc/udev/rules.d/99-gazetable.rules
+rm -f /etc/systemd/system/gazetable.service /etc/udev/rules.d/99-gazetable.rules /usr/local/bin/gazetable
 systemctl daemon-reload
 rm -rf /opt/gazetable
 if [[ "${1:-}" == "--purge" ]]; then
