@@ -1,6 +1,6 @@
 """The twin table's serial event box: the box's side of the protocol, on one end of a pty pair.
 
-The host (``drivers/eventbox.py``, unchanged) opens the other end, so every command and reply
+The host's driver (``drivers/eventbox.py``) opens the other end, so every command and reply
 crosses a real serial line. The box keeps its own millisecond counter, several seconds off the
 host's clock and running a little fast or slow (offset and drift drawn per seed), and every
 reply leaves 1-3 ms after the box stamped it (drawn per reply), as a microcontroller's UART and

@@ -3,9 +3,10 @@
 Top level: ``name``, ``description``, ``duration_s``, ``fps``; tables ``[child]`` (``ipd_mm``,
 ``position_mm`` eye midpoint), ``[led]`` (``period_s``, ``on_s``, ``offset_s``; ``period_s = 0``:
 the LED lights only when the emulated event box is told to flash; ``latency_ms`` per sensor, or
-``"drawn"``: per seed from fixed ranges, see ``world.py``), ``[blinks]`` (``rate_per_min``), ``[cue_response]`` (``mode`` react|ignore,
-``delay_s``, ``hold_s``); arrays ``[[objects]]`` (``id``, ``shape`` box|cylinder|sphere,
-``size_mm``, ``colour`` 0..255, ``position_mm`` [x, y] on the table), ``[[occluders]]``
+``"drawn"``: per seed from fixed ranges, see ``world.py``), ``[blinks]`` (``rate_per_min``),
+``[cue_response]`` (``mode`` react|ignore, ``delay_s``, ``hold_s``); arrays ``[[objects]]``
+(``id``, ``shape`` box|cylinder|sphere, ``size_mm``, ``colour`` 0..255, ``position_mm`` [x, y] on
+the table), ``[[occluders]]``
 (``centre_mm``, ``size_mm``), ``[[script]]`` fixations in order (``look_at`` = object id, target
 id, ``"point"`` with ``point_mm``, or ``"ahead"``; ``hold_s``; optional ``head_yaw_deg``,
 ``head_pitch_deg``, ``eye_yaw_deg``, ``eye_pitch_deg``, ``saccade_s``) and ``[[events]]``

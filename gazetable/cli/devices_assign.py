@@ -69,28 +69,33 @@ def assign(listing: Listing, rig: Rig, *, given: dict[str, str], ask: Ask | None
     if unknown:
         raise AssignError(f"--assign: unknown sensor(s) {unknown} (the rig has {faces + depths} and {EVENTBOX!r})")
     out = Assignment()
-    free_cams, free_oaks = list(listing.webcams), list(listing.oaks)
-    for sid in faces:
-        cam = _pick(sid, given, free_cams, _webcam_matches, ask, lambda w: f"{w.name}, {w.key or w.node} ({w.node})",
-                    f"which webcam is {sid.replace('_', ' ')} (the camera on the child's {sid.split('_')[-1]})?")
-        if cam is None:
-            out.notes.append(f"{sid}: no webcam assigned (found {len(listing.webcams)})")
-            continue
-        free_cams.remove(cam)
-        out.webcams[sid] = cam
-    for sid in depths:
-        oak = _pick(sid, given, free_oaks, lambda o, k: o.mxid == k, ask, lambda o: f"{o.product or 'OAK'} {o.mxid}",
-                    f"which OAK is {sid} ({rig.sensor(sid).role.replace('_', ' ')})?")
-        if oak is None:
-            out.notes.append(f"{sid}: no OAK assigned (found {len(listing.oaks)})")
-            continue
-        free_oaks.remove(oak)
-        out.oaks[sid] = oak
+    cam_label = lambda w: f"{w.name}, {w.key or w.node} ({w.node})"  # noqa: E731
+    out.webcams = _pick_each(faces, given, list(listing.webcams), _webcam_matches, ask, cam_label,
+                             lambda sid: f"which webcam is {sid.replace('_', ' ')} (the camera on the child's "
+                                         f"{sid.split('_')[-1]})?", "webcam", out.notes)
+    out.oaks = _pick_each(depths, given, list(listing.oaks), lambda o, k: o.mxid == k, ask,
+                          lambda o: f"{o.product or 'OAK'} {o.mxid}",
+                          lambda sid: f"which OAK is {sid} ({rig.sensor(sid).role.replace('_', ' ')})?", "OAK", out.notes)
     out.eventbox = _pick(EVENTBOX, given, list(listing.serial_ports), lambda p, k: k in (p.device, p.serial) and bool(k),
                          ask, lambda p: f"{p.device} {p.description} serial {p.serial or '-'}",
                          "which serial port is the event box?", single_is_it=True)
     if out.eventbox is None:
         out.notes.append("event box: none assigned (trial markers then come from the API only; calibrate sync needs it)")
+    return out
+
+
+def _pick_each(sids: list[str], given: dict[str, str], free: list, matches: Callable, ask: Ask | None,
+               label: Callable, question: Callable[[str], str], what: str, notes: list[str]) -> dict:
+    """One device each for ``sids``, from ``free`` (taken devices leave it); a note for each left without."""
+    found = len(free)
+    out = {}
+    for sid in sids:
+        dev = _pick(sid, given, free, matches, ask, label, question(sid))
+        if dev is None:
+            notes.append(f"{sid}: no {what} assigned (found {found})")
+            continue
+        free.remove(dev)
+        out[sid] = dev
     return out
 
 

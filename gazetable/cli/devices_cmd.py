@@ -13,7 +13,7 @@ import json
 import logging
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import typer
 from rich.console import Console
@@ -21,7 +21,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from gazetable.cli.devices_assign import AssignError, Assignment, assign, config_toml, parse_assign, rules_for
-from gazetable.core.rig import RigError, default_rig, load_rig
+from gazetable.core.rig import Rig, RigError, default_rig, load_rig
 from gazetable.drivers.discovery.listing import Listing, discover
 
 logger = logging.getLogger(__name__)
@@ -106,13 +106,20 @@ def _ask(question: str, choices: list[str]) -> int | None:
         console.print(f"[red]a number from 0 to {len(choices)}[/]")
 
 
-def _assignment(listing: Listing, rig_path: Optional[Path], given: str) -> Assignment:
+def _produce(out: Path, listing: Optional[Path], rig_path: Optional[Path], given: str, what: str,
+             build: Callable[[Assignment, Rig], str]) -> Assignment:
+    """Assign the listing's devices to the rig's sensors, build the file's text, write it whole."""
     try:
         rig = load_rig(rig_path) if rig_path else default_rig()
-        return assign(listing, rig, given=parse_assign(given), ask=_ask if sys.stdin.isatty() else None)
-    except (AssignError, RigError) as exc:
-        err.print(f"[red]gazetable devices: {escape(str(exc))}[/]")
+        a = assign(_listing(listing), rig, given=parse_assign(given), ask=_ask if sys.stdin.isatty() else None)
+        text = build(a, rig)
+    except (AssignError, RigError, ValueError) as exc:
+        err.print(f"[red]gazetable devices {what}: {escape(str(exc))}[/]")
         raise typer.Exit(2) from None
+    _write(out, text)
+    for n in a.notes:
+        err.print(f"[yellow]{escape(n)}[/]")
+    return a
 
 
 def _write(out: Path, text: str) -> None:
@@ -126,11 +133,6 @@ def _write(out: Path, text: str) -> None:
         raise typer.Exit(1) from None
 
 
-def _notes(a: Assignment) -> None:
-    for n in a.notes:
-        err.print(f"[yellow]{escape(n)}[/]")
-
-
 @app.command("config")
 def config_cmd(out: Path = typer.Option(..., "--out", help="Config TOML to write."), listing: Optional[Path] = ListingOpt,
                assign_: str = AssignOpt, rig: Optional[Path] = RigOpt,
@@ -140,15 +142,8 @@ def config_cmd(out: Path = typer.Option(..., "--out", help="Config TOML to write
                by_path: bool = typer.Option(False, "--by-path", help="Name webcams by their /dev/v4l links, not the "
                                                                        "udev names of `devices udev`.")) -> None:
     """Write a starting config mapping the found devices to the rig's sensors."""
-    a = _assignment(_listing(listing), rig, assign_)
-    try:
-        r = load_rig(rig) if rig else default_rig()
-        text = config_toml(a, r, table_id=table_id, rig_path=rig_file, data_dir=data_dir, stable_names=not by_path)
-    except (AssignError, ValueError) as exc:
-        err.print(f"[red]gazetable devices config: {escape(str(exc))}[/]")
-        raise typer.Exit(2) from None
-    _write(out, text)
-    _notes(a)
+    a = _produce(out, listing, rig, assign_, "config", lambda a, r: config_toml(
+        a, r, table_id=table_id, rig_path=rig_file, data_dir=data_dir, stable_names=not by_path))
     console.print(f"config for {', '.join([*a.webcams, *a.oaks] + (['eventbox'] if a.eventbox else []))} "
                   f"written to [bold]{out}[/]" + ("" if by_path else "; install the udev rules (`gazetable devices "
                                                                     "udev`) for its /dev/gazetable-* names"))
@@ -158,13 +153,6 @@ def config_cmd(out: Path = typer.Option(..., "--out", help="Config TOML to write
 def udev_cmd(out: Path = typer.Option(..., "--out", help="Rules file to write (then copy to /etc/udev/rules.d/)."),
              listing: Optional[Path] = ListingOpt, assign_: str = AssignOpt, rig: Optional[Path] = RigOpt) -> None:
     """Write udev rules giving the assigned webcams and the event box stable names (/dev/gazetable-*)."""
-    a = _assignment(_listing(listing), rig, assign_)
-    try:
-        text = rules_for(a, source=str(listing) if listing else "this machine")
-    except (AssignError, ValueError) as exc:
-        err.print(f"[red]gazetable devices udev: {escape(str(exc))}[/]")
-        raise typer.Exit(2) from None
-    _write(out, text)
-    _notes(a)
+    _produce(out, listing, rig, assign_, "udev", lambda a, _r: rules_for(a, source=str(listing or "this machine")))
     console.print(f"rules written to [bold]{out}[/]; install: sudo cp {out} /etc/udev/rules.d/99-gazetable.rules && "
                   "sudo udevadm control --reload-rules && sudo udevadm trigger")
