@@ -69,9 +69,7 @@ def measure(rig_path: Path, *, scenario: str, seed: int, flashes: int) -> tuple[
     ids = sensor_ids_for(cfg, devices, rig)
     with contextlib.ExitStack() as stack:
         with BoxLink(eventbox_url(cfg, devices, stack)) as box:
-            # the twin renders every instant late (full size: ~0.2 s each): give it time to catch up
-            plan = SyncPlan(fps=sc.fps, flashes=flashes, seed=seed, late_frames_s=1800.0)
-            result = measure_sync(devices, box, sensor_ids=ids, plan=plan)
+            result = measure_sync(devices, box, sensor_ids=ids, plan=SyncPlan(fps=sc.fps, flashes=flashes, seed=seed))
     for sid, s in result.sensors.items():
         if s.problem:
             raise SystemExit(f"seed {seed}: {sid}: {s.problem}")

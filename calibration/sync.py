@@ -31,7 +31,7 @@ from gazetable.calibration.sync_box import BoxLink, FlashReply
 from gazetable.core.rig import Rig, SensorLatency
 from gazetable.core.types import Frame, Marker
 from gazetable.drivers.base import Device
-from gazetable.drivers.capture import CaptureThread
+from gazetable.drivers.capture import CaptureThread, failed_to_open
 from gazetable.drivers.eventbox_clock import BoxClockFit, PingSample, fit_box_clock
 from gazetable.drivers.eventbox_sync import FlashDetector, LatencyOffset, latency_offsets, locate_led
 
@@ -59,8 +59,9 @@ class SyncPlan:
     max_lag_ms: float = 300.0
     gap_extra_s: float = 0.15
     min_rise: float = 40.0
-    first_frame_s: float = 15.0
-    late_frames_s: float = 120.0  # how long to wait for frames still on their way after the last flash
+    first_frame_s: float = 60.0  # the longest wait for a device still opening
+    stall_s: float = 10.0  # a device without a frame this long has stalled (and frames still on their way
+    # after the last flash are waited for until none comes this long)
     seed: int = 0
 
     @property
@@ -187,18 +188,21 @@ def measure_sync(devices: Sequence[Device], box: BoxLink, *, sensor_ids: Sequenc
     """Run the devices, flash the box ``plan.locate_flashes + plan.flashes`` times, measure every sensor."""
     rng = np.random.default_rng(plan.seed)
     scorer = _Scorer(sensor_ids, plan)
-    captures = [CaptureThread(d, scorer.sink, first_frame_s=plan.first_frame_s) for d in devices]
+    # a reopened device would start its stream afresh mid-measurement: only a long stall reopens it
+    captures = [CaptureThread(d, scorer.sink, stall_s=plan.stall_s, first_frame_s=plan.first_frame_s)
+                for d in devices]
     pings: list[PingSample] = []
     replies: list[FlashReply] = []
     try:
         deadline = time.monotonic() + plan.first_frame_s
-        while time.monotonic() < deadline and not all(s.frames for s in scorer.streams.values()):
+        while time.monotonic() < deadline and not all(s.frames or failed_to_open(captures, sid)
+                                                      for sid, s in scorer.streams.items()):
             pings.append(box.ping())
             time.sleep(0.1)
         silent = [sid for sid, s in scorer.streams.items() if not s.frames]
         if silent:
             why = "; ".join(f"{k}: {h.message}" for c in captures for k, h in c.health().items() if h.message)
-            raise CalibrationError(f"no frames from {', '.join(silent)} within {plan.first_frame_s:.0f} s ({why})",
+            raise CalibrationError(f"no frames from {', '.join(silent)} ({why or 'none within the wait'})",
                                    todo="run `gazetable doctor` to see which device fails and why")
         pings += [box.ping() for _ in range(PINGS_AROUND)]
         total = plan.locate_flashes + plan.flashes
@@ -213,14 +217,22 @@ def measure_sync(devices: Sequence[Device], box: BoxLink, *, sensor_ids: Sequenc
             time.sleep(max(0.0, plan.gap_s(rng) - (time.monotonic_ns() - replies[-1].sent_ns) / 1e9))
         pings += [box.ping() for _ in range(PINGS_AROUND)]
         end_ns = plan.seen_by_ns(replies[-1].sent_ns)
-        deadline = time.monotonic() + plan.late_frames_s
-        while time.monotonic() < deadline and any(s.newest_ns < end_ns and not s.problem
-                                                  for s in scorer.streams.values()):
+        last, last_change = -1, time.monotonic()
+        while any(s.newest_ns < end_ns and not s.problem for s in scorer.streams.values()):
+            count = sum(s.frames for s in scorer.streams.values())
+            if count != last:
+                last, last_change = count, time.monotonic()
+            elif time.monotonic() - last_change > plan.stall_s:
+                break
             time.sleep(0.1)
+        reconnected = {sid: h for c in captures for sid, h in c.health().items() if h.reconnects}
     finally:
         for c in captures:
             c.stop()
         scorer.stop()
+    for sid, h in reconnected.items():
+        if sid in scorer.streams and not scorer.streams[sid].problem:
+            scorer.streams[sid].problem = f"its device reconnected during the measurement ({h.message or 'stalled'})"
     clock = fit_box_clock(pings + [PingSample(r.sent_ns, r.received_ns, r.box_ms) for r in replies])
     marks = tuple(Marker(clock.host_ns(r.box_ms), "sync_flash", "event_box", f"dur_ms={r.duration_ms}")
                   for r in replies[plan.locate_flashes:])

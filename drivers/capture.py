@@ -31,6 +31,7 @@ logger = logging.getLogger(__name__)
 
 Sink = Callable[[Frame], "int | bool | None"]
 _BACKOFF_START_S = 0.05
+NOT_OPENED = "not opened yet"
 _FPS_WINDOW_S = 2.0
 _DEGRADED_WINDOW_S = 2.0  # bad frames or a reconnect this recent mark the sensor degraded
 
@@ -142,7 +143,7 @@ class CaptureThread:
         self._stats: dict[str, _SensorStats] = {}
         self._streams: dict[str, StreamInfo] = {}
         self._state: SensorState = "lost"
-        self._message = "not opened yet"
+        self._message = NOT_OPENED
         self._reconnects = 0
         self._last_reconnect_s = -1e9
         self._opened_s: float | None = None
@@ -322,3 +323,13 @@ class CaptureThread:
                                         age if age != float("inf") else -1.0,  # -1: no frame yet
                                         st.bad_frames, msg, t_ns)
         return out
+
+
+def failed_to_open(captures: list[CaptureThread], sensor_id: str) -> bool:
+    """Whether the device of ``sensor_id`` failed an open (it is retried; a caller waiting for its
+    first frame need not wait longer), as opposed to still opening (an OAK boots for seconds)."""
+    for c in captures:
+        h = c.health().get(sensor_id)
+        if h is not None:
+            return h.state == "lost" and h.message not in ("", NOT_OPENED)
+    return False

@@ -4,7 +4,8 @@ The box stamps a command with its own millisecond counter when it reads it (``$H
 answers ``$PING``, ``$LED,<box_ms>,...`` answers ``$FLASH``) and its reply leaves later (UART,
 USB polling, firmware). So each exchange bounds ``host - box`` of its stamp from below by the
 send time (``low``) and from above by the arrival (``high``); the quickest commands bring their
-``low`` closest to the truth. The exchanges are cut into consecutive groups by box time; the
+``low`` closest to the truth. The quickest 30 % of the exchanges by round trip (a busy host
+delays some by tens of milliseconds) are cut into consecutive groups by box time; the
 second-highest ``low`` of each group (robust to a heartbeat that crossed a ping) is a point on
 the upper envelope, and a straight line through those points gives the rate (drift) and the
 offset. A stamp is its counter truncated to the millisecond, so the envelope lies up to a
@@ -50,7 +51,7 @@ class BoxClockFit:
     jitter_ns: float  # spread of the command delays (the send-side bounds below the envelope)
     rtt_p50_ns: float
     rtt_p95_ns: float
-    pings_used: int
+    pings_used: int  # the quick ones the fit rests on
 
     def host_ns(self, box_ms: int) -> int:
         b = box_ms * 1_000_000
@@ -76,7 +77,10 @@ def fit_box_clock(samples: Sequence[PingSample]) -> BoxClockFit:
     order = np.argsort(b)
     b, s, r = b[order], s[order], r[order]
     low, high = s - b, r - b  # host - box of a stamp's start lies in [low - 1 ms, high]
-    groups = np.array_split(np.arange(len(b)), max(2, min(8, len(b) // 5)))
+    quick = np.flatnonzero(r - s <= np.percentile(r - s, 30))
+    if len(quick) < MIN_PINGS:
+        quick = np.arange(len(b))
+    groups = np.array_split(quick, max(2, min(8, len(quick) // 5)))
     env_b = np.array([b[g].mean() for g in groups])
     env = np.array([np.sort(low[g])[-2] if len(g) > 2 else low[g].max() for g in groups])
     b_mid = float(env_b.mean())
@@ -88,4 +92,4 @@ def fit_box_clock(samples: Sequence[PingSample]) -> BoxClockFit:
     offset = float(icpt) - 0.5e6 + min(0.0, float(np.min(high - line)) + 1.0e6)
     below = low - line
     return BoxClockFit(offset, float(slope) * 1e6, b_mid, float(np.std(below[below <= 0])),
-                       float(np.percentile(rtt, 50)), float(np.percentile(rtt, 95)), len(b))
+                       float(np.percentile(rtt, 50)), float(np.percentile(rtt, 95)), len(quick))

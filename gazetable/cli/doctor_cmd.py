@@ -26,7 +26,7 @@ from gazetable.cli.compose import WiringError, build_devices, device_serials, ev
 from gazetable.core.models import ModelError, model_path, verify_model
 from gazetable.core.rig import Rig, RigError
 from gazetable.core.types import Frame
-from gazetable.drivers.capture import CaptureThread
+from gazetable.drivers.capture import CaptureThread, failed_to_open
 from gazetable.service.config import Config, ConfigError, load_config
 from gazetable.service.doctor import checks
 from gazetable.service.doctor.report import Report, Row, failed, warned
@@ -38,7 +38,7 @@ console = Console(soft_wrap=True)
 
 SAMPLE_EVERY_S = 0.5  # frames kept per sensor for the image checks
 MAX_SAMPLES = 8
-FIRST_FRAME_S = 15.0  # an OAK boots in a few seconds
+FIRST_FRAME_S = 60.0  # the longest wait for a device still opening (an OAK boots for seconds, the twin builds its scene)
 
 
 class FrameProbe:
@@ -86,12 +86,6 @@ def _stats(sid: str, probe: FrameProbe, want: Expected, rig: Rig, health: dict, 
                        max(c for _, c in lumas) if lumas else None, face, face_detail, depth, depth_detail or "")
 
 
-def _failed(sid: str, captures: list[CaptureThread]) -> bool:
-    """Whether ``sid``'s device failed to open (it is retried, but the doctor need not wait for it)."""
-    h = next((c.health()[sid] for c in captures if sid in c.health()), None)
-    return h is not None and h.state == "lost" and h.message not in ("", "not opened yet")
-
-
 def run_doctor(config: Config, *, seconds: float) -> Report:
     """Every row for ``config``: its devices watched for ``seconds`` after their first frames."""
     rig = config.load_rig()
@@ -102,7 +96,7 @@ def run_doctor(config: Config, *, seconds: float) -> Report:
     captures = [CaptureThread(d, probe.sink, first_frame_s=FIRST_FRAME_S) for d in devices]
     try:
         deadline = time.monotonic() + FIRST_FRAME_S
-        while time.monotonic() < deadline and not all(probe.stamps.get(s) or _failed(s, captures) for s in ids):
+        while time.monotonic() < deadline and not all(probe.stamps.get(s) or failed_to_open(captures, s) for s in ids):
             time.sleep(0.05)
         time.sleep(seconds)
         health = {k: v for c in captures for k, v in c.health().items()}
