@@ -50,7 +50,9 @@ class SyncPlan:
 
     ``fps``: the cameras' frame rate, which sets the flash length (three and a half periods) and
     the quiet time after each flash's latest possible sighting (three periods and 0.1 s, then a
-    random part up to ``gap_extra_s`` so the onsets fall at random frame phases).
+    random part up to ``gap_extra_s`` so the onsets fall at random frame phases). ``stall_s``: a
+    device without a frame this long has stalled (only then is it reopened, and one that was is
+    reported); after the last flash, frames still on their way are awaited until none comes this long.
     """
 
     fps: float = 30.0
@@ -60,8 +62,7 @@ class SyncPlan:
     gap_extra_s: float = 0.15
     min_rise: float = 40.0
     first_frame_s: float = 60.0  # the longest wait for a device still opening
-    stall_s: float = 10.0  # a device without a frame this long has stalled (and frames still on their way
-    # after the last flash are waited for until none comes this long)
+    stall_s: float = 10.0
     seed: int = 0
 
     @property

@@ -97,8 +97,10 @@ def list_formats(node: str, *, run: Runner = run_tool) -> tuple[list[VideoFormat
     if code == 127:
         return [], "v4l2-ctl not found: formats unknown (apt install v4l-utils)"
     if code != 0:
-        return [], f"cannot list its formats ({out.strip().splitlines()[-1] if out.strip() else f'exit {code}'}): " \
-                   "unplugged, or in use by another program?"
+        said = out.strip().splitlines()[-1] if out.strip() else f"exit {code}"
+        why = "no permission (is the user in group video?)" if "ermission denied" in out else \
+            "unplugged, or in use by another program?"
+        return [], f"cannot list its formats ({said}): {why}"
     return parse_formats(out), ""
 
 
