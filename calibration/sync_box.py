@@ -41,6 +41,8 @@ class BoxLink:
         self._cv = threading.Condition()
         self._lines: list[tuple[list[str], int]] = []
         self._box = EventBox(url, on_marker=lambda _m: None, baudrate=baudrate, on_line=self._on_line)
+        self._pings = 0
+        self.echoes_tags = False  # the box answers $PING,<id> with $HB,<box_ms>,<id>
 
     def _on_line(self, fields: list[str], rx_ns: int) -> None:
         with self._cv:
@@ -59,7 +61,9 @@ class BoxLink:
     def __exit__(self, *exc: object) -> None:
         self._box.stop()
 
-    def _request(self, reply: str, kind: str, *fields: object) -> tuple[int, list[str], int]:
+    def _request(self, reply: str, kind: str, *fields: object, tag: str = "") -> tuple[int, list[str], int]:
+        """Send a command and wait for its answer: with ``tag``, the ``reply`` line echoing it (a box
+        that echoes no tags: the first ``reply`` line, which a heartbeat crossing the ping can be)."""
         with self._cv:
             start = len(self._lines)
         sent_ns = time.monotonic_ns()
@@ -70,7 +74,8 @@ class BoxLink:
         with self._cv:
             while True:
                 for got, rx_ns in self._lines[start:]:
-                    if got[0] == reply and rx_ns >= sent_ns:
+                    if self._answers(got, rx_ns, reply=reply, sent_ns=sent_ns, tag=tag):
+                        self.echoes_tags |= bool(tag) and len(got) > 2
                         del self._lines[:]
                         return sent_ns, got, rx_ns
                 left = deadline - time.monotonic()
@@ -81,8 +86,19 @@ class BoxLink:
                              "must answer $PING with $HB and $FLASH with $LED")
                 self._cv.wait(left)
 
+    def _answers(self, got: list[str], rx_ns: int, *, reply: str, sent_ns: int, tag: str) -> bool:
+        if got[0] != reply or rx_ns < sent_ns:
+            return False
+        if not tag:
+            return True
+        if len(got) > 2:  # tagged: ours, or a late answer to an earlier ping
+            return got[-1] == tag
+        return not self.echoes_tags  # untagged: a heartbeat, or the answer of a box that echoes no tags
+
     def ping(self) -> PingSample:
-        sent_ns, fields, rx_ns = self._request("HB", "PING")
+        self._pings += 1
+        tag = str(self._pings)
+        sent_ns, fields, rx_ns = self._request("HB", "PING", tag, tag=tag)
         return PingSample(sent_ns, rx_ns, _int(fields, 1, self.url))
 
     def flash(self, duration_ms: int) -> FlashReply:

@@ -3,8 +3,8 @@
 Protocol (ASCII lines, NMEA style; README "Serial event box"): ``$<TYPE>,<f1>,...*<CS>\\n``
 where CS is the XOR of every byte between ``$`` and ``*`` as two hex digits. Box -> host:
 ``$BTN,<button>,<box_ms>`` (a press), ``$LED,<box_ms>,<dur_ms>`` (the LED went on),
-``$HB,<box_ms>`` (heartbeat, once a second). Host -> box: ``$FLASH,<dur_ms>`` (flash now),
-``$PING``. ``box_ms`` is the box's own millisecond counter; it is mapped to host time with
+``$HB,<box_ms>[,<id>]`` (heartbeat, once a second, or the answer to a ping). Host -> box:
+``$FLASH,<dur_ms>`` (flash now), ``$PING[,<id>]`` (a box may echo the id in its ``$HB``). ``box_ms`` is the box's own millisecond counter; it is mapped to host time with
 the smallest seen (arrival - box time), because transport only ever adds delay.
 """
 

@@ -5,8 +5,9 @@ returns their frames (truth filled). ``realtime=True`` paces reads to the scenar
 host clock (a slow renderer then skips scene time rather than falling behind, unless
 ``skip_late=False``: then every instant is rendered in order, stamped with its capture time and
 delivered late, like a camera whose frames queue up); ``realtime=False`` renders every frame as
-fast as possible. :meth:`TwinDevice.flash` lights the event box's LED in the scene now (the
-emulated box, ``drivers/twin/eventbox.py``). The GL context belongs to the thread that reads, so
+fast as possible. With a flash board attached (:meth:`TwinDevice.follow_flashes`), the event
+box's LED lights as the emulated box (``drivers/twin/eventbox.py``) commands, at the host times
+it wrote there. The GL context belongs to the thread that reads, so
 it is (re)created on first read in a new thread.
 """
 
@@ -21,6 +22,7 @@ from gazetable.core.rig import Rig
 from gazetable.core.types import Cue, Frame
 from gazetable.drivers.base import Device, DeviceError, StreamInfo
 from gazetable.drivers.session_format import EndOfStream
+from gazetable.drivers.twin.eventbox import FlashBoard
 from gazetable.drivers.twin.scenario import Scenario, ScenarioError, load_scenario
 from gazetable.drivers.twin.world import TwinWorld
 
@@ -52,7 +54,8 @@ class TwinDevice(Device):
         self._t0_ns = 0
         self._lock = threading.Lock()
         self._pending_cues: list[Cue] = []
-        self._pending_flashes: list[tuple[int, int]] = []  # (host on ns, duration ns)
+        self._flash_board: FlashBoard | None = None
+        self._flashes_seen = 0
 
     def _make_world(self) -> None:
         if self._world is not None:
@@ -87,16 +90,10 @@ class TwinDevice(Device):
         with self._lock:
             self._pending_cues.append(cue)
 
-    def flash(self, duration_ns: int) -> int:
-        """Light the LED from now for ``duration_ns``; returns the host time it went on.
-
-        The time is taken under the lock a read takes before rendering, so an instant rendered
-        after it has the LED on and one rendered before has it off (as the box's own stamp says).
-        """
-        with self._lock:
-            on_ns = time.monotonic_ns()
-            self._pending_flashes.append((on_ns, int(duration_ns)))
-        return on_ns
+    def follow_flashes(self, board: FlashBoard) -> None:
+        """Light the LED for every flash the emulated box writes on ``board`` (read before each render;
+        the box writes a flash before it begins, so no instant rendered after its onset misses it)."""
+        self._flash_board, self._flashes_seen = board, board.count()
 
     def read(self, timeout_s: float = 1.0) -> list[Frame]:
         if self._world is None:
@@ -121,8 +118,8 @@ class TwinDevice(Device):
                 time.sleep((due - now) / 1e9)
             elif self.skip_late:  # behind: skip to the current instant instead of queueing up lag
                 self._seq = max(self._seq, int((now - self._t0_ns) // period_ns))
-        with self._lock:
-            flashes, self._pending_flashes = self._pending_flashes, []
+        flashes = self._flash_board.since(self._flashes_seen) if self._flash_board is not None else []
+        self._flashes_seen += len(flashes)
         for on_ns, dur_ns in flashes:
             t_on = self.scene_time_s(on_ns)
             if self.loop:

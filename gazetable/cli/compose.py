@@ -9,11 +9,14 @@ clear message naming the device rather than an import error at start-up.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import importlib
 import importlib.util
 import logging
 import shutil
+import signal
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Sequence
@@ -110,32 +113,46 @@ def device_serials(config: Config) -> dict[str, str]:
     return out
 
 
+def _die_with_parent() -> None:
+    """In a child before exec: SIGTERM it when this process dies, however (Linux prctl)."""
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def eventbox_url(config: Config, devices: Sequence[Device], stack: contextlib.ExitStack) -> str:
     """The serial URL of the configured event box; for ``twin``, the host end of a socat pty pair
-    whose other end the twin's emulated box serves (stopped with ``stack``)."""
+    whose other end the twin's emulated box (a process of its own) serves, lighting the twin
+    devices' LED (stopped with ``stack``)."""
     assert config.eventbox is not None
     if config.eventbox.url != TWIN_EVENTBOX:
         return config.eventbox.url
-    box_cls = _driver("gazetable.drivers.twin.eventbox", "TwinEventBox", "eventbox (twin)")
+    board_cls = _driver("gazetable.drivers.twin.eventbox", "FlashBoard", "eventbox (twin)")
     twin_cls = _driver(TWIN_MODULE, "TwinDevice", "eventbox (twin)")
-    twins = [getattr(d, "twin", d) for d in devices]
-    twins = [d for d in twins if isinstance(d, twin_cls)]
+    twins = [d for d in (getattr(d, "twin", d) for d in devices) if isinstance(d, twin_cls)]
     socat = shutil.which("socat")
     if not twins or socat is None:
         raise WiringError("eventbox.url = 'twin' needs a twin device and socat (deploy/apt-packages.txt)")
     folder = Path(tempfile.mkdtemp(prefix="gazetable-eventbox-"))
     stack.callback(shutil.rmtree, folder, ignore_errors=True)
     host, box = folder / "host", folder / "box"
-    proc = subprocess.Popen([socat, f"pty,raw,echo=0,link={host}", f"pty,raw,echo=0,link={box}"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    stack.callback(lambda: (proc.terminate(), proc.wait(5)))
+    procs = [subprocess.Popen([socat, f"pty,raw,echo=0,link={host}", f"pty,raw,echo=0,link={box}"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)]
+    stack.callback(lambda: [(p.terminate(), p.wait(5)) for p in reversed(procs)])
     deadline = time.monotonic() + 5.0
     while not (host.exists() and box.exists()):
-        if proc.poll() is not None or time.monotonic() > deadline:
+        if procs[0].poll() is not None or time.monotonic() > deadline:
             raise WiringError("eventbox (twin): socat did not create its pty pair")
         time.sleep(0.01)
+    board = board_cls(folder / "flashes", create=True)
+    stack.callback(board.close)
+    for twin in twins:
+        twin.follow_flashes(board)
     seed = next((d.seed for d in config.devices if d.kind == "twin"), 0)
-    stack.callback(box_cls(str(box), twins=twins, seed=seed).start().stop)
+    procs.append(subprocess.Popen([sys.executable, "-m", "gazetable.drivers.twin.eventbox", "--port", str(box),
+                                   "--board", str(board.path), "--seed", str(seed)], stdout=subprocess.PIPE, text=True,
+                                  preexec_fn=_die_with_parent))
+    ready = procs[-1].stdout.readline() if procs[-1].stdout is not None else ""  # its imports take a moment
+    if ready.strip() != "twin event box ready":
+        raise WiringError(f"eventbox (twin): the emulated box did not start (exit {procs[-1].poll()})")
     return str(host)
 
 
