@@ -112,9 +112,10 @@ def locate_led(frames: Sequence[Frame], flashes: Sequence[Marker], *, downscale:
                max_lag_ns: int = 500_000_000, box_px: int = 48) -> tuple[int, int, int, int]:
     """Where the LED is in one camera's frames: an ROI (x, y, w, h) in full-resolution pixels.
 
-    Frames stamped within a flash's window (onset to end + ``max_lag_ns``) are averaged against
-    the others; the LED is the spot that is brighter inside, while moving people average out.
-    Needs frames of a few flashes (the sync step records them before measuring).
+    Per flash, each pixel's brightest value in the flash's window (onset to end + ``max_lag_ns``)
+    minus its mean over the gap before the flash; the LED is the spot that rose in every flash
+    (where the smallest rise over the flashes is largest), while a moving person brightens a spot
+    in some flashes and not in others. Needs frames of a few flashes and of the gaps before them.
     """
     marks = sorted((m for m in flashes if m.kind == "sync_flash"), key=lambda m: m.t_ns)
     if not frames or not marks:
@@ -123,25 +124,27 @@ def locate_led(frames: Sequence[Frame], flashes: Sequence[Marker], *, downscale:
     on = np.array([m.t_ns for m in marks], np.int64)
     end = on + np.array([flash_duration_ns(m) for m in marks], np.int64) + max_lag_ns
     end = np.minimum(end, np.append(on[1:], np.iinfo(np.int64).max))  # windows must not overlap
-    t = np.array([f.t_ns for f in frames], np.int64)
-    k = np.clip(np.searchsorted(on, t, side="right") - 1, 0, None)
-    inside = (t >= on[k]) & (t <= end[k])
-    if inside.all() or not inside.any():
-        raise ValueError(f"locate_led: sensor {sensor} frames do not span flashes and gaps")
-    acc_in = acc_out = None
-    for f, is_in in zip(frames, inside):  # per frame; the image maths is vectorised
+    peak: dict[int, np.ndarray] = {}
+    base: dict[int, list] = {}  # flash -> [sum, count] of the gap before it
+    for f in frames:  # per frame; the image maths is vectorised
+        k = int(np.searchsorted(on, f.t_ns, side="right")) - 1
         g = _gray_small(f.image, downscale)
-        if is_in:
-            acc_in = g if acc_in is None else acc_in + g
-        else:
-            acc_out = g if acc_out is None else acc_out + g
-    assert acc_in is not None and acc_out is not None
-    diff = acc_in / inside.sum() - acc_out / (~inside).sum()
-    y, x = np.unravel_index(int(np.argmax(diff)), diff.shape)
+        if k >= 0 and f.t_ns <= end[k]:
+            peak[k] = g if k not in peak else np.maximum(peak[k], g)
+        elif k + 1 < len(on):  # in the gap before flash k + 1
+            acc = base.setdefault(k + 1, [np.zeros_like(g), 0])
+            acc[0] += g
+            acc[1] += 1
+    rises = [peak[k] - base[k][0] / base[k][1] for k in sorted(peak) if k in base]
+    if not rises:
+        raise ValueError(f"locate_led: sensor {sensor} frames do not span flashes and the gaps before them")
+    rise = np.min(rises, axis=0)
+    y, x = np.unravel_index(int(np.argmax(rise)), rise.shape)
     h_img, w_img = frames[0].image.shape[:2]
     cx, cy = int(x * downscale + downscale // 2), int(y * downscale + downscale // 2)
     x0, y0 = max(0, cx - box_px // 2), max(0, cy - box_px // 2)
-    logger.info("sync flash: sensor %s LED near (%s, %s) px", sensor, cx, cy)
+    logger.info("sync flash: sensor %s LED near (%s, %s) px (rose %.0f in each of %d flashes)", sensor, cx, cy,
+                float(rise[y, x]), len(rises))
     return (x0, y0, min(box_px, w_img - x0), min(box_px, h_img - y0))
 
 

@@ -21,7 +21,9 @@ import pytest
 
 from gazetable.core.rig import default_rig, load_rig, save_rig
 
-pytestmark = pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (deploy/apt-packages.txt)")
+# the twin renders live: on a starved machine the measurement takes minutes, not the default 300 s
+pytestmark = [pytest.mark.skipif(shutil.which("socat") is None, reason="socat not installed (deploy/apt-packages.txt)"),
+              pytest.mark.timeout(900)]
 
 SEED = 5
 FPS = 30.0
