@@ -73,7 +73,7 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
     Returns:
         The app; its login gate (pure ASGI middleware) covers HTTP and WebSocket routes alike.
     """
-    from gazetable.web import admin, proxy, routes  # late: they import models from here
+    from gazetable.web import admin, doctor_routes, proxy, routes  # late: they import models from here
 
     sessions = sessions or SessionManager(login_key=users.login_key)
     limits = limits or LoginLimits()
@@ -210,6 +210,7 @@ def create_app(*, store: Any, state_provider: StateProvider, upstream: Upstream 
 
     app.include_router(routes.router)
     app.include_router(admin.router)
+    app.include_router(doctor_routes.router)
     dropped, refused_ws = proxy.dropped_messages(), RefusalLog("web")
     # Every refusal count by where it happened (the admin's GET /admin/security reads them).
     app.state.refusal_logs = {log.what: log for log in (refused_ws, dropped, limits.refused)}

@@ -9,6 +9,7 @@ the daemon's pipeline. Bound to 127.0.0.1 unless the config says otherwise.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import sys
 import threading
@@ -234,8 +235,7 @@ def _with_dashboard(controls: Controls, dash: "Dashboard") -> Controls:
         if stop is not None:
             stop(sid)
 
-    return Controls(on_session_start=on_start, on_session_stop=on_stop, on_marker=controls.on_marker,
-                    on_object_label=controls.on_object_label)
+    return dataclasses.replace(controls, on_session_start=on_start, on_session_stop=on_stop)
 
 
 def serving_options(web: Any) -> tuple[dict[str, Any], bool, str]:
