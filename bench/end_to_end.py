@@ -63,10 +63,12 @@ def load_bench_rig(rig_path: str | None) -> Any:
 
 def pre_rendered(scenario: str, *, rig: Any, seed: int, seconds: float) -> Path:
     """The cached twin render (rendered once per scenario/rig/seed/length)."""
+    from gazetable.core.progress import Progress
     from gazetable.drivers.twin.session import cached_session
 
     t0 = time.monotonic()
-    path = cached_session(scenario, rig=rig, seed=seed, seconds=seconds, fps=FPS)
+    with Progress(f"rendering twin scenario {scenario} (cached for later runs)", log=logger) as bar:
+        path = cached_session(scenario, rig=rig, seed=seed, seconds=seconds, fps=FPS, progress=bar.update)
     from gazetable.drivers.replay import ReplayDevice
 
     dev = ReplayDevice(path, realtime=False, depth_cache=True)  # builds the raw depth caches once

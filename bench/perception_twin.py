@@ -38,19 +38,23 @@ def cache_dir() -> Path:
 def ensure_session(scenario: str, *, rig: Rig, seed: int, fps: float, seconds: float | None,
                    root: Path | None = None, sensors: tuple[str, ...] = SENSORS) -> Path:
     """The session folder of this render, rendering it (without id buffers) when not cached."""
+    from gazetable.core.progress import Progress
     from gazetable.drivers.twin.session import render_session
 
     name = f"{Path(scenario).stem}_s{seed}_f{fps:g}_d{seconds if seconds is not None else 'all'}_{len(sensors)}"
     out = (root or cache_dir()) / name
     if (out / "manifest.json").is_file() and (out / ".complete").is_file():
         return out
-    if out.exists():
-        shutil.rmtree(out)  # a half-written render from an interrupted run
+    tmp = out.with_name(f".{out.name}.partial")  # rendered beside, renamed: never half-written
+    shutil.rmtree(tmp, ignore_errors=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    render_session(scenario, out, rig=rig, seed=seed, fps=fps, seconds=seconds, with_ids=False,
-                   sensor_ids=list(sensors))
-    (out / ".complete").write_text("ok\n")
+    with Progress(f"rendering twin cache {name}", log=logger) as bar:
+        render_session(scenario, tmp, rig=rig, seed=seed, fps=fps, seconds=seconds, with_ids=False,
+                       sensor_ids=list(sensors), progress=bar.update)
+    (tmp / ".complete").write_text("ok\n")
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
     logger.info("rendered %s in %.1f s", out, time.perf_counter() - t0)
     return out
 

@@ -17,7 +17,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from gazetable.drivers.dream import (JOINTS, DreamError, build_dream, dream_arra
 logger = logging.getLogger(__name__)
 
 FORMAT = "gazetable.gaze_session/1"
+PROGRESS_EVERY = 100  # rows between progress calls
 _META_KEYS = ("date", "ados", "condition", "task", "participant")
 
 
@@ -72,11 +73,13 @@ def _skel_json(skel: dict[str, np.ndarray]) -> dict[str, Any]:
 
 
 def import_dream(file: str | Path, out_dir: str | Path, *, T_table_dream: Pose | None = None,
-                 schema_path: str | Path | None = None) -> Path:
+                 schema_path: str | Path | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> Path:
     """Turn a DREAM file into a gaze session folder; returns the folder.
 
     With ``schema_path`` the file is validated first (format checking on, a tz-less date
-    accepted); schema errors are refused with the file named.
+    accepted); schema errors are refused with the file named. ``progress(done, total)`` is
+    called as the rays are written.
     """
     src = Path(file)
     doc = load_dream(src)
@@ -92,8 +95,10 @@ def import_dream(file: str | Path, out_dir: str | Path, *, T_table_dream: Pose |
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     with (out / "gaze.jsonl").open("w", encoding="utf-8") as f:
-        for r in rays:
+        for i, r in enumerate(rays, 1):
             f.write(json.dumps(r.to_dict(), separators=(",", ":")) + "\n")
+            if progress is not None and (i % PROGRESS_EVERY == 0 or i == len(rays)):
+                progress(i, len(rays))
     skel = {j: table[j] for j in JOINTS}
     (out / "skeleton.json").write_text(json.dumps(_skel_json(skel)), encoding="utf-8")
     manifest = {
@@ -165,13 +170,16 @@ def export_dream(rays: Sequence[GazeRay], out: str | Path, *, T_table_dream: Pos
 
 CSV_COLUMNS = ("frame", "t_s", "origin_x_mm", "origin_y_mm", "origin_z_mm", "dir_x", "dir_y",
                "dir_z", "head_dir_x", "head_dir_y", "head_dir_z", "confidence", "sensor_id",
-               "source", "map_target", "map_probability")
+               "source", "map_target", "map_label", "map_probability")
 
 
 def export_csv(rays: Sequence[GazeRay], out: str | Path, *,
-               attention: Sequence[AttentionEstimate] = ()) -> Path:
-    """One row per gaze sample (table frame, mm); the attention MAP target where one has the
-    same time stamp. Empty cells for missing values."""
+               attention: Sequence[AttentionEstimate] = (), labels: Mapping[str, str] | None = None,
+               progress: Callable[[int, int], None] | None = None) -> Path:
+    """One row per gaze sample (table frame, mm); the attention MAP target (and its label, from
+    ``labels``) where one has the same time stamp. Empty cells for missing values.
+    ``progress(done, total)`` is called as rows are written."""
+    labels = labels or {}
     att = {a.t_ns: a for a in attention}
     t0 = rays[0].t_ns if rays else 0
     path = Path(out)
@@ -184,5 +192,8 @@ def export_csv(rays: Sequence[GazeRay], out: str | Path, *,
             w.writerow([i, f"{(r.t_ns - t0) / 1e9:.6f}",
                         *["" if v is None or not np.isfinite(v) else f"{v:.6g}" for v in vals],
                         f"{r.confidence:.4g}", r.sensor_id, r.source,
-                        a.map_target if a else "", f"{a.map_probability:.4g}" if a else ""])
+                        a.map_target if a else "", labels.get(a.map_target, a.map_target) if a else "",
+                        f"{a.map_probability:.4g}" if a else ""])
+            if progress is not None and ((i + 1) % PROGRESS_EVERY == 0 or i + 1 == len(rays)):
+                progress(i + 1, len(rays))
     return path

@@ -123,6 +123,12 @@ class FaultDevice(Device):
     def streams(self) -> list[StreamInfo]:
         return self.inner.streams() if self.inner is not None else list(self._streams)
 
+    def inject(self, kind: FaultKind, *, duration_s: float = 0.0, count: int = 1) -> None:
+        """Misbehave from the next frame on (any thread): a fault on demand, not on schedule."""
+        fault = Fault(kind, self._n, duration_s=duration_s, count=count)
+        # stable sort: it lands after every fault due by now, so the fired ones keep their indexes
+        self.faults = sorted([*self.faults, fault], key=lambda f: f.at_frame)  # one assignment: atomic
+
     def _fire(self) -> None:
         for idx, f in enumerate(self.faults):
             if f.at_frame > self._n:

@@ -68,7 +68,7 @@ def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | N
     Returns:
         The app; its login gate (pure ASGI middleware) covers HTTP and WebSocket routes alike.
     """
-    from gazetable.web import proxy, routes  # late: they import models from here
+    from gazetable.web import pages, proxy, routes  # late: they import models from here
 
     sessions = sessions or SessionManager()
     # docs_url/redoc_url off: FastAPI's pages load from a CDN; apidocs serves them locally.
@@ -178,6 +178,7 @@ def create_app(*, store: Any, state_provider: StateProvider, viser_port: int | N
         return RedirectResponse("/dashboard/", status_code=303)
 
     app.include_router(routes.router)
+    app.include_router(pages.router)  # the therapist's pages (web/pages/)
     if viser_port is not None:
         proxy.mount_dashboard(app, viser_port=viser_port)
     app.add_middleware(AuthGate, sessions=sessions)

@@ -108,6 +108,20 @@ class ObjectOut(_Strict):
     kind: str = "object"
 
 
+class CorrectionIn(_Strict):
+    kind: Literal["wrong", "was"] = Field(description="'wrong': the decision was wrong; 'was': the child "
+                                          "looked at ``target``.")
+    target: str | None = Field(default=None, max_length=64, description="With 'was': the target id.")
+    t_s: float | None = Field(default=None, ge=0, le=86400,
+                              description="Seconds into the session (from its first stored row); now when omitted "
+                              "(a running session only).")
+    note: str = Field(default="", max_length=500)
+
+
+class NoteIn(_Strict):
+    text: str = Field(min_length=1, max_length=2000, description="Free text about the session; no names.")
+
+
 class CalibrationStatus(_Strict):
     rig_name: str
     rig_date: str
@@ -136,3 +150,6 @@ class Controls:
     on_session_stop: Callable[[int], None] | None = None
     on_marker: Callable[[Marker], None] | None = None
     on_object_label: Callable[[str, str], None] | None = None
+    # a stored correction (its row) and, when it names a table object, its Confirmation
+    # (web/corrections.py) for the child's learned prior
+    on_correction: Callable[[dict[str, Any], Any], None] | None = None

@@ -1,8 +1,10 @@
 """The session report: one self-contained HTML page with SVG plots embedded (matplotlib, Agg).
 
-Sections: gaze-target timeline, dwell per object, eye contact (count, total time), joint
-attention (success and latency per cue), data quality (share of frames tracked per camera).
-No external files or scripts, so it can be mailed or archived as it is.
+Sections: the attention indices, gaze-target timeline, dwell per object, eye contact (count,
+total time), joint attention (success and latency per cue), the therapist's corrections and
+notes, data quality (share of frames tracked per camera) and the calibration the session ran
+with. Target colours are the colour-blind-safe palette of :mod:`gazetable.web.palette`. No
+external files or scripts, so it can be mailed or archived as it is.
 """
 
 from __future__ import annotations
@@ -18,6 +20,8 @@ matplotlib.use("Agg")  # headless; must precede pyplot
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from gazetable.web.indices import Indices, fmt, session_indices  # noqa: E402
+from gazetable.web.palette import FIXED, OKABE_ITO, target_colours  # noqa: E402
 from gazetable.web.sessiondata import MAX_FRAME_GAP_S, SessionData  # noqa: E402
 
 logger = logging.getLogger(__name__)
@@ -40,6 +44,7 @@ def _timeline(data: SessionData) -> str:
         return '<p class="note">No attention decisions stored.</p>'
     t = (data.att_t_ns - data.t0_ns()) / 1e9
     targets = sorted(set(data.att_target.astype(str)))
+    colours = colours_of(data)
     fig, ax = plt.subplots(figsize=(9, 0.45 * len(targets) + 1.2))
     dt = np.append(np.diff(t), 0.0)
     dt[dt > MAX_FRAME_GAP_S] = 0.0
@@ -49,7 +54,7 @@ def _timeline(data: SessionData) -> str:
         edges = np.diff(np.concatenate([[0], sel.astype(np.int8), [0]]))
         starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
         spans = [(t[s], t[e] - t[s] + dt[e]) for s, e in zip(starts, ends)]
-        ax.broken_barh(spans, (row - 0.4, 0.8), color=f"C{row % 10}")
+        ax.broken_barh(spans, (row - 0.4, 0.8), color=colours.get(target, FIXED["elsewhere"]))
     for m in data.markers:
         ax.axvline((int(m["t_ns"]) - data.t0_ns()) / 1e9, color="k", lw=0.6, ls=":")
     ax.set_yticks(range(len(targets)), [data.label(x) for x in targets])
@@ -63,8 +68,10 @@ def _dwell(data: SessionData) -> str:
     if not dwell:
         return '<p class="note">No dwell data.</p>'
     items = sorted(dwell.items(), key=lambda kv: -kv[1])
+    colours = colours_of(data)
     fig, ax = plt.subplots(figsize=(7, 0.4 * len(items) + 1.2))
-    ax.barh([data.label(k) for k, _ in items][::-1], [v for _, v in items][::-1], color="C0")
+    ax.barh([data.label(k) for k, _ in items][::-1], [v for _, v in items][::-1],
+            color=[colours.get(k, FIXED["elsewhere"]) for k, _ in items][::-1])
     ax.set_xlabel("dwell (s)")
     ax.set_title("Dwell per target")
     rows = "".join(f"<tr><td>{html.escape(data.label(k))}</td><td>{v:.1f}</td></tr>" for k, v in items)
@@ -105,10 +112,11 @@ def _joint_attention(data: SessionData) -> str:
     if finite.size:
         out += f", median latency <b>{np.median(finite):.2f} s</b>"
         fig, ax = plt.subplots(figsize=(7, 2.4))
-        ax.bar(range(len(lat)), np.nan_to_num(lat), color="C2")
+        ax.bar(range(len(lat)), np.nan_to_num(lat), color=OKABE_ITO["bluish_green"])
         missed = [i for i, s in enumerate(ok) if not s]
-        ax.scatter(missed, np.zeros(len(missed)), marker="x", s=80, color="C3", zorder=3, clip_on=False)
-        ax.set_xlabel("cue (in order; red x: not followed)")
+        ax.scatter(missed, np.zeros(len(missed)), marker="x", s=80, color=OKABE_ITO["vermillion"], zorder=3,
+                   clip_on=False)
+        ax.set_xlabel("cue (in order; x: not followed)")
         ax.set_ylabel("latency (s)")
         ax.set_title("Joint attention latency per cue")
         out += ".</p>" + _svg(fig)
@@ -124,7 +132,8 @@ def _quality(data: SessionData) -> str:
         return '<p class="note">No gaze samples stored.</p>'
     items = sorted(share.items())
     fig, ax = plt.subplots(figsize=(7, 2.6))
-    ax.bar([k for k, _ in items], [100 * v for _, v in items], color=["C7" if k == "none" else "C0" for k, _ in items])
+    ax.bar([k for k, _ in items], [100 * v for _, v in items],
+           color=[FIXED["elsewhere"] if k == "none" else OKABE_ITO["blue"] for k, _ in items])
     ax.set_ylabel("% of frames")
     ax.set_title("Which camera tracked the face")
     rows = "".join(f"<tr><td>{html.escape(k)}</td><td>{100 * v:.1f}</td></tr>" for k, v in items)
@@ -133,16 +142,100 @@ def _quality(data: SessionData) -> str:
             + f"<table><tr><th>camera</th><th>% of frames</th></tr>{rows}</table>")
 
 
+def colours_of(data: SessionData) -> dict[str, str]:
+    """The palette colour of every target of the session (the dashboard assigns them alike)."""
+    return target_colours([*data.labels, *set(data.att_target.astype(str))])
+
+
+def _indices(ix: Indices, data: SessionData) -> str:
+    if not ix.has_data:
+        return '<p class="note">No attention decisions stored: no indices.</p>'
+    share = "".join(f"<tr><td>{html.escape(g)}</td><td>{fmt(ix.share.get(g), percent=True)}</td></tr>"
+                    for g in ix.share)
+    looks = ", ".join(f"{html.escape(data.label(t))} {n}" for t, n in sorted(ix.looks.items(), key=lambda kv: -kv[1]))
+    return (f"<table><tr><th>looking at</th><th>share of time</th></tr>{share}</table>"
+            f"<p>Eye contact: <b>{ix.eye_contact_bouts}</b> bouts, {fmt(ix.eye_contact_per_min)} per minute, "
+            f"mean {fmt(ix.eye_contact_mean_s)} s. Joint attention: <b>{ix.ja_followed}/{ix.ja_cues}</b> cues "
+            f"followed ({fmt(ix.ja_success_rate, percent=True)}), mean latency {fmt(ix.ja_latency_s)} s. "
+            f"Looks per object: {looks or '-'}. Corrections by the therapist: <b>{ix.corrections}</b>.</p>")
+
+
+def corrections_rows(data: SessionData) -> list[tuple[str, str, str, str, str]]:
+    """(time into the session, by whom, what the system said, the correction, made when) per correction."""
+    t0 = data.t0_ns()
+    out = []
+    for c in data.corrections:
+        said = "wrong" if c["kind"] == "wrong" else f"was {data.label(str(c['target']))}"
+        out.append((f"{(int(c['t_ns']) - t0) / 1e9:.1f} s", str(c["user"]), data.label(str(c["system_target"])),
+                    said + (" (live)" if c.get("live") else ""), str(c["created"])))
+    return out
+
+
+def _corrections(data: SessionData) -> str:
+    rows = corrections_rows(data)
+    if not rows:
+        return '<p class="note">No corrections.</p>'
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(v)}</td>" for v in r) + "</tr>" for r in rows)
+    return ("<table><tr><th>at</th><th>by</th><th>system said</th><th>correction</th><th>made</th></tr>"
+            + body + "</table>")
+
+
+def calibration_lines(data: SessionData) -> list[str]:
+    """The calibration the session ran with, as lines of text."""
+    cal = data.calibration
+    if not cal:
+        return ["No calibration recorded with this session."]
+    lines = [f"Rig {cal.get('rig_name') or '-'} of {cal.get('rig_date') or '-'}."]
+    for sid, s in sorted((cal.get("sensors") or {}).items()):
+        rms = s.get("rms_px")
+        lines.append(f"{sid} ({s.get('role', '')}): reprojection {'-' if not rms else f'{float(rms):.2f} px'}, "
+                     f"calibrated {s.get('date') or '-'}")
+    gm = cal.get("gaze_model")
+    lines.append(f"Child's gaze model fitted {gm.get('date', '-')}." if isinstance(gm, dict)
+                 else "No gaze model fitted for this child (population model).")
+    return lines
+
+
+def _calibration(data: SessionData) -> str:
+    return "".join(f"<p>{html.escape(line)}</p>" for line in calibration_lines(data))
+
+
+def _notes(data: SessionData) -> str:
+    if not data.notes:
+        return '<p class="note">No notes.</p>'
+    return "".join(f"<p><b>{html.escape(str(n['user']))}</b> ({html.escape(str(n['created']))}): "
+                   f"{html.escape(str(n['text']))}</p>" for n in data.notes)
+
+
+def state_note(data: SessionData) -> str:
+    """A sentence on how the session ended, and whether it has data."""
+    s = data.session
+    state = str(s.get("state") or "")
+    reason = str((s.get("extra") or {}).get("stop_reason") or s.get("stop_reason") or "")
+    words = {"running": "Still running.", "finished": "Finished.",
+             "interrupted": "Interrupted: the service stopped unexpectedly; the data up to then is kept."}
+    out = words.get(state, state)
+    if reason and state != "interrupted":
+        out += f" ({reason})"
+    if data.att_t_ns.size == 0 and data.gaze_t_ns.size == 0:
+        out += " No data was stored in this session."
+    return out
+
+
 def render_report(data: SessionData) -> str:
     """The whole report as one HTML string."""
     t0 = time.perf_counter()
     s = data.session
+    ix = session_indices(data)
     head = (f"<h1>Session {data.session_id}</h1><p>Child <b>{html.escape(str(s.get('child_code') or '-'))}</b>, "
             f"started {html.escape(str(s.get('started') or '-'))}, state {html.escape(str(s.get('state') or '-'))}, "
-            f"{data.duration_s():.1f} s of data, {len(data.markers)} markers.</p>")
-    body = "".join([head, "<h2>Gaze target timeline</h2>", _timeline(data), "<h2>Dwell per object</h2>",
-                    _dwell(data), "<h2>Eye contact</h2>", _eye_contact(data), "<h2>Joint attention</h2>",
-                    _joint_attention(data), "<h2>Data quality</h2>", _quality(data)])
+            f"{data.duration_s():.1f} s of data, {len(data.markers)} markers.</p>"
+            f"<p>{html.escape(state_note(data))}</p>")
+    body = "".join([head, "<h2>Attention indices</h2>", _indices(ix, data), "<h2>Gaze target timeline</h2>",
+                    _timeline(data), "<h2>Dwell per object</h2>", _dwell(data), "<h2>Eye contact</h2>",
+                    _eye_contact(data), "<h2>Joint attention</h2>", _joint_attention(data),
+                    "<h2>Corrections</h2>", _corrections(data), "<h2>Notes</h2>", _notes(data),
+                    "<h2>Data quality</h2>", _quality(data), "<h2>Calibration</h2>", _calibration(data)])
     logger.debug("report for session %s rendered in %.2f s", data.session_id, time.perf_counter() - t0)
     return (f'<!doctype html><html><head><meta charset="utf-8"><title>gazetable session {data.session_id}</title>'
             f"<style>{_CSS}</style></head><body>{body}</body></html>")

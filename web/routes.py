@@ -16,6 +16,7 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request
 from fastapi.responses import HTMLResponse, Response
 
 from gazetable.core.types import Marker
+from gazetable.web.labels import LabelError, check_label
 from gazetable.web.models import (CalibrationStatus, ChildCreate, ChildOut, EraseRequest, EraseResponse, MarkerIn,
                                   MarkerOut, ObjectLabel, ObjectOut, SessionDetail, SessionOut, SessionStart)
 from gazetable.web.storeview import StoreView, StoreViewError
@@ -121,14 +122,18 @@ def label_object(request: Request, object_id: str, body: ObjectLabel) -> ObjectO
     if object_id not in known:
         raise HTTPException(status_code=404, detail=f"object {object_id!r} is not on the table now "
                             f"(known: {sorted(known)})")
+    try:
+        label = check_label(body.label, object_id=object_id, objects=known.values())
+    except LabelError as exc:
+        raise HTTPException(status_code=exc.status, detail=str(exc)) from None
     sid = state.get("session_id")
     if sid is not None:
-        _call(_view(request).label_object, int(sid), object_id, body.label)
+        _call(_view(request).label_object, int(sid), object_id, label)
     hook = request.app.state.controls.on_object_label
     if hook is not None:
-        hook(object_id, body.label)
+        hook(object_id, label)
     o = known[object_id]
-    return ObjectOut(object_id=object_id, label=body.label, centroid_mm=o.get("centroid_mm"),
+    return ObjectOut(object_id=object_id, label=label, centroid_mm=o.get("centroid_mm"),
                      extent_mm=o.get("extent_mm"), kind=str(o.get("kind", "object")))
 
 

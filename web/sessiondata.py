@@ -39,6 +39,9 @@ class SessionData:
     markers: list[dict[str, Any]] = field(default_factory=list)
     cues: list[dict[str, Any]] = field(default_factory=list)
     labels: dict[str, str] = field(default_factory=dict)
+    corrections: list[dict[str, Any]] = field(default_factory=list)
+    notes: list[dict[str, Any]] = field(default_factory=list)
+    calibration: dict[str, Any] = field(default_factory=dict)
 
     @property
     def session_id(self) -> int:
@@ -84,13 +87,13 @@ class SessionData:
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(["t_ns", "ox_mm", "oy_mm", "oz_mm", "dx", "dy", "dz", "confidence", "sensor_id", "source",
-                    "map_target", "map_probability"])
+                    "map_target", "map_label", "map_probability"])
         target, prob = self._attention_at(self.gaze_t_ns)
         for i in range(self.gaze_t_ns.size):  # export, not per frame: a plain loop over rows is fine
             o, d = self.gaze_origin_mm[i], self.gaze_direction[i]
             w.writerow([int(self.gaze_t_ns[i]), *(f"{x:.2f}" for x in o), *(f"{x:.5f}" for x in d),
                         f"{self.gaze_confidence[i]:.3f}", self.gaze_sensor[i], self.gaze_source[i],
-                        target[i], f"{prob[i]:.3f}"])
+                        target[i], self.label(str(target[i])) if target[i] else "", f"{prob[i]:.3f}"])
         return buf.getvalue()
 
     def to_json(self) -> str:
@@ -102,6 +105,7 @@ class SessionData:
             "attention": {"t_ns": self.att_t_ns.tolist(), "map_target": self.att_target.tolist(),
                           "map_probability": self.att_probability.tolist()},
             "episodes": self.episodes, "markers": self.markers, "cues": self.cues, "labels": self.labels,
+            "corrections": self.corrections, "notes": self.notes, "calibration": self.calibration,
         })
 
     def _attention_at(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,24 @@ def session_out(d: dict[str, Any]) -> dict[str, Any]:
             "extra": extra}
 
 
+def session_calibration(row: dict[str, Any], store: Any) -> dict[str, Any]:
+    """The calibration a session ran with: its rig (name, date, per-sensor reprojection error)
+    and the child's gaze model (date), from the session row and the child's parameters."""
+    rig = row.get("rig") if isinstance(row.get("rig"), dict) else {}
+    sensors = {sid: {"role": s.get("role", ""), "rms_px": s.get("rms_px"), "date": s.get("date", "")}
+               for sid, s in (rig.get("sensors") or {}).items() if isinstance(s, dict)}
+    out: dict[str, Any] = {"rig_name": rig.get("name", ""), "rig_date": rig.get("date", ""), "sensors": sensors,
+                           "gaze_model": None}
+    code = row.get("child_code")
+    text = store.get_child_param(code, "gaze_model") if code else None
+    if text:
+        try:
+            out["gaze_model"] = json.loads(text)
+        except json.JSONDecodeError:
+            logger.warning("child %s: stored gaze_model is not JSON; shown as missing", code)
+    return out
+
+
 class StoreView:
     """Routes' access to the store (reads on the store's reader, writes on its writer thread)."""
 
@@ -188,4 +206,11 @@ class StoreView:
         data.markers = [m.to_dict() for m in self.store.markers(session_id)]
         data.cues = [c.to_dict() for c in self.store.cues(session_id)]
         data.labels = {o.object_id: o.label for o in self.store.objects(session_id) if o.label}
+        rig = self._session_row(session_id).get("rig") or {}
+        for tid, t in (rig.get("targets") or {}).items():  # the robot and the therapist, as the rig names them
+            if isinstance(t, dict) and t.get("label"):
+                data.labels.setdefault(tid, str(t["label"]))
+        data.corrections = self.store.corrections(session_id)
+        data.notes = self.store.notes(session_id)
+        data.calibration = session_calibration(self._session_row(session_id), self.store)
         return data

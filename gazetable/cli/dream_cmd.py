@@ -8,6 +8,7 @@ from typing import Any, Optional
 
 import typer
 
+from gazetable.core.progress import Progress
 from gazetable.core.rig import RigError, default_rig, load_rig
 from gazetable.core.types import AttentionEstimate, GazeRay
 from gazetable.drivers.dream import DreamError, dream_transform
@@ -37,7 +38,8 @@ def import_dream_cmd(
     try:
         r = load_rig(rig) if rig else default_rig()
         T = dream_transform(rig=r, sensor_id=sensor, axes=axes)  # type: ignore[arg-type]
-        path = import_dream(file, out, T_table_dream=T, schema_path=schema)
+        with Progress(f"importing {file.name}", unit="rays", log=logger) as bar:
+            path = import_dream(file, out, T_table_dream=T, schema_path=schema, progress=bar.update)
     except (DreamError, RigError) as exc:
         _fail(str(exc))
     s = load_gaze_session(path)
@@ -47,7 +49,7 @@ def import_dream_cmd(
 
 
 def _from_store(session_id: int, config: Optional[Path]
-                ) -> tuple[list[GazeRay], list[AttentionEstimate], dict[str, Any]]:
+                ) -> tuple[list[GazeRay], list[AttentionEstimate], dict[str, Any], dict[str, str]]:
     from gazetable.service.config import ConfigError, load_config
     from gazetable.service.store import Store, StoreError
     from gazetable.service.store.store import DB_NAME
@@ -64,12 +66,13 @@ def _from_store(session_id: int, config: Optional[Path]
             if detail is None:
                 _fail(f"session {session_id} does not exist in {db}")
             rays, att = store.gaze_samples(session_id), store.attention(session_id)
+            labels = {o.object_id: o.label for o in store.objects(session_id) if o.label}
     except StoreError as exc:
         _fail(f"{db}: {exc}")
     assert detail is not None
     meta = {"task": "gazetable", "participant": {"id": int(session_id)},
             "date": str(detail.get("started") or ""), "condition": None}
-    return rays, att, meta
+    return rays, att, meta, labels
 
 
 def export_cmd(
@@ -92,11 +95,11 @@ def export_cmd(
             gs = load_gaze_session(folder)
         except GazeSessionError as exc:
             _fail(str(exc))
-        rays, att, meta = gs.rays, [], gs.meta
+        rays, att, meta, labels = gs.rays, [], gs.meta, {}
         skeleton, T, frame_rate = gs.skeleton, gs.T_table_source, gs.frame_rate
         name = folder.name
     elif session.isdigit():
-        rays, att, meta = _from_store(int(session), config)
+        rays, att, meta, labels = _from_store(int(session), config)
         name = f"session{session}"
     else:
         _fail(f"session {session!r}: not a session id nor a gaze session folder")
@@ -105,7 +108,8 @@ def export_cmd(
     target = out or Path(f"{name}.{'json' if fmt == 'dream' else 'csv'}")
     try:
         if fmt == "csv":
-            export_csv(rays, target, attention=att)
+            with Progress(f"exporting {session} to {target}", unit="rows", log=logger) as bar:
+                export_csv(rays, target, attention=att, labels=labels, progress=bar.update)
         else:
             export_dream(rays, target, T_table_dream=T, skeleton_table=skeleton, meta=meta,
                          frame_rate=frame_rate, version=dream_version, schema_path=schema)

@@ -89,19 +89,21 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"{out}: " + ", ".join(f"{k} {v} frames" for k, v in counts.items()))
 
     @app.command("replay")
-    def replay_cmd(session: Path = typer.Argument(..., help="A recorded session folder."),
+    def replay_cmd(session: Path = typer.Argument(..., help="A recorded session folder, or a gaze session folder."),
                    config_file: Optional[Path] = typer.Option(None, "--config", "-c", help="Config TOML (data dir, rig)."),
                    fast: bool = typer.Option(False, "--fast", help="As fast as possible, not at recorded timing."),
                    loop: bool = typer.Option(False, "--loop", help="Start again at the end."),
                    seconds: Optional[float] = typer.Option(None, "--seconds", help="Stop after this long."),
                    no_analysis: bool = typer.Option(False, "--no-analysis", help="Capture and store only."),
                    bus: bool = typer.Option(False, "--bus", help="Also publish on Zenoh (config [zenoh])."),
+                   web: bool = typer.Option(False, "--web", help="Also serve the dashboard and the pages (config [web])."),
                    log_level: str = typer.Option("INFO", "--log-level")) -> None:
-        """Run the daemon on a recorded session (results go to the store like a live session)."""
+        """Run the daemon on a recorded session, or on a gaze session from ``import-dream`` (its rays
+        drive attention and episodes); results go to the store like a live session, with a summary."""
         _setup_logging(log_level)
         if not (session / "manifest.json").is_file():
             typer.echo(f"gazetable replay: {session}: not a session folder (no manifest.json)", err=True)
             raise typer.Exit(2)
         cfg = replay_config(_load(config_file), session, realtime=not fast, loop=loop)
-        raise typer.Exit(serve(cfg, duration_s=seconds, with_bus=bus, with_analysis=not no_analysis,
+        raise typer.Exit(serve(cfg, duration_s=seconds, with_bus=bus, with_web=web, with_analysis=not no_analysis,
                                guard=process_guard()))

@@ -12,8 +12,12 @@ from typing import Any, Optional
 
 import typer
 
-from gazetable.cli.compose import WiringError, analysis_stages, make_daemon, replay_config, twin_available
+from gazetable.cli.compose import (WiringError, analysis_stages, build_devices, make_daemon, replay_config,
+                                   twin_available)
+from gazetable.cli.gaze_replay import gaze_session_config, gaze_session_paths, gaze_session_stages
+from gazetable.cli.session_hooks import correction_hook, session_summaries, stop_hook
 from gazetable.core.rig import Rig, RigError
+from gazetable.drivers.base import Device
 from gazetable.service.config import Config, ConfigError, load_config
 from gazetable.service.daemon import Daemon
 from gazetable.service.exit_guard import ExitGuard, process_guard
@@ -59,11 +63,12 @@ def dashboard_sinks(config: Config, *, store: Store, rig: Rig) -> tuple[Any, lis
 
 
 def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = None,
-              inbox: Any = None) -> WebHandle | None:
+              inbox: Any = None, summaries: Any = None) -> WebHandle | None:
     """The web hook: FastAPI (and the proxied dashboard) via ``gazetable.cli.web_cmd.start_web``.
 
     Without a dashboard the API's live state comes from :meth:`Daemon.status`. Returns ``None``
-    (and serves nothing) when the web part is not installed.
+    (and serves nothing) when the web part is not installed. A session stopped from the web
+    gets its summary written by ``summaries``; corrections reach the child's prior.
     """
     web = _web_module()
     if web is None:
@@ -71,9 +76,10 @@ def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = 
     from gazetable.web.models import Controls
 
     controls = Controls(on_session_start=lambda sid, code, _video: daemon.attach_session(sid, code),
-                        on_session_stop=daemon.detach_session,
+                        on_session_stop=stop_hook(daemon, summaries),
                         on_marker=inbox.put_marker if inbox is not None else None,
-                        on_object_label=_label_hook(daemon))
+                        on_object_label=_label_hook(daemon),
+                        on_correction=correction_hook(daemon, store, summaries))
     if dashboard is not None:  # the dashboard's own panels use the same hooks
         dashboard.controls = _merge_controls(dashboard.controls, controls)
     url, stop = web.start_web(config, store, dashboard if dashboard is not None else daemon.status, daemon.rig,
@@ -82,9 +88,17 @@ def start_web(config: Config, *, store: Store, daemon: Daemon, dashboard: Any = 
 
 
 def _label_hook(daemon: Daemon) -> Callable[[str, str], None] | None:
-    """Therapist labels reach the objects stage (which keeps them across frames)."""
-    stage = next((s for s in daemon.pipeline.stages if hasattr(s, "set_label")), None)
-    return stage.set_label if stage is not None else None
+    """Therapist labels reach every stage that names objects (the objects stage's tracker, or the
+    twin's observation stage), which keep them across frames; the next FrameSet carries them."""
+    setters = [s.set_label for s in daemon.pipeline.stages if callable(getattr(s, "set_label", None))]
+    if not setters:
+        return None
+
+    def set_label(object_id: str, label: str) -> None:
+        for setter in setters:
+            setter(object_id, label)
+        logger.info("object %s labelled %r", object_id, label)
+    return set_label
 
 
 def _merge_controls(first: Any, second: Any) -> Any:
@@ -155,7 +169,6 @@ def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = 
 def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
                        noise_scale: float) -> tuple[list[Any], list[Stage]]:
     """Twin devices wrapped in truth taps and the stages with perception bypassed (see twin_gaze)."""
-    from gazetable.cli.compose import build_devices
     from gazetable.cli.twin_gaze import TruthTap, TwinGazeStage
     from gazetable.drivers.twin.device import TwinDevice
     from gazetable.service.attention import AttentionStage, EpisodeStage
@@ -170,7 +183,8 @@ def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
 
 def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,
           with_bus: bool = False, with_analysis: bool = True, gaze: str = "perception",
-          gaze_noise: float = 1.0, guard: ExitGuard | None = None) -> int:
+          gaze_noise: float = 1.0, guard: ExitGuard | None = None,
+          wrap_device: Callable[[Device], Device] | None = None) -> int:
     """Build the daemon from ``config`` (with the bus and web sides) and run it until a signal or ``duration_s``.
 
     ``gaze="observation"`` bypasses perception on a twin device (gaze from the twin's true eyes
@@ -178,17 +192,21 @@ def serve(config: Config, *, duration_s: float | None = None, with_web: bool = F
     bus reach every twin device (``handle_cue``). Resources are opened in dependency order
     (store, bus, dashboard, daemon, web) and released in reverse; a failure while building is
     one line naming what failed, exit code 2. With ``guard`` (the console entry point's,
-    :func:`process_guard`), the process is gone within its deadline of the stop request.
+    :func:`process_guard`), the process is gone within its deadline of the stop request. A replay
+    of a gaze session (a DREAM import) runs its rays through attention and episodes
+    (:mod:`gazetable.cli.gaze_replay`). Each session that ends gets its summary written.
+    ``wrap_device`` wraps every device (fault injection in tests: ``drivers/fault.py``).
     """
     code = _serve(config, guard, duration_s=duration_s, with_web=with_web, with_bus=with_bus,
-                  with_analysis=with_analysis, gaze=gaze, gaze_noise=gaze_noise)
+                  with_analysis=with_analysis, gaze=gaze, gaze_noise=gaze_noise, wrap_device=wrap_device)
     if guard is not None:
         guard.finished(code)
     return code
 
 
 def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None, with_web: bool, with_bus: bool,
-           with_analysis: bool, gaze: str, gaze_noise: float) -> int:
+           with_analysis: bool, gaze: str, gaze_noise: float,
+           wrap_device: Callable[[Device], Device] | None) -> int:
     def during(name: str, fn: Callable[[], object]) -> Callable[[], object]:
         return guard.during(name, fn) if guard is not None else fn
 
@@ -197,21 +215,35 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             rig = config.load_rig()
             store = open_store(config.data_dir)
             stack.callback(during("store close", store.close))
+            summaries = session_summaries(store)
+            if summaries is not None:
+                stack.callback(during("session summaries", summaries.close))  # before the store closes
+                for sid in store.recovered_sessions:
+                    summaries.request(sid)
             sinks: list[Stage] = []
             before: list[Stage] = []
             inbox = None
             devices = None
             if gaze not in ("perception", "observation"):
                 raise ValueError(f"--gaze: {gaze!r} is not perception or observation")
+            gaze_session = bool(gaze_session_paths(config))
+            if gaze_session and not with_analysis:
+                raise ValueError("--no-analysis: a gaze session (DREAM import) has only gaze, which analysis reads")
+            if gaze_session:
+                config = gaze_session_config(config, rig=rig)
             if with_analysis:
                 from gazetable.service.attention import EventInbox
 
                 inbox = EventInbox()
-                if gaze == "observation":
+                if gaze_session:
+                    devices, before = gaze_session_stages(config, rig=rig, store=store, inbox=inbox)
+                elif gaze == "observation":
                     devices, before = observation_stages(config, rig=rig, store=store, inbox=inbox,
                                                          noise_scale=gaze_noise)
                 else:
                     before = analysis_stages(config, rig=rig, store=store, inbox=inbox)
+            if wrap_device is not None:
+                devices = [wrap_device(d) for d in (devices if devices is not None else build_devices(config, rig=rig))]
             holder: dict[str, Daemon] = {}
             cue_sinks: list[Callable[[Any], None]] = []
             if with_bus:
@@ -238,7 +270,8 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
                                     bus=bus if with_bus else None)
                 stack.callback(during("event box stop", box.stop))
             if with_web:
-                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox)
+                handle = start_web(config, store=store, daemon=daemon, dashboard=dashboard, inbox=inbox,
+                                   summaries=summaries)
                 if handle is not None:
                     web_stops_dashboard = True
                     stack.callback(during("web stop", handle.stop))
@@ -251,7 +284,10 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
         if guard is not None:
             guard.step("daemon stop")  # run() stops it (capture, stages, session end) first
             guard.watch(daemon.wait)
-        return daemon.run(duration_s=duration_s)
+        code = daemon.run(duration_s=duration_s)
+        if summaries is not None and daemon.session_id is not None:
+            summaries.request(daemon.session_id)  # written before the store closes (the exit stack)
+        return code
 
 
 def _load(config_file: Optional[Path]) -> Config:
@@ -308,20 +344,16 @@ def register(app: typer.Typer) -> None:
 
 
 def _cached_twin(cfg: Config, *, scenario: str, seed: int) -> Path:
-    """The pre-rendered twin session for the demo (rendered on first use, with a progress bar)."""
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
+    """The pre-rendered twin session for the demo (rendered on first use, with a progress report)."""
+    from gazetable.core.progress import Progress
     from gazetable.drivers.twin.scenario import ScenarioError
     from gazetable.drivers.twin.session import cached_session
 
     rig = cfg.load_rig()
-    with Progress(TextColumn(f"pre-rendering twin scenario [bold]{scenario}[/] (once; cached)"), BarColumn(),
-                  MofNCompleteColumn(), TimeRemainingColumn(), transient=True, console=Console(stderr=True)) as bar:
-        task = bar.add_task("render", total=None)
+    with Progress(f"pre-rendering twin scenario {scenario} (once; cached)", log=logger) as bar:
         try:
             return cached_session(scenario, rig=rig, seed=seed, cache_dir=cfg.data_dir / "twin_cache",
-                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+                                  progress=bar.update)
         except (ScenarioError, ValueError, OSError) as exc:
             typer.echo(f"gazetable demo: cannot pre-render the twin: {exc}", err=True)
             raise typer.Exit(2) from None

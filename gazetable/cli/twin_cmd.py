@@ -6,9 +6,7 @@ import logging
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
+from gazetable.core.progress import Progress
 from gazetable.core.rig import RigError, default_rig, load_rig
 from gazetable.drivers.twin.scenario import ScenarioError, load_scenario, scenario_names
 from gazetable.drivers.twin.session import cached_session, render_session
@@ -47,16 +45,10 @@ def render_cmd(
     if codec not in ("MJPG", "FFV1"):
         typer.echo(f"error: --codec {codec!r}: expected MJPG or FFV1", err=True)
         raise typer.Exit(2)
-    with Progress(TextColumn(f"[bold]{sc.name}[/] seed {seed}"), BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn(), console=Console(stderr=True)) as bar:
-        task = bar.add_task("render", total=None)
-
-        def progress(done: int, total: int) -> None:
-            bar.update(task, completed=done, total=total)
-
+    with Progress(f"rendering {sc.name} seed {seed}", log=logger) as bar:
         try:
             path = render_session(sc, out, rig=r, seed=seed, seconds=seconds, fps=fps, codec=codec, with_ids=ids,
-                                  progress=progress)
+                                  progress=bar.update)
         except (FileExistsError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
@@ -88,12 +80,9 @@ def cache_cmd(
     E.g. ``gazetable demo --replay "$(gazetable twin cache demo)"`` loops a pre-rendered demo.
     """
     r = _rig(rig)
-    with Progress(TextColumn(f"[bold]{scenario}[/] seed {seed} (cached)"), BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn(), transient=True, console=Console(stderr=True)) as bar:
-        task = bar.add_task("render", total=None)
+    with Progress(f"rendering {scenario} seed {seed} (cached)", log=logger) as bar:
         try:
-            path = cached_session(scenario, rig=r, seed=seed, seconds=seconds, fps=fps,
-                                  progress=lambda done, total: bar.update(task, completed=done, total=total))
+            path = cached_session(scenario, rig=r, seed=seed, seconds=seconds, fps=fps, progress=bar.update)
         except (ScenarioError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)

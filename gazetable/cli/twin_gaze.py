@@ -99,6 +99,8 @@ class TwinGazeStage:
         # "red_box" -> "red box": the caption and the robot's prompts name objects by label
         self._objects = [(o.object_id, o.object_id.replace("_", " "), (float(uv[i, 0]), float(uv[i, 1])))
                          for i, o in enumerate(objs)]
+        self._labels: dict[str, str] = {}  # the therapist's, by object id
+        self._last_objects: list[TableObject] = []
         self.frames_without_truth = 0
 
     def _truth(self, frameset: FrameSet) -> tuple[str, dict[str, Any]] | None:
@@ -117,8 +119,15 @@ class TwinGazeStage:
             if o is None:
                 continue
             size = np.asarray(o["size_mm"], dtype=np.float64)
-            out.append(TableObject(oid, label, vec3(o["centre_mm"]), vec3(size), uv, float(np.linalg.norm(size)), t_ns))
+            out.append(TableObject(oid, self._labels.get(oid, label), vec3(o["centre_mm"]), vec3(size), uv,
+                                   float(np.linalg.norm(size)), t_ns))
         return out
+
+    def set_label(self, object_id: str, label: str) -> None:
+        """A therapist's label, shown (and published) for that object from the next FrameSet."""
+        if not label.strip():
+            raise ValueError(f"object {object_id!r}: empty label")
+        self._labels[object_id] = label.strip()
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         t_ns = frameset.t_ref_ns
@@ -128,10 +137,13 @@ class TwinGazeStage:
             if frameset.frames and (self.frames_without_truth in (1, 100) or self.frames_without_truth % 1000 == 0):
                 logger.warning("gaze (observation): %d frameset(s) without twin truth", self.frames_without_truth)
             ctx.gaze = None
-            ctx.objects = static_targets(ctx.rig, t_ns)
+            # a FrameSet without the twin's frame (late, or unplugged): the table is as last seen,
+            # as the objects stage's tracker keeps it
+            ctx.objects = self._last_objects + static_targets(ctx.rig, t_ns)
             return
         sid, t = found
-        ctx.objects = self._table_objects(t_ns, t["objects"]) + static_targets(ctx.rig, t_ns)
+        self._last_objects = self._table_objects(t_ns, t["objects"])
+        ctx.objects = self._last_objects + static_targets(ctx.rig, t_ns)
         gaze = t["gaze"]
         if not t["present"] or gaze is None or t["blink"] >= self.blink_closed:
             ctx.gaze = None  # away or eyes shut: no usable gaze, as perception would report

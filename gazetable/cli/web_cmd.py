@@ -7,6 +7,7 @@ the daemon's pipeline. Bound to 127.0.0.1 unless the config says otherwise.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 import threading
@@ -137,8 +138,8 @@ def make_dashboard(app_config: Any, store: Any, rig: Rig, *, controls: Controls 
 
 
 def _with_dashboard(controls: Controls, dash: "Dashboard") -> Controls:
-    """Controls that also tell the dashboard when the API starts or stops a session."""
-    start, stop = controls.on_session_start, controls.on_session_stop
+    """Controls that also tell the dashboard when the API starts or stops a session or renames an object."""
+    start, stop, relabel = controls.on_session_start, controls.on_session_stop, controls.on_object_label
 
     def on_start(sid: int, code: str, allow_video: bool) -> None:
         dash.set_session(sid, code, allow_video=allow_video)
@@ -151,8 +152,12 @@ def _with_dashboard(controls: Controls, dash: "Dashboard") -> Controls:
         if stop is not None:
             stop(sid)
 
-    return Controls(on_session_start=on_start, on_session_stop=on_stop, on_marker=controls.on_marker,
-                    on_object_label=controls.on_object_label)
+    def on_label(object_id: str, label: str) -> None:
+        dash.live.relabel(object_id, label)  # the next rename checks against it at once
+        if relabel is not None:
+            relabel(object_id, label)
+
+    return dataclasses.replace(controls, on_session_start=on_start, on_session_stop=on_stop, on_object_label=on_label)
 
 
 def start_web(app_config: Any, store: Any, state: "Dashboard | Callable[[], dict[str, Any]]", rig: Rig, *,

@@ -9,6 +9,7 @@ answers "elsewhere" with low confidence and says why in ``ctx.extras["attention_
 from __future__ import annotations
 
 import logging
+import queue
 from typing import Mapping
 
 import numpy as np
@@ -22,7 +23,7 @@ from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, pos
 from gazetable.service.attention.prepared import DEFAULT_TABLE_MARGIN_MM, above_table, point_labels
 from gazetable.service.attention.prepared import boxes_key as _boxes_key
 from gazetable.service.attention.prior import PriorBook, features
-from gazetable.service.attention.table import TablePlane, segment_objects, table_points
+from gazetable.service.attention.table import Blob, TablePlane, segment_objects, table_points
 from gazetable.service.attention.tracker import ObjectTracker
 from gazetable.service.attention.visibility import attended_points
 from gazetable.service.attention.voxelmap import VoxelMap
@@ -97,11 +98,22 @@ class ObjectsStage:
                 cols = np.full((pts.shape[0], 3), 128.0)
             self.plane.update(pts)
             blobs = segment_objects(pts, cols, self.plane, table_size_mm=ctx.rig.table_size_mm)
-            objs = self.tracker.update(blobs, frameset.t_ref_ns)
+            objs = self.tracker.update(not_targets(blobs, ctx.rig), frameset.t_ref_ns)
         ctx.objects = objs + static_targets(ctx.rig, frameset.t_ref_ns)
+
+    def set_label(self, object_id: str, label: str) -> None:
+        """A therapist's label for a tracked object (the tracker keeps it for the id)."""
+        self.tracker.set_label(object_id, label)
 
     def close(self) -> None:
         pass
+
+
+def not_targets(blobs: list[Blob], rig: Rig, *, margin_mm: float = 40.0) -> list[Blob]:
+    """Blobs outside the footprints of the rig's robot and therapist (the robot's base is no toy)."""
+    feet = [(np.asarray(t.position_mm[:2], float), 0.5 * float(max(t.size_mm[:2])) + margin_mm)
+            for t in rig.targets.values() if t.kind in ("robot", "therapist")]
+    return [b for b in blobs if all(np.linalg.norm(np.asarray(b.centroid_mm[:2]) - c) > r for c, r in feet)]
 
 
 class MapStage:
@@ -303,6 +315,14 @@ class EpisodeStage:
         self._objects: Mapping[str, TableObject] = {}
         self._child: str | None = None
         self.confirmed: list[str] = []
+        # fixations a therapist confirmed (from any thread), learnt between frames on this stage's thread
+        self._told: queue.SimpleQueue[tuple[str | None, tuple[float, float], float, list]] = queue.SimpleQueue()
+
+    def learn_confirmed(self, child_code: str | None, mean_uv: tuple[float, float], size_mm: float, *,
+                        others: list[tuple[tuple[float, float], float]]) -> None:
+        """A fixation a therapist confirmed (a correction naming an object): the child's prior
+        learns it before the next frame (thread-safe; the prior is this thread's)."""
+        self._told.put((child_code, mean_uv, size_mm, list(others)))
 
     def _confirm(self, target_id: str) -> None:
         obj = self._objects.get(target_id)
@@ -316,6 +336,9 @@ class EpisodeStage:
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         self._objects = {o.object_id: o for o in ctx.objects}
         self._child = ctx.child_code
+        while not self._told.empty():
+            child, uv, size, others = self._told.get_nowait()
+            self.priors.learn(child, uv, size, others=others)
         cues, markers = self.inbox.drain()
         for c in cues:
             self.tracker.on_cue(c)

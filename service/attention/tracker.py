@@ -4,12 +4,19 @@ Association is by position and appearance (Hungarian assignment on a cost that m
 distance and UV colour distance). A track that is not seen is kept for ``keep_s`` (an occluded
 object, or one picked up and put back nearby) and marked stale meanwhile; a lost object that
 comes back with the same appearance near its old place gets its old id back.
+
+The tracker is the one source of object labels (dashboard, report, API, exports and the bus
+all show what it reports): a track's default label is the one its segmentations gave most
+often (so it does not flicker between "ball" and "box"), a therapist's label replaces it, and
+labels are unique per table: two objects with one description become "blue ball (left)" and
+"blue ball (right)" (the child's left, +y), kept while the same objects share it.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from collections import Counter
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -19,6 +26,11 @@ from gazetable.core.types import TableObject, vec3
 from gazetable.service.attention.table import Blob
 
 logger = logging.getLogger(__name__)
+
+# Top-view fill of the bounding box above which a blob is a box: a disk fills 0.785, and a small
+# cube's outline, eroded by the depth unit's edges, fills 0.86-1.0 (tests/unit/test_attention_objects.py).
+BOX_FILL = 0.85
+MAX_SIDE_GROUPS = 256  # remembered side-word assignments (groups of objects sharing a label)
 
 def colour_name(mean_uv: tuple[float, float], mean_bgr: tuple[float, float, float] | None = None) -> str:
     """A plain colour word from mean BGR (preferred) or UV chroma."""
@@ -46,7 +58,7 @@ def default_label(blob: Blob) -> str:
     big = float(np.max(blob.extent_mm))
     size = "small" if big < 80 else ("large" if big > 150 else "")
     foot = blob.extent_mm[:2]
-    if blob.fill > 0.9:
+    if blob.fill > BOX_FILL:
         shape = "box"
     elif blob.height_mm > 1.3 * float(foot.max()):
         shape = "cylinder"
@@ -64,8 +76,12 @@ class _Track:
     blob: Blob
     last_seen_ns: int
     hits: int = 1
-    label: str = ""  # the default label of ``label_blob`` (objects() runs every frame, blobs change at 5 Hz)
-    label_blob: Blob | None = None
+    label: str = ""  # the most voted default label so far (every segmentation of the track votes)
+    votes: Counter[str] = field(default_factory=Counter)
+
+    def vote(self) -> None:
+        self.votes[default_label(self.blob)] += 1
+        self.label = self.votes.most_common(1)[0][0]  # ties: the label seen first
     history_uv: list[tuple[float, float]] = field(default_factory=list)
 
 
@@ -80,6 +96,7 @@ class ObjectTracker:
         self.min_hits = min_hits
         self._tracks: dict[str, _Track] = {}
         self._labels: dict[str, str] = {}
+        self._sides: dict[tuple[str, tuple[str, ...]], dict[str, str]] = {}
         self._next = 1
 
     def set_label(self, object_id: str, label: str) -> None:
@@ -87,6 +104,10 @@ class ObjectTracker:
         if not label.strip():
             raise ValueError(f"object {object_id!r}: empty label")
         self._labels[object_id] = label.strip()
+
+    def labels(self) -> dict[str, str]:
+        """The therapist's labels by object id."""
+        return dict(self._labels)
 
     def _cost(self, blobs: list[Blob], tracks: list[_Track]) -> np.ndarray:
         bc = np.array([b.centroid_mm[:2] for b in blobs]).reshape(-1, 2)
@@ -110,12 +131,14 @@ class ObjectTracker:
                 limit = self.max_dist_mm * (1.0 + min(age_s, 10.0) / 2.0)
                 if cost[r, c] < limit:
                     tr.blob, tr.last_seen_ns, tr.hits = blobs[r], t_ns, tr.hits + 1
+                    tr.vote()
                     matched_b.add(r)
         for i, b in enumerate(blobs):
             if i not in matched_b:
                 oid = f"obj{self._next}"
                 self._next += 1
                 self._tracks[oid] = _Track(oid, b, t_ns)
+                self._tracks[oid].vote()
                 logger.debug("new object %s at %s", oid, np.round(b.centroid_mm).tolist())
         for oid in [k for k, t in self._tracks.items() if t_ns - t.last_seen_ns > self.keep_ns]:
             del self._tracks[oid]
@@ -127,9 +150,37 @@ class ObjectTracker:
             if t.hits < self.min_hits:
                 continue
             b = t.blob
-            if t.label_blob is not b:
-                t.label, t.label_blob = default_label(b), b
             out.append(TableObject(t.object_id, self._labels.get(t.object_id) or t.label,
                                    vec3(b.centroid_mm), vec3(b.extent_mm), b.mean_uv, b.size_mm,
                                    t.last_seen_ns, "object", t.last_seen_ns < t_ns))
-        return out
+        return self._unique(out)
+
+    def _unique(self, objs: list[TableObject]) -> list[TableObject]:
+        """Objects that share a label get a side word (left to right as the child sees them)."""
+        groups: dict[str, list[TableObject]] = {}
+        for o in objs:
+            groups.setdefault(o.label, []).append(o)
+        renamed: dict[str, str] = {}
+        for label, same in groups.items():
+            if len(same) < 2:
+                continue
+            key = (label, tuple(sorted(o.object_id for o in same)))
+            if key not in self._sides:  # decided once per group, so a small move never swaps the words
+                if len(self._sides) > MAX_SIDE_GROUPS:
+                    self._sides.clear()
+                order = sorted(same, key=lambda o: -o.centroid_mm[1])  # +y is the child's left
+                words = side_words(len(order))
+                self._sides[key] = {o.object_id: f"{label} ({w})" for o, w in zip(order, words)}
+            renamed.update(self._sides[key])
+        if not renamed:
+            return objs
+        return [replace(o, label=renamed[o.object_id]) if o.object_id in renamed else o for o in objs]
+
+
+def side_words(n: int) -> list[str]:
+    """Words for n objects from the child's left to right."""
+    if n == 2:
+        return ["left", "right"]
+    if n == 3:
+        return ["left", "middle", "right"]
+    return [f"{i} from left" for i in range(1, n + 1)]

@@ -13,7 +13,8 @@ from gazetable.core.types import AttentionEstimate, Cue, Episode, GazeRay, Marke
 
 logger = logging.getLogger(__name__)
 
-_PER_SESSION = ("gaze_samples", "attention", "episodes", "markers", "cues", "objects", "labels")
+_PER_SESSION = ("gaze_samples", "attention", "episodes", "markers", "cues", "objects", "labels", "corrections",
+                "notes", "summaries")
 
 
 def _dicts(rows: list[sqlite3.Row]) -> list[dict[str, Any]]:
@@ -123,6 +124,56 @@ def objects(conn: sqlite3.Connection, session_id: int) -> list[TableObject]:
             d["label"] = r["relabel"]
         out.append(TableObject.from_dict(d))
     return out
+
+
+def attention_at(conn: sqlite3.Connection, session_id: int, t_ns: int) -> str | None:
+    """The MAP target decided at ``t_ns`` (the last decision at or before it; else the first after)."""
+    row = conn.execute("SELECT map_target FROM attention WHERE session_id=? AND t_ns<=? ORDER BY t_ns DESC LIMIT 1",
+                       (session_id, t_ns)).fetchone()
+    if row is None:
+        row = conn.execute("SELECT map_target FROM attention WHERE session_id=? ORDER BY t_ns LIMIT 1",
+                           (session_id,)).fetchone()
+    return None if row is None else str(row[0])
+
+
+def time_range(conn: sqlite3.Connection, session_id: int) -> tuple[int, int] | None:
+    """First and last stored time (ns) of the session's gaze and attention rows."""
+    lo, hi = None, None
+    for table in ("gaze_samples", "attention"):
+        a, b = conn.execute(f"SELECT min(t_ns), max(t_ns) FROM {table} WHERE session_id=? AND t_ns > 0",
+                            (session_id,)).fetchone()
+        if a is not None:
+            lo, hi = (a, b) if lo is None else (min(lo, a), max(hi, b))
+    return None if lo is None else (int(lo), int(hi))
+
+
+def corrections(conn: sqlite3.Connection, session_id: int) -> list[dict[str, Any]]:
+    """A session's corrections in the order they were made."""
+    out = _dicts(conn.execute("SELECT id, session_id, t_ns, created, user, kind, system_target, target, live, note "
+                              "FROM corrections WHERE session_id=? ORDER BY id", (session_id,)).fetchall())
+    for d in out:
+        d["live"] = bool(d["live"])
+    return out
+
+
+def notes(conn: sqlite3.Connection, session_id: int) -> list[dict[str, Any]]:
+    return _dicts(conn.execute("SELECT id, created, user, text FROM notes WHERE session_id=? ORDER BY id",
+                               (session_id,)).fetchall())
+
+
+def summary(conn: sqlite3.Connection, session_id: int) -> dict[str, Any] | None:
+    """The summary written when the session stopped: created, html, pdf (bytes), indices (dict)."""
+    row = conn.execute("SELECT created, html, pdf, indices_json FROM summaries WHERE session_id=?",
+                       (session_id,)).fetchone()
+    if row is None:
+        return None
+    return {"created": row["created"], "html": row["html"], "pdf": bytes(row["pdf"]),
+            "indices": json.loads(row["indices_json"])}
+
+
+def summary_indices(conn: sqlite3.Connection) -> dict[int, dict[str, Any]]:
+    """The stored attention indices of every summarised session, by session id."""
+    return {int(r[0]): json.loads(r[1]) for r in conn.execute("SELECT session_id, indices_json FROM summaries")}
 
 
 def calibrations(conn: sqlite3.Connection) -> list[dict[str, Any]]:

@@ -130,7 +130,41 @@ CREATE TABLE cues (
 CREATE INDEX cues_by_session ON cues (session_id, t_ns);
 """
 
-MIGRATIONS: tuple[str, ...] = (_V1,)
+# Version 2: the therapist's side of a session: corrections of the system's decisions (supervised
+# autonomy; the child's prior learns from those naming an object), free-text notes, and the
+# summary written when the session stops (report HTML, PDF and the attention indices).
+_V2 = """
+CREATE TABLE corrections (
+    id INTEGER PRIMARY KEY,               -- also the order two therapists' corrections arrived in
+    session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    t_ns INTEGER NOT NULL,                -- the moment corrected, on the session's clock
+    created TEXT NOT NULL,                -- when the correction was made (wall clock)
+    user TEXT NOT NULL,
+    kind TEXT NOT NULL CHECK (kind IN ('wrong', 'was')),
+    system_target TEXT NOT NULL,          -- what the system had decided at t_ns
+    target TEXT,                          -- 'was': what the child looked at; NULL for 'wrong'
+    live INTEGER NOT NULL,                -- 1: made during the session, at the table
+    note TEXT NOT NULL DEFAULT ''
+);
+CREATE INDEX corrections_by_session ON corrections (session_id, id);
+CREATE TABLE notes (
+    id INTEGER PRIMARY KEY,
+    session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    created TEXT NOT NULL,
+    user TEXT NOT NULL,
+    text TEXT NOT NULL
+);
+CREATE INDEX notes_by_session ON notes (session_id, id);
+CREATE TABLE summaries (
+    session_id INTEGER PRIMARY KEY REFERENCES sessions(id) ON DELETE CASCADE,
+    created TEXT NOT NULL,
+    html TEXT NOT NULL,
+    pdf BLOB NOT NULL,
+    indices_json TEXT NOT NULL
+);
+"""
+
+MIGRATIONS: tuple[str, ...] = (_V1, _V2)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 

@@ -242,6 +242,30 @@ class Store:
             return int(cur.lastrowid)
         return self.writer.call(op)
 
+    def add_correction(self, session_id: int, *, t_ns: int, user: str, kind: Literal["wrong", "was"],
+                       system_target: str, target: str | None = None, live: bool = False, note: str = "") -> int:
+        """A therapist's correction of the decision at ``t_ns``; returns its id (ids keep the order
+        in which corrections arrived, also from two therapists at once)."""
+        def op(conn: sqlite3.Connection) -> int:
+            cur = conn.execute("INSERT INTO corrections (session_id, t_ns, created, user, kind, system_target, target,"
+                               " live, note) VALUES (?,?,?,?,?,?,?,?,?)",
+                               (session_id, int(t_ns), _now_iso(), user, kind, system_target, target, int(live), note))
+            return int(cur.lastrowid)
+        return self.writer.call(op)
+
+    def add_note(self, session_id: int, *, user: str, text: str) -> int:
+        def op(conn: sqlite3.Connection) -> int:
+            cur = conn.execute("INSERT INTO notes (session_id, created, user, text) VALUES (?,?,?,?)",
+                               (session_id, _now_iso(), user, text))
+            return int(cur.lastrowid)
+        return self.writer.call(op)
+
+    def put_summary(self, session_id: int, *, html: str, pdf: bytes, indices: dict[str, Any]) -> None:
+        """The session's summary (replacing an earlier one, e.g. after a later correction)."""
+        self.writer.call(lambda conn: conn.execute(
+            "INSERT OR REPLACE INTO summaries VALUES (?,?,?,?,?)",
+            (session_id, _now_iso(), html, sqlite3.Binary(pdf), json.dumps(indices))))
+
     def erase_child(self, code: str) -> dict[str, int]:
         """Remove a child and every row of theirs; returns rows removed per table."""
         return self.writer.call(lambda conn: queries.erase_child(conn, code))
@@ -286,6 +310,24 @@ class Store:
 
     def calibrations(self) -> list[dict[str, Any]]:
         return self._read(queries.calibrations)
+
+    def corrections(self, session_id: int) -> list[dict[str, Any]]:
+        return self._read(queries.corrections, session_id)
+
+    def attention_at(self, session_id: int, t_ns: int) -> str | None:
+        return self._read(queries.attention_at, session_id, t_ns)
+
+    def time_range(self, session_id: int) -> tuple[int, int] | None:
+        return self._read(queries.time_range, session_id)
+
+    def notes(self, session_id: int) -> list[dict[str, Any]]:
+        return self._read(queries.notes, session_id)
+
+    def summary(self, session_id: int) -> dict[str, Any] | None:
+        return self._read(queries.summary, session_id)
+
+    def summary_indices(self) -> dict[int, dict[str, Any]]:
+        return self._read(queries.summary_indices)
 
     def count(self, table: str, session_id: int) -> int:
         return self._read(queries.count, table, session_id)

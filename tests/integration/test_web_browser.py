@@ -8,16 +8,10 @@ and the screenshot must be that green at the projected pixel, and not green far 
 from __future__ import annotations
 
 import asyncio
-import base64
 import json
-import os
 import re
-import shutil
-import subprocess
-import tempfile
 import time
 import types
-import urllib.request
 
 import cv2
 import numpy as np
@@ -31,15 +25,10 @@ from gazetable.core.types import AttentionEstimate, FrameSet, GazeRay, SensorHea
 from gazetable.service.stage import FrameContext
 from gazetable.service.store import open_store
 from gazetable.web.dashboard import Dashboard, DashboardStage
-from gazetable.web.dashboard.scene import TARGET_RGB
+from gazetable.web.palette import rgb
+from tests.integration.chromium import CDP, close, launch, needs_chromium
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 W, H = 800, 600
-_TMPDIRS: dict[int, str] = {}  # chromium pid -> its TMPDIR
-FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run",
-         "--host-resolver-rules=MAP * ~NOTFOUND , EXCLUDE 127.0.0.1",
-         "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-         f"--window-size={W},{H}", "--remote-debugging-port=0"]
 
 
 def _twin_object() -> tuple[TableObject, tuple[tuple[float, float, float], tuple[float, float, float]], np.ndarray]:
@@ -60,64 +49,7 @@ def _twin_object() -> tuple[TableObject, tuple[tuple[float, float, float], tuple
 
 OBJECT, CAMERA_MM, CHECK_POINT_MM = _twin_object()
 
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="Debian chromium is not installed (apt-get install chromium)")
-
-
-class CDP:
-    """A minimal Chrome DevTools Protocol client over one page's WebSocket."""
-
-    def __init__(self, ws: websockets.ClientConnection) -> None:
-        self.ws, self.n = ws, 0
-
-    async def __call__(self, method: str, **params: object) -> dict:
-        self.n += 1
-        await self.ws.send(json.dumps({"id": self.n, "method": method, "params": params}))
-        while True:
-            msg = json.loads(await asyncio.wait_for(self.ws.recv(), 30.0))
-            if msg.get("id") == self.n:
-                if "error" in msg:
-                    raise RuntimeError(f"CDP {method}: {msg['error']}")
-                return msg["result"]
-
-    async def eval(self, expr: str) -> object:
-        return (await self(method="Runtime.evaluate", expression=expr, returnByValue=True))["result"].get("value")
-
-
-def _launch(user_dir: str) -> tuple[subprocess.Popen, str]:
-    # chromium puts its singleton socket in TMPDIR and leaves it there on SIGTERM: a directory of
-    # our own that _close removes (short: a unix socket path has ~108 bytes, pytest's tmp is longer)
-    tmp = tempfile.mkdtemp(prefix="gz-chromium-")
-    proc = subprocess.Popen([CHROMIUM, *FLAGS, f"--user-data-dir={user_dir}", "about:blank"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "TMPDIR": tmp})
-    _TMPDIRS[proc.pid] = tmp
-    deadline = time.monotonic() + 30.0
-    said: list[str] = []
-    while time.monotonic() < deadline:
-        line = proc.stderr.readline()
-        if not line and proc.poll() is not None:
-            break
-        if line.strip():
-            said.append(line.rstrip())
-        m = re.search(r"DevTools listening on ws://127\.0\.0\.1:(\d+)/", line)
-        if m:
-            tabs = json.load(urllib.request.urlopen(f"http://127.0.0.1:{m.group(1)}/json", timeout=10))
-            return proc, next(t["webSocketDebuggerUrl"] for t in tabs if t["type"] == "page")
-    _close(proc)
-    # installed but not starting is a failure (a skip here once hid a broken launch), with its words
-    pytest.fail(f"{CHROMIUM} did not open a DevTools endpoint within 30 s (exit code {proc.returncode}); its stderr: "
-                + " | ".join(ln for ln in said if "dbus" not in ln)[-1500:])
-
-
-def _close(proc: subprocess.Popen) -> None:
-    """Stop the browser and remove its TMPDIR."""
-    proc.terminate()
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    shutil.rmtree(_TMPDIRS.pop(proc.pid, ""), ignore_errors=True)
+pytestmark = needs_chromium
 
 
 def _project(cam, point_mm: np.ndarray) -> tuple[int, int]:
@@ -142,7 +74,7 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
                        gaze=GazeRay(t, (-650.0, 0.0, 300.0), (0.83, 0.11, -0.22), 0.9, "face_centre"),
                        health={"face_centre": SensorHealth("face_centre", "ok", 30.0, 0, 0, 0.01)})
     DashboardStage(dash).process(ctx.frameset, ctx)
-    proc, page_ws = _launch(str(tmp_path / "chromium-profile"))
+    proc, page_ws = launch(str(tmp_path / "chromium-profile"), width=W, height=H)
 
     async def drive() -> tuple[np.ndarray, str, object]:
         async with websockets.connect(page_ws, max_size=None) as ws:
@@ -169,8 +101,7 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
             img, prev = None, None
             for _ in range(40):
                 await asyncio.sleep(1.0)
-                shot = await cdp("Page.captureScreenshot", format="png")
-                img = cv2.imdecode(np.frombuffer(base64.b64decode(shot["data"]), np.uint8), cv2.IMREAD_COLOR)
+                img = await cdp.screenshot()
                 drawn = float(np.mean(np.any(np.abs(img.astype(int) - img[0, 0].astype(int)) > 30, axis=2))) > 0.01
                 if prev is not None and drawn and float(np.mean(np.abs(img.astype(int) - prev))) < 0.5:
                     break
@@ -182,7 +113,7 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
     try:
         img, href, cam = asyncio.run(drive())
     finally:
-        _close(proc)
+        close(proc)
         stop()
         store.close()
     cv2.imwrite(str(tmp_path / "dashboard.png"), img)
@@ -191,10 +122,20 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
     assert (cam.image_width, cam.image_height) == (W, H)
     u, v = _project(cam, CHECK_POINT_MM)
     assert 0 <= u < W and 0 <= v < H, f"object projects outside the view at {(u, v)}"
-    patch = img[v - 3:v + 4, u - 3:u + 4].reshape(-1, 3).astype(int)  # BGR
-    b, g, r = np.median(patch, axis=0)
-    # Lit, so not exactly TARGET_RGB, but clearly green: green dominates both other channels.
-    assert g > r + 50 and g > b + 40, (f"pixel {(u, v)} is BGR {(b, g, r)}, not the target green {TARGET_RGB} "
-                                       f"(camera at {cam.position}, fov {cam.fov:.3f})")
-    far = img[v + 150 if v < H - 160 else v - 150, u - 250 if u > 260 else u + 250].astype(int)
-    assert not (far[1] > far[2] + 50 and far[1] > far[0] + 40), "green far from the object: the check proves nothing"
+    patch = img[v - 3:v + 4, u - 3:u + 4].reshape(-1, 3).astype(np.uint8)  # BGR
+    want = dash.scene.colours()[OBJECT.object_id]
+    # Lit, so not exactly the palette colour, but its hue and clearly saturated.
+    assert _is_hue(np.median(patch, axis=0), want), (
+        f"pixel {(u, v)} is BGR {np.median(patch, axis=0)}, not the target's colour {want} "
+        f"(camera at {cam.position}, fov {cam.fov:.3f})")
+    far = img[v + 150 if v < H - 160 else v - 150, u - 250 if u > 260 else u + 250]
+    assert not _is_hue(far, want), "the target's colour far from the object: the check proves nothing"
+
+
+def _is_hue(bgr: np.ndarray, hex_colour: str, *, tol: int = 8) -> bool:
+    """Whether a pixel has the hue of ``hex_colour`` (OpenCV hue, 0-180) and is clearly coloured."""
+    r, g, b = rgb(hex_colour)
+    want = cv2.cvtColor(np.uint8([[[b, g, r]]]), cv2.COLOR_BGR2HSV)[0, 0].astype(int)
+    got = cv2.cvtColor(np.uint8([[np.clip(bgr, 0, 255)]]), cv2.COLOR_BGR2HSV)[0, 0].astype(int)
+    dh = min(abs(got[0] - want[0]), 180 - abs(got[0] - want[0]))
+    return dh <= tol and got[1] > 120

@@ -99,16 +99,17 @@ def test_newer_schema_refused(tmp_path):
 
 def test_migrations_step_by_step_keep_rows(tmp_path):
     conn = sqlite3.connect(tmp_path / "m.db", isolation_level=None)
+    n = len(MIGRATIONS)
     assert migrate(conn, source="m.db") == 0
     conn.execute("INSERT INTO children (code, created) VALUES ('A', 'now')")
-    v2 = MIGRATIONS + ("ALTER TABLE children ADD COLUMN birth_year INTEGER;",)
-    assert migrate(conn, source="m.db", migrations=v2) == 1
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    more = MIGRATIONS + ("ALTER TABLE children ADD COLUMN birth_year INTEGER;",)
+    assert migrate(conn, source="m.db", migrations=more) == n
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == n + 1
     assert conn.execute("SELECT code, birth_year FROM children").fetchall() == [("A", None)]
-    broken = v2 + ("CREATE TABLE children (x);",)
-    with pytest.raises(SchemaError, match="version 3 failed"):
+    broken = more + ("CREATE TABLE children (x);",)
+    with pytest.raises(SchemaError, match=f"version {n + 2} failed"):
         migrate(conn, source="m.db", migrations=broken)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2  # rolled back whole
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == n + 1  # rolled back whole
 
 
 def test_not_a_database(tmp_path):

@@ -11,7 +11,8 @@ from gazetable.core.types import AttentionEstimate, FaceObservation, Frame, Fram
 from gazetable.service.stage import FrameContext
 from gazetable.service.store import open_store
 from gazetable.web.dashboard import Dashboard, DashboardStage, LiveState, live_frame
-from gazetable.web.dashboard.scene import HEAT_BIN_MM, TARGET_RGB, attention_rgb, cone_mesh
+from gazetable.web.dashboard.scene import HEAT_BIN_MM, attention_rgb, cone_mesh
+from gazetable.web.palette import FIXED, rgb
 from gazetable.web.storeview import StoreView
 
 
@@ -59,13 +60,22 @@ def test_objects_coloured_by_attention_and_removed(dash):
     scene = dash.scene
     objs = [_obj("car", 100.0).to_dict(), _obj("cup", -100.0).to_dict()]
     scene.update_objects(objs, {"car": 0.7, "cup": 0.3}, "car")
+    colours = scene.colours()
+    assert colours["car"] != colours["cup"]  # each object its own palette colour
     assert set(scene._objects) == {"car", "cup"}
-    assert tuple(scene._objects["car"][0].color) == TARGET_RGB
-    assert tuple(scene._objects["cup"][0].color) == attention_rgb(0.3)
+    assert tuple(scene._objects["car"][0].color) == rgb(colours["car"])  # the target: full colour
+    assert tuple(scene._objects["cup"][0].color) == attention_rgb(colours["cup"], 0.3)
     assert "30%" in scene._objects["cup"][1].text
+    # only the target's label shows, so labels never overlap; a click pins another one
+    assert scene._objects["car"][1].visible and not scene._objects["cup"][1].visible
+    scene._toggle_pin("cup")
+    scene.update_objects(objs, {"car": 0.7, "cup": 0.3}, "car")
+    assert scene._objects["cup"][1].visible
+    scene._toggle_pin("cup")
     scene.update_objects(objs[:1], {"car": 1.0}, "robot")
-    assert set(scene._objects) == {"car"} and tuple(scene._targets["robot"].color) == TARGET_RGB
-    assert attention_rgb(0.0) != attention_rgb(1.0)
+    assert set(scene._objects) == {"car"} and tuple(scene._targets["robot"].color) == rgb(FIXED["robot"])
+    assert not scene._objects["car"][1].visible
+    assert attention_rgb(colours["car"], 0.0) != attention_rgb(colours["car"], 1.0)
 
 
 def test_heatmap_bins_table_hits(dash):
@@ -132,7 +142,7 @@ def test_replay_scrubs_stored_session(dash, tmp_path):
             st = dash.replay.state_at(2.0)
             assert st["map_target"] == "robot" and st["gaze_index"] == 40
             dash.replay.show(2.0)
-            assert tuple(dash.scene._targets["robot"].color) == TARGET_RGB
+            assert tuple(dash.scene._targets["robot"].color) == rgb(FIXED["robot"])
             assert dash.scene._heat.sum() == 41  # everything looked at up to t = 2 s
             assert not dash.replay.load(999)
             dash.replay.leave()

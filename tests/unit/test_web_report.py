@@ -82,7 +82,8 @@ def test_export_csv_rows_match_samples(filled):
     store, sid = filled
     rows = StoreView(store).report_data(sid).to_csv().splitlines()
     assert len(rows) == 91
-    assert rows[1].split(",")[-2] == "car" and rows[-1].split(",")[-2] == "elsewhere"
+    assert rows[0].split(",")[-3:] == ["map_target", "map_label", "map_probability"]
+    assert rows[1].split(",")[-3:-1] == ["car", "red car"] and rows[-1].split(",")[-3] == "elsewhere"
 
 
 def test_empty_session_report_says_so(tmp_path):

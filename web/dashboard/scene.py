@@ -4,6 +4,10 @@ viser works in metres with +z up, the table frame in mm with +z up: every positi
 by 1000 on the way in. Camera frusta use OpenCV axes (+z forward, +y down), which is what viser
 draws, so a sensor's ``T_table_sensor`` rotation goes in unchanged. Static parts are built once;
 dynamic parts (objects, head, gaze ray and cone, heatmap) are updated in place by handle.
+
+Every target is drawn in its palette colour (web/palette.py, colour-blind safe; the same colour
+as in the live panel and the report), washed toward grey the less attention it gets; only the
+current target's label shows (and any object clicked), so labels never pile up on each other.
 """
 
 from __future__ import annotations
@@ -17,14 +21,14 @@ import viser
 import viser.transforms as vtf
 
 from gazetable.core.rig import Rig
+from gazetable.web.palette import rgb, target_colours
 
 logger = logging.getLogger(__name__)
 
 MM = 1e-3
 TABLE_THICKNESS_MM = 20.0
-BASE_RGB = np.array([150, 150, 150], float)    # an object nobody looks at
-ATTN_RGB = np.array([235, 120, 30], float)     # full posterior
-TARGET_RGB = (40, 200, 70)                      # the current MAP target
+BASE_RGB = np.array([150, 150, 150], float)    # what an object nobody looks at is washed toward
+MIN_TINT = 0.25                                 # the palette share of an object with no attention
 HEAT_BIN_MM = 20.0
 GAZE_LENGTH_MM = 1400.0
 
@@ -52,10 +56,13 @@ def cone_mesh(*, segments: int = 24) -> tuple[np.ndarray, np.ndarray]:
     return verts, faces
 
 
-def attention_rgb(p: float) -> tuple[int, int, int]:
-    """Grey for no attention, orange for all of it."""
-    q = float(np.clip(p, 0.0, 1.0))
-    c = (1 - q) * BASE_RGB + q * ATTN_RGB
+def attention_rgb(hex_colour: str, p: float, *, is_target: bool = False) -> tuple[int, int, int]:
+    """The target's palette colour: full for the current target, else washed toward grey by
+    how little of the posterior it has."""
+    if is_target:
+        return rgb(hex_colour)
+    w = MIN_TINT + (1.0 - MIN_TINT) * float(np.clip(p, 0.0, 1.0)) * 0.6
+    c = (1 - w) * BASE_RGB + w * np.asarray(rgb(hex_colour), float)
     return int(c[0]), int(c[1]), int(c[2])
 
 
@@ -66,6 +73,8 @@ class SceneView:
         self.server = server
         self.rig = rig
         self._objects: dict[str, tuple[Any, Any]] = {}
+        self._seen: set[str] = set(rig.targets)
+        self._pinned: set[str] = set()  # objects whose label a click keeps on
         self._heat = np.zeros((0, 0), float)
         self._heat_origin_mm = np.zeros(2)
         self._build_static()
@@ -87,7 +96,8 @@ class SceneView:
             sc.add_label(f"/sensors/{sid}/label", sid, position=(0.0, -0.03, 0.0))
         self._targets: dict[str, Any] = {}
         for tid, t in self.rig.targets.items():
-            self._targets[tid] = sc.add_box(f"/targets/{tid}", color=attention_rgb(0.0), dimensions=tuple(t.size_mm * MM),
+            self._targets[tid] = sc.add_box(f"/targets/{tid}", color=attention_rgb(self.colours()[tid], 0.0),
+                                            dimensions=tuple(t.size_mm * MM),
                                             position=t.position_mm * MM, opacity=0.5)
             sc.add_label(f"/targets/{tid}/label", t.label or tid, position=(0.0, 0.0, t.size_mm[2] * MM / 2 + 0.03))
         self._head = sc.add_icosphere("/child/head", radius=0.08, color=(240, 200, 170),
@@ -106,32 +116,44 @@ class SceneView:
         self.reset_heatmap()
 
     # -- dynamic -------------------------------------------------------------------------------
+    def colours(self) -> dict[str, str]:
+        """The palette colour of every target seen (assigned as web/palette.py does for the report)."""
+        return target_colours(self._seen)
+
+    def _toggle_pin(self, oid: str) -> None:
+        self._pinned ^= {oid}
+
     def update_objects(self, objects: list[dict[str, Any]], posterior: dict[str, float], map_target: str | None) -> None:
-        """Boxes per object, coloured by posterior; the MAP target highlighted; gone ones removed."""
+        """Boxes per object in their colours by posterior; the MAP target's label shown; gone ones removed."""
+        self._seen.update(str(o["object_id"]) for o in objects)
+        colours = self.colours()
         seen = set()
         for o in objects:
             oid = str(o["object_id"])
             seen.add(oid)
             centre = np.asarray(o["centroid_mm"], float) * MM
             extent = np.maximum(np.asarray(o["extent_mm"], float), 1.0) * MM
-            colour = TARGET_RGB if oid == map_target else attention_rgb(posterior.get(oid, 0.0))
+            colour = attention_rgb(colours[oid], posterior.get(oid, 0.0), is_target=oid == map_target)
             text = f"{o.get('label') or oid}  {100 * posterior.get(oid, 0.0):.0f}%"
+            show = oid == map_target or oid in self._pinned
             if oid not in self._objects:
                 box = self.server.scene.add_box(f"/objects/{oid}", color=colour, dimensions=tuple(extent),
                                                 position=centre)
+                box.on_click(lambda _ev, oid=oid: self._toggle_pin(oid))
+                # raised above the box on a leader's length, so it never covers the object itself
                 label = self.server.scene.add_label(f"/objects/{oid}/label", text,
-                                                    position=(0.0, 0.0, extent[2] / 2 + 0.03))
+                                                    position=(0.0, 0.0, extent[2] / 2 + 0.05), visible=show)
                 self._objects[oid] = (box, label)
             else:
                 box, label = self._objects[oid]
                 box.position, box.color, box.dimensions = centre, colour, tuple(extent)
-                label.text = text
+                label.text, label.visible = text, show
         for oid in [k for k in self._objects if k not in seen]:
             box, label = self._objects.pop(oid)
             label.remove()
             box.remove()
         for tid, handle in self._targets.items():
-            handle.color = TARGET_RGB if tid == map_target else attention_rgb(posterior.get(tid, 0.0))
+            handle.color = attention_rgb(colours[tid], posterior.get(tid, 0.0), is_target=tid == map_target)
 
     def update_head(self, position_mm: np.ndarray | None, R_table_head: np.ndarray | None) -> None:
         visible = position_mm is not None and bool(np.all(np.isfinite(position_mm)))

@@ -18,8 +18,10 @@ import viser
 from gazetable.core.rig import Rig
 from gazetable.core.types import Marker
 from gazetable.web.dashboard.live import LiveFrame, LiveState
+from gazetable.web.dashboard.panel import live_panel_frame
 from gazetable.web.dashboard.replay import ReplayPanel
 from gazetable.web.dashboard.scene import SceneView
+from gazetable.web.labels import LabelError, check_label
 from gazetable.web.models import Controls
 from gazetable.web.storeview import StoreView, StoreViewError
 
@@ -46,7 +48,7 @@ class Dashboard:
         self.rig = rig
         self.view = view
         self.controls = controls or Controls()
-        self.live = LiveState()
+        self.live = LiveState(rig)
         self.min_period_s = 1.0 / max_rate_hz
         self._last_draw = float("-inf")
         self._last_heat = float("-inf")
@@ -73,6 +75,7 @@ class Dashboard:
     # -- panels --------------------------------------------------------------------------------
     def _build_panels(self) -> None:
         gui = self.server.gui
+        self._live_panel = gui.add_html(live_panel_frame())  # the panel at the table (web/pages/live.py)
         with gui.add_folder("Session"):
             self._child = gui.add_text("Child code", initial_value="")
             self._video = gui.add_checkbox("Allow video", initial_value=False,
@@ -97,16 +100,21 @@ class Dashboard:
         self._markers.on_click(lambda ev: self._on_marker(str(ev.target.value)))
         self._obj_rename.on_click(lambda _: self.rename_object(str(self._obj_pick.value), self._obj_label.value))
         self._obj_ids: tuple[str, ...] = ()
+        self._objects_drawn: list[dict[str, Any]] = []
 
     def rename_object(self, object_id: str, label: str) -> bool:
         """Label an object (stored with the running session, pushed to the pipeline)."""
-        label = label.strip()
-        if object_id not in self._obj_ids or not label or any(c in label for c in "<>\x00"):
-            self._say(f"Not renamed: pick an object on the table and give a label (got {object_id!r}, {label!r}).")
+        try:
+            if object_id not in self._obj_ids:
+                raise LabelError(f"pick an object on the table (got {object_id!r})")
+            label = check_label(label, object_id=object_id, objects=self._objects_drawn)
+        except LabelError as exc:
+            self._say(f"Not renamed: {exc}.")
             return False
         sid = self.live.session_id
         if self.view is not None and sid is not None:
             self.view.label_object(sid, object_id, label)
+        self.live.relabel(object_id, label)
         if self.controls.on_object_label is not None:
             self.controls.on_object_label(object_id, label)
         self._say(f"Object {object_id} is now **{label}**.")
@@ -190,6 +198,7 @@ class Dashboard:
             self._draw_lock.release()
 
     def draw(self, fr: LiveFrame) -> None:
+        self._objects_drawn = fr.objects
         ids = tuple(sorted(str(o["object_id"]) for o in fr.objects))
         if ids != self._obj_ids:
             self._obj_ids = ids
@@ -197,9 +206,10 @@ class Dashboard:
         self.scene.update_objects(fr.objects, fr.posterior, fr.map_target)
         self.scene.update_head(fr.head_mm, fr.head_R)
         self.scene.update_gaze(fr.gaze_origin_mm, fr.gaze_direction, confidence=fr.gaze_confidence)
+        looking = self.live.panel.label(fr.map_target) if self.live.panel and fr.map_target else "-"
         self._tracking_md.content = (f"**{fr.selected_sensor or 'no camera'}** tracks"
                                      f"{': ' + fr.selection_reason if fr.selection_reason else ''}.  \n"
-                                     f"Looking at: **{fr.map_target or '-'}**")
+                                     f"Looking at: **{looking}**")
         self._health_md.content = health_markdown(fr.health)
 
 
