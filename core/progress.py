@@ -55,6 +55,7 @@ class Progress:
         self._task: Any = None
 
     def __enter__(self) -> "Progress":
+        self._t0 = time.monotonic()
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -67,7 +68,7 @@ class Progress:
 
     def update(self, done: int, total: int | None = None) -> None:
         """``done`` of ``total`` (or of the total given before) are finished."""
-        if self._t0 is None:
+        if self._t0 is None:  # used without ``with``: the clock starts at the first report
             self._t0 = time.monotonic()
         self.done = int(done)
         if total is not None:
@@ -87,7 +88,7 @@ class Progress:
             self._bar = RichProgress(TextColumn(self.what), BarColumn(), MofNCompleteColumn(),
                                      TextColumn(f"{self.unit}"), TaskProgressColumn(),
                                      TextColumn("{task.fields[rate]}"), TimeRemainingColumn(),
-                                     console=Console(file=self.stream), transient=True)
+                                     console=Console(file=self.stream, force_terminal=True), transient=True)
             self._bar.start()
             self._task = self._bar.add_task(self.what, total=self.total, rate="")
         self._bar.update(self._task, completed=self.done, total=self.total, rate=f"{self.rate_per_s():.1f}/s")
@@ -110,7 +111,7 @@ class Progress:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
-        if self._t0 is None:
+        if self._t0 is None or self.done == 0:  # nothing was done (e.g. a cache that was there)
             return
         elapsed = time.monotonic() - self._t0
         self.log.info("%s: %s, %d %s in %s (%.1f %s/s)", self.what, "stopped" if failed else "done", self.done,

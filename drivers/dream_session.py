@@ -30,7 +30,7 @@ from gazetable.drivers.dream import (JOINTS, DreamError, build_dream, dream_arra
 logger = logging.getLogger(__name__)
 
 FORMAT = "gazetable.gaze_session/1"
-PROGRESS_EVERY = 100  # rows between progress calls
+PROGRESS_STEPS = 100  # progress calls over a whole import or export
 _META_KEYS = ("date", "ados", "condition", "task", "participant")
 
 
@@ -95,9 +95,10 @@ def import_dream(file: str | Path, out_dir: str | Path, *, T_table_dream: Pose |
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     with (out / "gaze.jsonl").open("w", encoding="utf-8") as f:
+        every = max(1, len(rays) // PROGRESS_STEPS)
         for i, r in enumerate(rays, 1):
             f.write(json.dumps(r.to_dict(), separators=(",", ":")) + "\n")
-            if progress is not None and (i % PROGRESS_EVERY == 0 or i == len(rays)):
+            if progress is not None and (i % every == 0 or i == len(rays)):
                 progress(i, len(rays))
     skel = {j: table[j] for j in JOINTS}
     (out / "skeleton.json").write_text(json.dumps(_skel_json(skel)), encoding="utf-8")
@@ -180,6 +181,7 @@ def export_csv(rays: Sequence[GazeRay], out: str | Path, *,
     ``labels``) where one has the same time stamp. Empty cells for missing values.
     ``progress(done, total)`` is called as rows are written."""
     labels = labels or {}
+    every = max(1, len(rays) // PROGRESS_STEPS)
     att = {a.t_ns: a for a in attention}
     t0 = rays[0].t_ns if rays else 0
     path = Path(out)
@@ -194,6 +196,6 @@ def export_csv(rays: Sequence[GazeRay], out: str | Path, *,
                         f"{r.confidence:.4g}", r.sensor_id, r.source,
                         a.map_target if a else "", labels.get(a.map_target, a.map_target) if a else "",
                         f"{a.map_probability:.4g}" if a else ""])
-            if progress is not None and ((i + 1) % PROGRESS_EVERY == 0 or i + 1 == len(rays)):
+            if progress is not None and ((i + 1) % every == 0 or i + 1 == len(rays)):
                 progress(i + 1, len(rays))
     return path

@@ -94,9 +94,11 @@ def child_erase(code: str = typer.Argument(..., help="The child's pseudonymous c
 
 
 def report(session: int = typer.Argument(..., help="Session id."),
-           out: Path = typer.Option(..., "--out", "-o", help="HTML file to write."),
+           out: Path = typer.Option(..., "--out", "-o", help="File to write: .pdf for the printable summary "
+                                    "(two A4 pages), else the HTML report."),
            config: Optional[Path] = ConfigOpt) -> None:
-    """Write a session's HTML report (plots embedded)."""
+    """Write a session's report: HTML (plots embedded) or, for a .pdf name, the printable summary."""
+    from gazetable.web.pdf import render_pdf
     from gazetable.web.report import render_report
 
     data_dir = _data_dir(config)
@@ -113,7 +115,10 @@ def report(session: int = typer.Argument(..., help="Session id."),
     finally:
         store.close()
     try:
-        out.write_text(render_report(data), encoding="utf-8")
+        if out.suffix.lower() == ".pdf":
+            out.write_bytes(render_pdf(data))
+        else:
+            out.write_text(render_report(data), encoding="utf-8")
     except OSError as exc:
         typer.echo(f"error: cannot write {out}: {exc.strerror or exc}", err=True)
         raise typer.Exit(1) from None

@@ -12,6 +12,7 @@ import logging
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import HTMLResponse
 
+from gazetable.core.rig import Rig
 from gazetable.web.pages.layout import call, esc, page, table, user_of, view, when
 from gazetable.web.report import calibration_lines, corrections_rows, state_note
 from gazetable.web.routes import SessionId
@@ -34,17 +35,18 @@ def _downloads(sid: int, data: SessionData) -> str:
                               for h, n, k in links) + "</p>"
 
 
-def _targets(data: SessionData) -> list[tuple[str, str]]:
-    ids = sorted({*data.labels, *set(data.att_target.astype(str))})
+def _targets(data: SessionData, rig: Rig) -> list[tuple[str, str]]:
+    """What a correction may name: the session's targets and the rig's (robot, therapist)."""
+    ids = sorted({*data.labels, *set(data.att_target.astype(str)), *rig.targets})
     return [(t, data.label(t)) for t in ids]
 
 
-def _target_select(data: SessionData, *, cls: str) -> str:
-    opts = "".join(f'<option value="{esc(t)}">{esc(label)}</option>' for t, label in _targets(data))
+def _target_select(data: SessionData, rig: Rig, *, cls: str) -> str:
+    opts = "".join(f'<option value="{esc(t)}">{esc(label)}</option>' for t, label in _targets(data, rig))
     return f'<select class="{cls}">{opts}</select>'
 
 
-def _episodes(data: SessionData) -> str:
+def _episodes(data: SessionData, rig: Rig) -> str:
     eps = [e for e in data.episodes if e.get("kind") in ("fixation", "eye_contact", "look_away")][-MAX_EPISODE_ROWS:]
     if not eps:
         return '<p class="note">No episodes to correct.</p>'
@@ -55,7 +57,7 @@ def _episodes(data: SessionData) -> str:
         rows.append([f"{(int(e['start_ns']) - t0) / 1e9:.1f}", f"{float(e['duration_s']):.1f}", esc(e["kind"]),
                      esc(data.label(str(e["target"]))),
                      f'<span data-t="{mid_s:.3f}"><button class="ep-wrong">wrong</button> '
-                     f'{_target_select(data, cls="ep-target")} <button class="ep-was">was this</button></span>'])
+                     f'{_target_select(data, rig, cls="ep-target")} <button class="ep-was">was this</button></span>'])
     return table(["start (s)", "length (s)", "kind", "target", "correct it"], rows, attrs='id="episodes"',
                  numeric={0, 1})
 
@@ -90,6 +92,7 @@ document.getElementById("add-note").onsubmit=async e=>{e.preventDefault();
 @router.get("/sessions/{session_id}", response_class=HTMLResponse)
 def session_page(request: Request, session_id: SessionId) -> HTMLResponse:
     v = view(request)
+    rig = request.app.state.rig
     data = call(v.report_data, session_id)
     s = data.session
     code = s.get("child_code")
@@ -109,8 +112,8 @@ def session_page(request: Request, session_id: SessionId) -> HTMLResponse:
             + '<form id="correct-at"><label>At <input id="c-t" type="number" step="0.1" min="0" required '
               'style="width:6em"> s the system was</label> <select id="c-kind"><option value="wrong">wrong</option>'
               '<option value="was">wrong: the child looked at</option></select> '
-            + _target_select(data, cls="c-target") + ' <button>Store</button> <span id="corr-msg"></span></form>'
-            + "<h3>Episodes</h3>" + _episodes(data)
+            + _target_select(data, rig, cls="c-target") + ' <button>Store</button> <span id="corr-msg"></span></form>'
+            + "<h3>Episodes</h3>" + _episodes(data, rig)
             + "<h2>Notes</h2>" + (notes or '<p class="note">No notes yet.</p>')
             + '<form id="add-note"><textarea id="note-text" rows="2" cols="60" required maxlength="2000"></textarea> '
               '<button>Add note</button> <span id="note-msg"></span></form>'
