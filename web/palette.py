@@ -9,6 +9,7 @@ tracker's ids is the order they appeared in, so the live view and a later report
 from __future__ import annotations
 
 import re
+import threading
 from collections.abc import Iterable
 
 from gazetable.core.types import ELSEWHERE
@@ -44,3 +45,30 @@ def text_colour(hex_colour: str) -> str:
     """Black or white, whichever reads better on ``hex_colour`` (relative luminance)."""
     r, g, b = (c / 255.0 for c in rgb(hex_colour))
     return "#000000" if 0.2126 * r + 0.7152 * g + 0.0722 * b > 0.45 else "#FFFFFF"
+
+
+class ColourBook:
+    """The targets seen so far and their colours: one per dashboard, shared by its 3D scene and
+    its live panel so a target has the same colour in both (thread-safe)."""
+
+    def __init__(self, target_ids: Iterable[str] = ()) -> None:
+        self._lock = threading.Lock()
+        self._seen: set[str] = set(target_ids)
+        self._colours = target_colours(self._seen)
+
+    def add(self, target_ids: Iterable[str]) -> dict[str, str]:
+        """Note these targets; returns every colour."""
+        with self._lock:
+            new = set(target_ids) - self._seen
+            if new:
+                self._seen |= new
+                self._colours = target_colours(self._seen)
+            return self._colours
+
+    def colours(self) -> dict[str, str]:
+        with self._lock:
+            return self._colours
+
+    def seen(self) -> set[str]:
+        with self._lock:
+            return set(self._seen)

@@ -49,17 +49,17 @@ def _index_lines(ix: Indices) -> list[str]:
 
 def _timeline(ax: plt.Axes, data: SessionData) -> None:
     ax.set_title("Gaze target over time", fontsize=11, loc="left")
-    if data.att_t_ns.size == 0:
-        ax.text(0.5, 0.5, "no attention decisions stored", ha="center", va="center", transform=ax.transAxes)
+    if not data.valid().any():
+        ax.text(0.5, 0.5, "no attention decisions on a usable gaze stored", ha="center", va="center", transform=ax.transAxes)
         ax.set_axis_off()
         return
     t = (data.att_t_ns - data.t0_ns()) / 1e9
     dt = np.append(np.diff(t), 0.0)
     dt[dt > MAX_FRAME_GAP_S] = 0.0
     colours = colours_of(data)
-    targets = sorted(set(data.att_target.astype(str)))
+    targets = sorted(set(data.att_target[data.valid()].astype(str)))
     for row, target in enumerate(targets):
-        sel = data.att_target.astype(str) == target
+        sel = (data.att_target.astype(str) == target) & data.valid()  # no gaze: a gap, not a look
         edges = np.diff(np.concatenate([[0], sel.astype(np.int8), [0]]))
         starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
         ax.broken_barh([(t[a], t[b] - t[a] + dt[b]) for a, b in zip(starts, ends)], (row - 0.4, 0.8),

@@ -40,16 +40,16 @@ def _svg(fig: plt.Figure) -> str:
 
 
 def _timeline(data: SessionData) -> str:
-    if data.att_t_ns.size == 0:
-        return '<p class="note">No attention decisions stored.</p>'
+    if not data.valid().any():
+        return '<p class="note">No attention decisions on a usable gaze stored.</p>'
     t = (data.att_t_ns - data.t0_ns()) / 1e9
-    targets = sorted(set(data.att_target.astype(str)))
+    targets = sorted(set(data.att_target[data.valid()].astype(str)))
     colours = colours_of(data)
     fig, ax = plt.subplots(figsize=(9, 0.45 * len(targets) + 1.2))
     dt = np.append(np.diff(t), 0.0)
     dt[dt > MAX_FRAME_GAP_S] = 0.0
     for row, target in enumerate(targets):
-        sel = data.att_target.astype(str) == target
+        sel = (data.att_target.astype(str) == target) & data.valid()  # no gaze: a gap, not a look
         # Merge consecutive frames into bars: a run starts where the mask rises.
         edges = np.diff(np.concatenate([[0], sel.astype(np.int8), [0]]))
         starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1

@@ -35,6 +35,8 @@ class SessionData:
     att_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     att_target: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     att_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # a decision made on a usable gaze; without one (face lost, blink) the frame is missing data
+    att_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     episodes: list[dict[str, Any]] = field(default_factory=list)
     markers: list[dict[str, Any]] = field(default_factory=list)
     cues: list[dict[str, Any]] = field(default_factory=list)
@@ -58,13 +60,19 @@ class SessionData:
     def label(self, target: str) -> str:
         return self.labels.get(target, target)
 
+    def valid(self) -> np.ndarray:
+        """Which attention rows rest on a usable gaze (all, when the column was not loaded)."""
+        return self.att_valid if self.att_valid.size == self.att_t_ns.size else np.ones(self.att_t_ns.size, bool)
+
     def dwell_s(self) -> dict[str, float]:
-        """Seconds the MAP target was each target (frame durations, gaps capped)."""
+        """Seconds the MAP target was each target (frame durations, gaps capped; frames without
+        a usable gaze count for nothing: missing data, not looking elsewhere)."""
         if self.att_t_ns.size < 2:
             return {}
         dt = np.diff(self.att_t_ns).astype(float) / 1e9
         dt = np.append(dt, np.median(dt))
         dt[dt > MAX_FRAME_GAP_S] = 0.0
+        dt[~self.valid()] = 0.0
         targets, inv = np.unique(self.att_target.astype(str), return_inverse=True)
         sums = np.bincount(inv, weights=dt, minlength=targets.size)
         return {str(t): float(s) for t, s in zip(targets, sums)}

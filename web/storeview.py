@@ -202,6 +202,7 @@ class StoreView:
             data.att_t_ns = np.array([a.t_ns for a in att], dtype=np.int64)
             data.att_target = np.array([a.map_target for a in att], dtype=object)
             data.att_probability = np.array([a.map_probability for a in att], dtype=float)
+            data.att_valid = np.array([a.gaze_confidence > 0 for a in att], dtype=bool)
         data.episodes = [e.to_dict() for e in self.store.episodes(session_id)]
         data.markers = [m.to_dict() for m in self.store.markers(session_id)]
         data.cues = [c.to_dict() for c in self.store.cues(session_id)]

@@ -2,7 +2,9 @@
 
 Stored in the store (``summaries``) so the session page shows it, the child's page reads the
 indices of many sessions cheaply, backups and erasure treat it like the session's other rows.
-Written off the request thread (a report takes about a second of CPU); the log names it.
+Written off the request thread (a report takes about a second of CPU); the log names it. A
+service stopped by a signal leaves its session's for the next start (``catch_up``), so a stop
+is not held up by a report: systemd and the operator wait for it.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from gazetable.web.storeview import StoreView, StoreViewError
 logger = logging.getLogger(__name__)
 
 _STOP = -1
-
+CATCH_UP_SESSIONS = 10  # the most recent ended sessions without a summary written at start
 
 def write_summary(view: StoreView, session_id: int) -> dict[str, int]:
     """Render and store one session's summary now; returns the sizes written (bytes)."""
@@ -48,6 +50,18 @@ class SessionSummaries:
     def request(self, session_id: int) -> None:
         """Write (or rewrite) ``session_id``'s summary soon."""
         self._q.put(int(session_id))
+
+    def catch_up(self, *, limit: int = CATCH_UP_SESSIONS) -> list[int]:
+        """Ask for the summaries of the most recent ended sessions that have none (the service
+        stopped by a signal, or a crash interrupted them); older ones render on demand."""
+        have = set(self.view.store.summary_indices())
+        missing = [int(s["id"]) for s in self.view.store.list_sessions()
+                   if s.get("state") != "running" and int(s["id"]) not in have][-limit:]
+        for sid in missing:
+            self.request(sid)
+        if missing:
+            logger.info("writing the summaries of session(s) %s, which ended without one", missing)
+        return missing
 
     def _run(self) -> None:
         while True:

@@ -218,8 +218,7 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             summaries = session_summaries(store)
             if summaries is not None:
                 stack.callback(during("session summaries", summaries.close))  # before the store closes
-                for sid in store.recovered_sessions:
-                    summaries.request(sid)
+                summaries.catch_up()  # sessions that ended without one: a crash, a stop by signal
             sinks: list[Stage] = []
             before: list[Stage] = []
             inbox = None
@@ -286,7 +285,10 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             guard.watch(daemon.wait)
         code = daemon.run(duration_s=duration_s)
         if summaries is not None and daemon.session_id is not None:
-            summaries.request(daemon.session_id)  # written before the store closes (the exit stack)
+            if daemon.stop_reason.startswith("signal "):  # asked to go (systemd waits): the next start writes it
+                logger.info("session %d summary: written at the next start", daemon.session_id)
+            else:  # it ended by itself (a replay's end, --seconds): written before the store closes
+                summaries.request(daemon.session_id)
         return code
 
 

@@ -105,10 +105,6 @@ class ObjectTracker:
             raise ValueError(f"object {object_id!r}: empty label")
         self._labels[object_id] = label.strip()
 
-    def labels(self) -> dict[str, str]:
-        """The therapist's labels by object id."""
-        return dict(self._labels)
-
     def _cost(self, blobs: list[Blob], tracks: list[_Track]) -> np.ndarray:
         bc = np.array([b.centroid_mm[:2] for b in blobs]).reshape(-1, 2)
         tc = np.array([t.blob.centroid_mm[:2] for t in tracks]).reshape(-1, 2)

@@ -17,7 +17,7 @@ import websockets
 from gazetable.cli.web_cmd import start_web
 from gazetable.core.rig import default_rig
 from gazetable.service.store import open_store
-from tests.integration.test_web_browser import CDP, CHROMIUM, _close, _launch
+from tests.integration.chromium import CDP, CHROMIUM, close, launch
 
 # src=/href= attributes, and quoted absolute or root-relative URLs inside the inline script.
 _ATTR_URL = re.compile(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", re.I)
@@ -100,10 +100,10 @@ def test_only_known_assets_are_served(client: httpx.Client) -> None:
 def test_chromium_renders_swagger_ui_offline(server: types.SimpleNamespace, client: httpx.Client,
                                             tmp_path) -> None:  # type: ignore[no-untyped-def]
     # The browser gets the session cookie of an API login (the login form itself is driven by
-    # test_web_browser); every other host is unresolvable for it (--host-resolver-rules).
+    # test_web_browser and test_therapist_view); every other host is unresolvable for it (--host-resolver-rules).
     cookies = [{"name": name, "value": value, "url": server.url}
                for name, value in client.cookies.items()]
-    proc, page_ws = _launch(str(tmp_path / "chromium-profile"))
+    proc, page_ws = launch(str(tmp_path / "chromium-profile"))
 
     async def drive() -> tuple[str, int, str, list[str]]:
         async with websockets.connect(page_ws, max_size=None) as ws:
@@ -126,7 +126,7 @@ def test_chromium_renders_swagger_ui_offline(server: types.SimpleNamespace, clie
     try:
         href, ops, title, loaded = asyncio.run(drive())
     finally:
-        _close(proc)
+        close(proc)
     assert href == server.url + "docs", f"not back on /docs after login: {href}"
     assert ops >= 10, f"Swagger UI rendered {ops} operations (title {title!r})"
     assert "gazetable" in title

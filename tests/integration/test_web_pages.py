@@ -28,7 +28,7 @@ def site(tmp_path_factory):
     for i in range(50):
         t = T0 + i * 100_000_000
         store.add_gaze(crashed, GazeRay(t, (-650.0, 0.0, 300.0), (1.0, 0.0, -0.2), 0.9, "face_left"))
-        store.add_attention(crashed, AttentionEstimate(t, {"robot": 0.9}, "robot", 0.9))
+        store.add_attention(crashed, AttentionEstimate(t, {"robot": 0.9}, "robot", 0.9, "face_left", 0.9))
     store.close()  # never ended: the next start finds it running, as after a crash
     store = open_store(data)
     assert store.recovered_sessions == [crashed]

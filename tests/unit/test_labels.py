@@ -49,7 +49,7 @@ def test_a_therapist_label_wins_and_stays_for_the_id():
     tr = ObjectTracker(min_hits=1)
     oid = tr.update([_blob(0.0, 0.0)], 0)[0].object_id
     tr.set_label(oid, "  Tom's ball ")
-    assert tr.objects(0)[0].label == "Tom's ball" and tr.labels() == {oid: "Tom's ball"}
+    assert tr.objects(0)[0].label == "Tom's ball"
     with pytest.raises(ValueError, match="empty label"):
         tr.set_label(oid, "  ")
 

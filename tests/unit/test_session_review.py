@@ -18,7 +18,7 @@ from gazetable.web.corrections import CorrectionError, correct
 from gazetable.web.indices import Indices, session_indices
 from gazetable.web.palette import FIXED, OBJECT_COLOURS, natural_key, target_colours, text_colour
 from gazetable.web.storeview import StoreView, StoreViewError
-from gazetable.web.summary import write_summary
+from gazetable.web.summary import SessionSummaries, write_summary
 
 T0 = 10_000_000_000
 CAR = TableObject("obj1", "red car", (0.0, 0.0, 30.0), (60.0, 60.0, 60.0), (-0.1, 0.3), 104.0, T0)
@@ -36,7 +36,7 @@ def session(tmp_path):
             t = T0 + i * 100_000_000
             target = "obj1" if i < 200 else ("robot" if i < 300 else "elsewhere")
             store.add_gaze(sid, GazeRay(t, (-650.0, 0.0, 300.0), (1.0, 0.0, -0.3), 0.9, "face_left"))
-            store.add_attention(sid, AttentionEstimate(t, {target: 0.9}, target, 0.9))
+            store.add_attention(sid, AttentionEstimate(t, {target: 0.9}, target, 0.9, "face_left", 0.9))
         store.upsert_object(sid, CAR)
         store.upsert_object(sid, CUP)
         store.add_episode(sid, Episode("fixation", "obj1", T0, T0 + 20 * 10**9, 20.0, 0.9, caption="the red car"))
@@ -130,3 +130,12 @@ def test_episode_stage_learns_a_confirmation_between_frames(tmp_path):
         stage.process(ctx.frameset, ctx)
         stored = store.get_child_param("K3", PRIOR_KEY)
     assert stored is not None and '"samples": [[' in stored
+
+
+def test_sessions_that_ended_without_a_summary_get_one_at_the_next_start(session):
+    store, sid = session
+    running = store.start_session(child_code="K1")
+    summaries = SessionSummaries(StoreView(store))
+    assert summaries.catch_up() == [sid]  # the ended one, not the running one
+    summaries.close()
+    assert summaries.written == [sid] and store.summary(sid) is not None and store.summary(running) is None

@@ -186,3 +186,19 @@ def test_rename_object_from_panel(dash, tmp_path):
         finally:
             dash.view, dash.controls.on_object_label = None, None
             dash.set_session(None, None)
+
+
+def test_a_session_the_daemon_started_shows_in_the_panels_and_labels_not_ids(dash):
+    rig = default_rig()
+    t = 1_000_000_000
+    ctx = FrameContext(FrameSet(1, t, {}), rig, session_id=41, child_code="D1", objects=[_obj("obj2", 0.0)],
+                       attention=AttentionEstimate(t, {"obj2": 0.9}, "obj2", 0.9))
+    DashboardStage(dash).process(ctx.frameset, ctx)
+    try:
+        assert "Session **41** for child **D1** running" in dash._session_md.content
+        dash.draw(dash.live.frame)
+        assert "Looking at: **OBJ2**" in dash._tracking_md.content  # the label, not the id
+        panel = dash.live.snapshot()["panel"]
+        assert (panel["target"], panel["label"], panel["colour"]) == ("obj2", "OBJ2", dash.scene.colours()["obj2"])
+    finally:
+        dash.set_session(None, None)

@@ -28,7 +28,7 @@ def filled(tmp_path):
         source = "none" if i % 3 == 2 else "face"
         sensor = "face_left" if i < 45 else "face_centre"
         store.add_gaze(sid, GazeRay(t, (-650.0, 0.0, 300.0), (0.9, 0.0, -0.43), 0.8, sensor, source))
-        store.add_attention(sid, AttentionEstimate(t, {target: 0.8}, target, 0.8))
+        store.add_attention(sid, AttentionEstimate(t, {target: 0.8}, target, 0.8, "face_left", 0.9))
     store.add_episode(sid, Episode("eye_contact", "robot", t0 + 30 * DT_NS, t0 + 60 * DT_NS, 1.0, 0.8))
     store.add_episode(sid, Episode("eye_contact", "robot", t0 + 61 * DT_NS, t0 + 70 * DT_NS, 0.3, 0.7))
     store.add_cue(sid, Cue(t0, "robot", "car", "c1"))
@@ -90,10 +90,26 @@ def test_empty_session_report_says_so(tmp_path):
     with open_store(tmp_path) as store:
         sid = store.start_session(child_code="E1")
         html = render_report(StoreView(store).report_data(sid))
-    assert "No attention decisions stored" in html and "No gaze samples stored" in html
+    assert "No attention decisions on a usable gaze stored" in html and "No gaze samples stored" in html
+    assert "No data was stored in this session." in html
 
 
 def test_unknown_session_named(tmp_path):
     with open_store(tmp_path) as store:
         with pytest.raises(StoreViewError, match="no session 42"):
             StoreView(store).report_data(42)
+
+
+def test_frames_without_a_usable_gaze_are_missing_data_not_elsewhere(tmp_path):
+    with open_store(tmp_path) as store:
+        sid = store.start_session(child_code="G1")
+        for i in range(60):  # 1 s on the robot, then 1 s without a gaze (the face lost)
+            t = 10_000_000_000 + i * DT_NS
+            seen = i < 30
+            store.add_attention(sid, AttentionEstimate(t, {"robot" if seen else "elsewhere": 1.0},
+                                                       "robot" if seen else "elsewhere", 1.0, "face_left",
+                                                       0.9 if seen else 0.0))
+        store.flush()
+        data = StoreView(store).report_data(sid)
+    assert set(data.dwell_s()) == {"robot", "elsewhere"} and data.dwell_s()["elsewhere"] == 0.0
+    assert data.dwell_s()["robot"] == pytest.approx(1.0, abs=0.04)

@@ -21,6 +21,7 @@ from gazetable.core.rig import Rig
 from gazetable.core.types import FrameSet
 from gazetable.service.stage import FrameContext
 from gazetable.web.dashboard.panel import PanelState
+from gazetable.web.palette import ColourBook
 
 if TYPE_CHECKING:
     from gazetable.web.dashboard.server import Dashboard
@@ -82,9 +83,9 @@ def live_frame(ctx: FrameContext, *, with_thumbnail: bool) -> LiveFrame:
 class LiveState:
     """The latest frame, the session, and live dwell per target; thread-safe."""
 
-    def __init__(self, rig: Rig | None = None) -> None:
+    def __init__(self, rig: Rig | None = None, *, colours: ColourBook | None = None) -> None:
         self._lock = threading.Lock()
-        self.panel = PanelState(rig) if rig is not None else None
+        self.panel = PanelState(rig, colours=colours) if rig is not None else None
         self.frame: LiveFrame | None = None
         self.session_id: int | None = None
         self.child_code: str | None = None

@@ -17,7 +17,7 @@ from typing import Any
 
 from gazetable.core.rig import Rig
 from gazetable.core.types import ELSEWHERE
-from gazetable.web.palette import target_colours, text_colour
+from gazetable.web.palette import ColourBook, natural_key, text_colour
 
 WINDOW_S = 60.0
 FACE_LOST_S = 3.0
@@ -34,12 +34,12 @@ def _clock(wall_s: float) -> str:
 class PanelState:
     """Thread-safe: ``update`` from the pipeline's dashboard stage, ``view`` from web requests."""
 
-    def __init__(self, rig: Rig) -> None:
+    def __init__(self, rig: Rig, *, colours: ColourBook | None = None) -> None:
         self.rig = rig
         self._lock = threading.Lock()
         self._labels = {tid: (t.label or tid) for tid, t in rig.targets.items()}
         self._labels[ELSEWHERE] = "elsewhere"
-        self._seen: set[str] = set(rig.targets)
+        self.book = colours or ColourBook(rig.targets)
         self._down_since: dict[str, tuple[float, str]] = {}
         self.reset()
 
@@ -65,7 +65,7 @@ class PanelState:
             for o in objects:
                 oid = str(o["object_id"])
                 self._labels[oid] = str(o.get("label") or oid)
-                self._seen.add(oid)
+            self.book.add(str(o["object_id"]) for o in objects)
             self._target = map_target
             self._last_t_ns = t_ns
             if map_target is not None:
@@ -117,8 +117,8 @@ class PanelState:
 
     def view(self) -> dict[str, Any]:
         """Everything the panel shows, as plain data."""
+        colours, seen = self.book.colours(), self.book.seen()
         with self._lock:
-            colours = target_colours(self._seen)
             target = self._target
             bands = self._bands(colours)
             face_lost_s = ((self._last_t_ns - self._face_t_ns) / 1e9
@@ -141,7 +141,7 @@ class PanelState:
                              "ja_mean_latency_s": sum(lat) / len(lat) if lat else None,
                              "looks": dict(self.looks), "corrections": self.corrections},
                 "targets": [{"id": t, "label": self._labels.get(t, t), "colour": colours.get(t, "#999999")}
-                            for t in sorted(self._seen, key=lambda x: (x in self.rig.targets, x))
+                            for t in sorted(seen, key=lambda x: (x in self.rig.targets, natural_key(x)))
                             if t != ELSEWHERE],
                 "labels": dict(self._labels),
             }

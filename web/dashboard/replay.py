@@ -104,7 +104,8 @@ class ReplayPanel:
             ok = np.all(np.isfinite(d.gaze_direction[: i + 1]), axis=1)
             scene.add_heat(d.gaze_origin_mm[: i + 1][ok], d.gaze_direction[: i + 1][ok])
             scene.push_heatmap()
-        self._md.content = (f"Session **{self.data.session_id}**, t = {t_s:.1f} s: looking at **{target or '-'}**"
+        looking = self.data.label(target) if target else "-"
+        self._md.content = (f"Session **{self.data.session_id}**, t = {t_s:.1f} s: looking at **{looking}**"
                             + (f" (camera {st['sensor']})" if i is not None else ""))
 
     def _toggle_play(self) -> None:

@@ -21,7 +21,7 @@ import viser
 import viser.transforms as vtf
 
 from gazetable.core.rig import Rig
-from gazetable.web.palette import rgb, target_colours
+from gazetable.web.palette import ColourBook, rgb
 
 logger = logging.getLogger(__name__)
 
@@ -69,11 +69,11 @@ def attention_rgb(hex_colour: str, p: float, *, is_target: bool = False) -> tupl
 class SceneView:
     """Owns the scene nodes; ``update_*`` methods are cheap and may be called from any thread."""
 
-    def __init__(self, server: viser.ViserServer, rig: Rig) -> None:
+    def __init__(self, server: viser.ViserServer, rig: Rig, *, colours: ColourBook | None = None) -> None:
         self.server = server
         self.rig = rig
         self._objects: dict[str, tuple[Any, Any]] = {}
-        self._seen: set[str] = set(rig.targets)
+        self.book = colours or ColourBook(rig.targets)
         self._pinned: set[str] = set()  # objects whose label a click keeps on
         self._heat = np.zeros((0, 0), float)
         self._heat_origin_mm = np.zeros(2)
@@ -118,15 +118,14 @@ class SceneView:
     # -- dynamic -------------------------------------------------------------------------------
     def colours(self) -> dict[str, str]:
         """The palette colour of every target seen (assigned as web/palette.py does for the report)."""
-        return target_colours(self._seen)
+        return self.book.colours()
 
     def _toggle_pin(self, oid: str) -> None:
         self._pinned ^= {oid}
 
     def update_objects(self, objects: list[dict[str, Any]], posterior: dict[str, float], map_target: str | None) -> None:
         """Boxes per object in their colours by posterior; the MAP target's label shown; gone ones removed."""
-        self._seen.update(str(o["object_id"]) for o in objects)
-        colours = self.colours()
+        colours = self.book.add(str(o["object_id"]) for o in objects)
         seen = set()
         for o in objects:
             oid = str(o["object_id"])

@@ -23,6 +23,7 @@ from gazetable.web.dashboard.replay import ReplayPanel
 from gazetable.web.dashboard.scene import SceneView
 from gazetable.web.labels import LabelError, check_label
 from gazetable.web.models import Controls
+from gazetable.web.palette import ColourBook
 from gazetable.web.storeview import StoreView, StoreViewError
 
 logger = logging.getLogger(__name__)
@@ -48,7 +49,8 @@ class Dashboard:
         self.rig = rig
         self.view = view
         self.controls = controls or Controls()
-        self.live = LiveState(rig)
+        colours = ColourBook(rig.targets)  # one colour per target in the scene and the live panel
+        self.live = LiveState(rig, colours=colours)
         self.min_period_s = 1.0 / max_rate_hz
         self._last_draw = float("-inf")
         self._last_heat = float("-inf")
@@ -60,7 +62,7 @@ class Dashboard:
         pos, look = initial_camera_mm or ((-1500.0, -900.0, 1100.0), (0.0, 0.0, 0.0))
         self.server.initial_camera.position = np.asarray(pos, float) / 1000.0
         self.server.initial_camera.look_at = np.asarray(look, float) / 1000.0
-        self.scene = SceneView(self.server, rig)
+        self.scene = SceneView(self.server, rig, colours=colours)
         self._build_panels()
         self.replay = ReplayPanel(self)
         logger.info("dashboard (viser) on %s:%d", host, self.port)

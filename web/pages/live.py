@@ -32,7 +32,7 @@ LIVE_CSS = """#gz-now{border-radius:.4em;padding:.4em .7em;margin:.3em 0}.now-sm
 .eye{display:inline-block;margin-top:.2em;padding:.1em .6em;border:3px solid currentColor;border-radius:.4em;
 font-weight:800;letter-spacing:.05em}
 .alert{background:#000;color:#F0E442;font-weight:700;padding:.35em .6em;border-radius:.3em;margin:.25em 0}
-.alert::before{content:"\26A0  "}
+.alert::before{content:"\u26a0  "}
 #gz-strip{position:relative;height:2.2em;background:#eee;border:1px solid #999}
 #gz-strip .band{position:absolute;top:0;bottom:0}.axis{display:flex;justify-content:space-between;font-size:.8em}
 #gz-counters td{padding:.2em .5em}.correct button{margin:.15em;min-height:2.4em}
@@ -95,7 +95,7 @@ def panel_html(request: Request) -> str:
     if p is None:
         return '<p class="note">The live panel needs the dashboard (it runs with <code>gazetable run</code>).</p>'
     sid, code = state.get("session_id"), state.get("child_code")
-    corrections = len(view(request).store.corrections(int(sid))) if sid is not None else 0
+    corrections = view(request).store.count("corrections", int(sid)) if sid is not None else 0
     label = p["label"] or "-"
     colour = p["colour"] if p["target"] else "#999999"
     eye = '<div class="eye" id="gz-eye">EYE CONTACT</div>' if p["eye_contact"] else ""
