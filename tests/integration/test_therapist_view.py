@@ -422,3 +422,21 @@ def test_sessions_summaries_pages_and_downloads(svc):
     assert kinds["csv"][3].startswith("t_ns,") and kinds["report"][3].lower().startswith("<!doctype")
     assert kinds["json"][3].startswith("{") and kinds["dream"][3].startswith("{")
     _shot(svc, "session")
+
+    # the page's own controls: an episode marked wrong with one click, a note through its form
+    before = len(_db(svc, "SELECT id FROM corrections WHERE session_id=?", (first,)))
+    svc.run(cdp.eval("document.querySelector('#episodes .ep-wrong').click();1"))
+    svc.run(cdp.wait_for("document.readyState==='complete' && document.querySelectorAll('#corrections tr').length"
+                         f" === {before + 2}", what="the episode's correction listed after the reload"))
+    svc.run(cdp.eval("document.getElementById('note-text').value='calm, liked the red car';"
+                     "document.querySelector('#add-note button').click();1"))
+    svc.run(cdp.wait_for("document.body.innerText.includes('calm, liked the red car')", what="the note listed"))
+    assert _db(svc, "SELECT user, text FROM notes WHERE session_id=?", (first,)) == [("therapist",
+                                                                                    "calm, liked the red car")]
+    # a child added from the children page
+    svc.run(cdp.goto(svc.url + "ui/children"))
+    svc.run(cdp.eval("document.getElementById('code').value='C02';document.querySelector('#add-child button')"
+                     ".click();1"))
+    svc.run(cdp.wait_for("location.pathname === '/ui/children/C02' && document.readyState==='complete'",
+                         what="the new child's page"))
+    assert "No sessions yet." in svc.run(cdp.eval("document.body.innerText"))

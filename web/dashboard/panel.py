@@ -2,9 +2,10 @@
 
 Now: the target's label and colour, and whether it is eye contact. The last 60 s as bands of
 targets. This session's counters from the episodes as they end (eye contact bouts and seconds,
-joint attention successes, failures and mean latency, looks per object, corrections). Alerts: a
-camera or depth unit down (which, since when) and the face not seen for more than 3 s. The
-view is plain data (``view()``); the panel page renders it (web/pages/live.py).
+joint attention successes, failures and mean latency, looks per object; the page adds the
+stored corrections). Alerts: a camera or depth unit down (which, since when), the face not seen
+for more than 3 s, no frames for more than 2 s. The view is plain data (``view()``); the panel
+page renders it (web/pages/live.py).
 """
 
 from __future__ import annotations
@@ -53,7 +54,6 @@ class PanelState:
             self.ja_failure = 0
             self._ja_latency: list[float] = []
             self.looks: dict[str, int] = {}
-            self.corrections = 0
             self._target: str | None = None
             self._last_t_ns: int | None = None
             self._face_t_ns: int | None = None
@@ -99,10 +99,6 @@ class PanelState:
             t = str(e.get("target", ""))
             self.looks[t] = self.looks.get(t, 0) + 1
 
-    def corrected(self) -> None:
-        with self._lock:
-            self.corrections += 1
-
     def relabel(self, object_id: str, label: str) -> None:
         with self._lock:
             self._labels[object_id] = label
@@ -139,7 +135,7 @@ class PanelState:
                 "counters": {"eye_contact_bouts": self.eye_contact_bouts, "eye_contact_s": self.eye_contact_s,
                              "ja_success": self.ja_success, "ja_failure": self.ja_failure,
                              "ja_mean_latency_s": sum(lat) / len(lat) if lat else None,
-                             "looks": dict(self.looks), "corrections": self.corrections},
+                             "looks": dict(self.looks)},
                 "targets": [{"id": t, "label": self._labels.get(t, t), "colour": colours.get(t, "#999999")}
                             for t in sorted(seen, key=lambda x: (x in self.rig.targets, natural_key(x)))
                             if t != ELSEWHERE],

@@ -64,8 +64,8 @@ def _episodes(data: SessionData, rig: Rig) -> str:
 
 def _summary(sid: int, data: SessionData, stored: dict | None) -> str:
     if stored is not None:
-        return (f'<p class="note">Written {when(stored["created"])} when the session stopped (rewritten after '
-                f'later corrections).</p><iframe class="summary" id="summary" src="/ui/sessions/{sid}/summary" '
+        return (f'<p class="note">Written {when(stored["created"])} (when the session stopped, and again after each '
+                f'later correction).</p><iframe class="summary" id="summary" src="/ui/sessions/{sid}/summary" '
                 f'title="Session summary"></iframe>')
     if data.session.get("state") == "running":
         return (f'<p class="note">The summary is written when the session stops; '
