@@ -284,11 +284,13 @@ def test_live_label_is_the_published_targets_label(svc):
     assert shown in published | {"the robot", "the therapist", "elsewhere"}, (shown, published)
     for w, h in ((1366, 768), (1024, 768)):
         svc.run(cdp.viewport(w, h))
-        time.sleep(1.5)
-        box = svc.run(cdp.eval(_panel("(()=>{const r=f.getBoundingClientRect(),l=d.getElementById('gz-now-label'),"
-                                      "e=l.getBoundingClientRect();return [r.left+e.left,r.top+e.top,r.left+e.right,"
-                                      "r.top+e.bottom,parseFloat(getComputedStyle(l).fontSize)]})()")))
-        assert box is not None and 0 <= box[0] < box[2] <= w and 0 <= box[1] < box[3] <= h, (w, h, box)
+        # [left, top, right, bottom] of the large label on the screen, and its font size, once the
+        # dashboard has laid itself out for the new size (a loaded browser takes its time)
+        box = svc.run(cdp.wait_for(_panel(
+            f"(()=>{{const r=f.getBoundingClientRect(),l=d.getElementById('gz-now-label'),e=l.getBoundingClientRect();"
+            f"const b=[r.left+e.left,r.top+e.top,r.left+e.right,r.top+e.bottom,parseFloat(getComputedStyle(l).fontSize)];"
+            f"return b[0]>=0&&b[0]<b[2]&&b[2]<={w}&&b[1]>=0&&b[1]<b[3]&&b[3]<={h}?b:null}})()"),
+            timeout_s=60, what=f"the large label inside a {w}x{h} view"))
         assert box[4] >= 28, f"'now looking at' is {box[4]} px at {w}x{h}"
         _shot(svc, f"dashboard-{w}x{h}")
     svc.run(cdp.viewport(1366, 768))

@@ -15,7 +15,6 @@ import types
 
 import cv2
 import numpy as np
-import pytest
 import viser.transforms as vtf
 import websockets
 
