@@ -9,6 +9,7 @@ from typing import Any, Callable, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from gazetable.core.types import Marker
+from gazetable.web.users import Role
 
 logger = logging.getLogger(__name__)
 
@@ -32,7 +33,7 @@ class LoginResponse(_Strict):
 
 class PasswordChange(_Strict):
     current: str = Field(min_length=1, max_length=1024)
-    new: str = Field(min_length=10, max_length=1024, description="At least 10 characters.")
+    new: str = Field(min_length=12, max_length=1024, description="At least 12 characters, not the user name.")
 
 
 class HealthResponse(_Strict):
@@ -137,6 +138,42 @@ class StateOut(_Strict):
     map_target: str | None = None
     health: dict[str, dict[str, Any]] = Field(default_factory=dict)
     objects: list[dict[str, Any]] = Field(default_factory=list)
+
+
+class UserOut(_Strict):
+    name: str
+    role: Role
+    one_time: bool = Field(description="Still on a one-time password (first login or an admin's reset).")
+    created_s: float = Field(description="Unix time the account was made.")
+
+
+class UserCreate(_Strict):
+    name: str = Field(pattern=r"^[A-Za-z0-9_.-]{2,64}$", description="Account name.")
+    role: Role = "therapist"
+    password: str | None = Field(default=None, min_length=12, max_length=1024,
+                                 description="At least 12 characters, not the name; omitted: a one-time password "
+                                 "is made and returned once.")
+
+
+class RoleChange(_Strict):
+    role: Role
+
+
+class OneTimePassword(_Strict):
+    name: str
+    one_time_password: str | None = Field(description="Shown once; the account must change it after logging in.")
+    logins_ended: int = 0
+
+
+class AuditRow(_Strict):
+    id: int
+    at: str = Field(description="Local time with UTC offset.")
+    who: str = Field(description="Account name, or local:<os user> for a command on the table PC.")
+    action: str = Field(description="viewed_session, viewed_report, exported, exported_all, erased, calibrated, "
+                        "account_changed.")
+    child_code: str | None = None
+    session_id: int | None = None
+    detail: str = ""
 
 
 @dataclass(slots=True)

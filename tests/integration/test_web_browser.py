@@ -8,7 +8,6 @@ and the screenshot must be that green at the projected pixel, and not green far 
 from __future__ import annotations
 
 import asyncio
-import json
 import re
 import time
 import types
@@ -25,7 +24,7 @@ from gazetable.service.stage import FrameContext
 from gazetable.service.store import open_store
 from gazetable.web.dashboard import Dashboard, DashboardStage
 from gazetable.web.palette import rgb
-from tests.integration.chromium import CDP, close, launch, needs_chromium
+from tests.integration.chromium import CDP, close, launch, login, needs_chromium
 
 W, H = 800, 600
 
@@ -80,14 +79,7 @@ def test_chromium_sees_target_object_at_projected_pixel(tmp_path):
             cdp = CDP(ws)
             await cdp("Page.enable")
             await cdp("Emulation.setDeviceMetricsOverride", width=W, height=H, deviceScaleFactor=1, mobile=False)
-            await cdp("Page.navigate", url=url + "dashboard/")  # -> redirected to the login page
-            for _ in range(100):
-                if await cdp.eval("!!document.getElementById('password')"):
-                    break
-                await asyncio.sleep(0.1)
-            await cdp.eval(f"document.getElementById('username').value='therapist';"
-                           f"document.getElementById('password').value={json.dumps(password)};"
-                           f"document.getElementById('login').click();1")
+            await login(cdp, url + "dashboard/", user="therapist", password=password)  # via the login page
             for _ in range(300):  # wait for viser's client to connect and report its camera
                 clients = dash.server.get_clients()
                 if clients and next(iter(clients.values())).camera.image_width > 0:

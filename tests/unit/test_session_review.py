@@ -99,7 +99,7 @@ def test_summary_is_the_report_a_two_page_pdf_and_the_indices(session):
         assert words in html, words
     assert got["pdf"].startswith(b"%PDF") and len(re.findall(rb"/Type\s*/Page\b", got["pdf"])) == 2
     assert got["indices"]["corrections"] == 1 and store.summary_indices() == {sid: got["indices"]}
-    erased = store.erase_child("K1")
+    erased = store.erase_child("K1", who="admin1")
     assert erased["summaries"] == 1 and erased["corrections"] == 1 and erased["notes"] == 1
 
 

@@ -48,6 +48,7 @@ def add_correction(request: Request, session_id: SessionId, body: CorrectionIn) 
 @router.get("/sessions/{session_id}/corrections", tags=["corrections"])
 def list_corrections(request: Request, session_id: SessionId) -> list[dict[str, Any]]:
     call(view(request).session, session_id)
+    view(request).audit(user_of(request), "viewed_session", session_id=session_id, detail="corrections")
     return view(request).store.corrections(session_id)
 
 
@@ -65,6 +66,7 @@ def add_note(request: Request, session_id: SessionId, body: NoteIn) -> dict[str,
 @router.get("/sessions/{session_id}/notes", tags=["sessions"])
 def list_notes(request: Request, session_id: SessionId) -> list[dict[str, Any]]:
     call(view(request).session, session_id)
+    view(request).audit(user_of(request), "viewed_session", session_id=session_id, detail="notes")
     return view(request).store.notes(session_id)
 
 
@@ -81,5 +83,6 @@ def report_pdf(request: Request, session_id: SessionId) -> Response:
         from gazetable.web.pdf import render_pdf
 
         pdf = render_pdf(call(v.report_data, session_id))
+    v.audit(user_of(request), "exported", session_id=session_id, detail="pdf")
     return Response(pdf, media_type="application/pdf",
                     headers={"content-disposition": f'attachment; filename="session_{session_id}.pdf"'})

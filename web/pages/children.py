@@ -119,7 +119,9 @@ def child_page(request: Request, code: str) -> HTMLResponse:
     if not any(c["code"] == code for c in call(v.list_children)):
         raise HTTPException(status_code=404, detail=f"no child {code!r} in the store")
     sessions = call(v.list_sessions, child_code=code)
-    ix = session_indices_of(v, [s["session_id"] for s in sessions])
+    ids = [s["session_id"] for s in sessions]
+    ix = session_indices_of(v, ids)
+    v.audit(user_of(request), "viewed_session", child_code=code, detail=f"child's page: sessions {ids}")
     with_data = sum(1 for i in ix.values() if i.has_data)
     head = (f"<h1>Child {esc(code)}</h1><p>{len(sessions)} session(s), {with_data} with data; "
             f"{esc(gaze_model_state(v, code))}.</p>")

@@ -94,6 +94,8 @@ def session_page(request: Request, session_id: SessionId) -> HTMLResponse:
     v = view(request)
     rig = request.app.state.rig
     data = call(v.report_data, session_id)
+    v.audit(user_of(request), "viewed_session", session_id=session_id, child_code=data.session.get("child_code"),
+            detail="session page")
     s = data.session
     code = s.get("child_code")
     child = f'<a href="/ui/children/{esc(code)}">{esc(code)}</a>' if code else "-"
@@ -128,4 +130,5 @@ def stored_summary(request: Request, session_id: SessionId) -> HTMLResponse:
     stored = view(request).store.summary(session_id)
     if stored is None:
         raise HTTPException(status_code=404, detail=f"session {session_id} has no summary yet (written when it stops)")
+    view(request).audit(user_of(request), "viewed_report", session_id=session_id, detail="stored summary")
     return HTMLResponse(stored["html"])
