@@ -52,13 +52,16 @@ class CDP:
 
     async def wait_for(self, expr: str, *, timeout_s: float = 30.0, what: str = "") -> object:
         """Poll ``expr`` until it is truthy; its value, or an AssertionError naming ``what``."""
-        deadline = time.monotonic() + timeout_s
+        deadline, failed = time.monotonic() + timeout_s, ""
         while time.monotonic() < deadline:
-            value = await self.eval(expr)
+            try:
+                value = await self.eval(expr)
+            except RuntimeError as exc:  # e.g. no document.body while the page reloads
+                value, failed = None, f" (last: {exc})"
             if value:
                 return value
             await asyncio.sleep(0.2)
-        raise AssertionError(f"not seen within {timeout_s:.0f} s: {what or expr}")
+        raise AssertionError(f"not seen within {timeout_s:.0f} s: {what or expr}{failed}")
 
     async def screenshot(self) -> np.ndarray:
         # software WebGL on two loaded cores can take a long while to hand over a frame
