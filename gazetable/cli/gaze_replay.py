@@ -31,7 +31,6 @@ class GazeSessionStage:
 
     def __init__(self, devices: list[GazeSessionDevice]) -> None:
         self.devices = devices
-        self.frames_without_ray = 0
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         ctx.objects = static_targets(ctx.rig, frameset.t_ref_ns)
@@ -41,8 +40,7 @@ class GazeSessionStage:
             if ray is not None:
                 ctx.gaze = ray if ray.source != "none" else None
                 return
-        self.frames_without_ray += bool(frameset.frames)
-        ctx.gaze = None
+        ctx.gaze = None  # an empty tick (the device late or done): no gaze this FrameSet
 
     def close(self) -> None:
         pass
