@@ -1,4 +1,4 @@
-"""Take the README's dashboard screenshot (docs/dashboard.png) of `gazetable demo`.
+"""Take the README's dashboard screenshot (docs/img/dashboard.png) of `gazetable demo`.
 
 Runs ``gazetable demo --replay`` on the pre-rendered twin ``demo`` session (rendered once into
 the data directory's twin cache) with a fresh data directory, logs in as the first-run
@@ -6,7 +6,7 @@ the data directory's twin cache) with a fresh data directory, logs in as the fir
 tests/integration/test_web_browser.py), waits until the scene has settled with the pipeline's
 gaze and objects drawn, and writes the screenshot::
 
-    .venv/bin/python docs/dashboard_screenshot.py [--out docs/dashboard.png] [--wait-s 25]
+    .venv/bin/python docs/dashboard_screenshot.py [--out docs/img/dashboard.png] [--wait-s 25]
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ os.environ["DEPTHAI_TELEMETRY"] = "0"
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
-import base64  # noqa: E402
 import re  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -32,8 +31,10 @@ import websockets  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-from tests.integration.test_web_browser import CDP, H, W, _close, _launch, log_in  # noqa: E402
+from tests.integration.chromium import CDP, close, launch, login  # noqa: E402
 from tests.procs import free_port  # noqa: E402
+
+W, H = 800, 600
 
 
 def demo_session() -> Path:
@@ -44,13 +45,13 @@ def demo_session() -> Path:
 
 
 async def shoot(url: str, password: str, *, wait_s: float, profile: str) -> np.ndarray:
-    proc, page_ws = _launch(profile)
+    proc, page_ws = launch(profile, width=W, height=H)
     try:
         async with websockets.connect(page_ws, max_size=None) as ws:
             cdp = CDP(ws, timeout_s=180.0)  # software WebGL on a loaded machine draws slowly
             await cdp("Page.enable")
-            await cdp("Emulation.setDeviceMetricsOverride", width=W, height=H, deviceScaleFactor=1, mobile=False)
-            await log_in(cdp, url + "dashboard/", password)
+            await cdp.viewport(W, H)
+            await login(cdp, url + "dashboard/", user="therapist", password=password)
             await asyncio.sleep(wait_s)  # software WebGL fades the scene in; the pipeline fills it
             for _ in range(60):  # a moment when a camera tracks the face and attention has a target
                 text = str(await cdp.eval("document.body.innerText"))
@@ -61,15 +62,14 @@ async def shoot(url: str, password: str, *, wait_s: float, profile: str) -> np.n
             await cdp.eval("document.querySelectorAll('.mantine-Notification-closeButton, "
                            ".mantine-Notification-root button').forEach(b => b.click()); 1")
             await asyncio.sleep(2.0)
-            shot = await cdp("Page.captureScreenshot", format="png")
-            return cv2.imdecode(np.frombuffer(base64.b64decode(shot["data"]), np.uint8), cv2.IMREAD_COLOR)
+            return await cdp.screenshot()
     finally:
-        _close(proc)
+        close(proc)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default=str(ROOT / "docs" / "dashboard.png"))
+    ap.add_argument("--out", default=str(ROOT / "docs" / "img" / "dashboard.png"))
     ap.add_argument("--wait-s", type=float, default=25.0, help="seconds after the login before the screenshot")
     a = ap.parse_args()
     from gazetable.core.models import default_data_dir

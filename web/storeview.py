@@ -52,6 +52,24 @@ def session_out(d: dict[str, Any]) -> dict[str, Any]:
             "extra": extra}
 
 
+def session_calibration(row: dict[str, Any], store: Any) -> dict[str, Any]:
+    """The calibration a session ran with: its rig (name, date, per-sensor reprojection error)
+    and the child's gaze model (date), from the session row and the child's parameters."""
+    rig = row.get("rig") if isinstance(row.get("rig"), dict) else {}
+    sensors = {sid: {"role": s.get("role", ""), "rms_px": s.get("rms_px"), "date": s.get("date", "")}
+               for sid, s in (rig.get("sensors") or {}).items() if isinstance(s, dict)}
+    out: dict[str, Any] = {"rig_name": rig.get("name", ""), "rig_date": rig.get("date", ""), "sensors": sensors,
+                           "gaze_model": None}
+    code = row.get("child_code")
+    text = store.get_child_param(code, "gaze_model") if code else None
+    if text:
+        try:
+            out["gaze_model"] = json.loads(text)
+        except json.JSONDecodeError:
+            logger.warning("child %s: stored gaze_model is not JSON; shown as missing", code)
+    return out
+
+
 class StoreView:
     """Routes' access to the store (reads on the store's reader, writes on its writer thread)."""
 
@@ -190,8 +208,16 @@ class StoreView:
             data.att_t_ns = np.array([a.t_ns for a in att], dtype=np.int64)
             data.att_target = np.array([a.map_target for a in att], dtype=object)
             data.att_probability = np.array([a.map_probability for a in att], dtype=float)
+            data.att_valid = np.array([a.gaze_confidence > 0 for a in att], dtype=bool)
         data.episodes = [e.to_dict() for e in self.store.episodes(session_id)]
         data.markers = [m.to_dict() for m in self.store.markers(session_id)]
         data.cues = [c.to_dict() for c in self.store.cues(session_id)]
         data.labels = {o.object_id: o.label for o in self.store.objects(session_id) if o.label}
+        rig = self._session_row(session_id).get("rig") or {}
+        for tid, t in (rig.get("targets") or {}).items():  # the robot and the therapist, as the rig names them
+            if isinstance(t, dict) and t.get("label"):
+                data.labels.setdefault(tid, str(t["label"]))
+        data.corrections = self.store.corrections(session_id)
+        data.notes = self.store.notes(session_id)
+        data.calibration = session_calibration(self._session_row(session_id), self.store)
         return data

@@ -61,7 +61,7 @@ class DoctorStage:
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
         now = time.monotonic()
-        seen = set(ctx.faces) | set(ctx.extras.get("checked_faces") or ())
+        seen = set(ctx.faces) | set(ctx.camera_run.checked if ctx.camera_run is not None else ())
         for sid, f in frameset.frames.items():
             if sid in seen:
                 self.faces_s[sid] = now

@@ -150,7 +150,9 @@ def _sessions_of(c: httpx.Client, code: str) -> list[dict]:
 
 
 def test_page_of_another_origin_in_chromium_receives_nothing_and_presses_nothing(demo, tmp_path):
-    from tests.integration.test_web_browser import CDP, CHROMIUM, _close, _launch, log_in
+    from tests.integration.chromium import CDP, CHROMIUM, login
+    from tests.integration.chromium import close as _close
+    from tests.integration.chromium import launch as _launch
 
     if CHROMIUM is None:
         pytest.skip("Debian chromium is not installed (apt-get install chromium)")
@@ -180,7 +182,7 @@ def test_page_of_another_origin_in_chromium_receives_nothing_and_presses_nothing
             async with websockets.connect(page_ws, max_size=None) as ws:
                 cdp = CDP(ws)
                 await cdp("Page.enable")
-                await log_in(cdp, demo.url + "login", demo.password)  # the browser holds the cookie now
+                await login(cdp, demo.url + "login", user="therapist", password=demo.password)  # the browser holds the cookie now
                 for _ in range(100):
                     if "/dashboard/" in str(await cdp.eval("location.href")):
                         break
