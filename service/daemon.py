@@ -160,8 +160,8 @@ class Daemon:
             if self.session_id is not None:
                 try:
                     self.store.end_session(self.session_id, state=self._stop_state, reason=self.stop_reason)
-                except Exception:  # noqa: BLE001 - the disk may be gone; the next start marks it
-                    logger.exception("could not mark session %s ended", self.session_id)
+                except Exception as exc:  # noqa: BLE001 - the disk may be gone; the next start marks it
+                    logger.error("could not mark session %s ended (%s); the next start marks it", self.session_id, exc)
             if self.close_store:
                 self.store.close()
         self.notifier.close()

@@ -12,11 +12,12 @@ from typing import Literal
 from fastapi import APIRouter, Depends, HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
-from gazetable.web.admin import require_admin
+from gazetable.web.admin import ADMIN_TAG, require_admin
 
 logger = logging.getLogger(__name__)
 
-router = APIRouter(dependencies=[Depends(require_admin)])
+router = APIRouter(tags=[ADMIN_TAG], dependencies=[Depends(require_admin)],
+                   responses={403: {"description": "admin role needed"}})
 
 
 class DoctorRow(BaseModel):
@@ -36,7 +37,7 @@ class DoctorOut(BaseModel):
     rows: list[DoctorRow]
 
 
-@router.get("/doctor", response_model=DoctorOut, response_model_by_alias=True, tags=["system"],
+@router.get("/doctor", response_model=DoctorOut, response_model_by_alias=True,
             responses={404: {"description": "no doctor in this process (the API runs without the service)"}})
 def doctor(request: Request) -> DoctorOut:
     """Every check of ``gazetable doctor`` on the running service: its sensors as they deliver now, the

@@ -229,8 +229,8 @@ def test_every_admin_route_refuses_a_therapist_and_admits_an_admin(demo, ana):
         sweep = admin_sweep(admin, therapist)
         assert {("POST", "/children/{code}/erase"), ("GET", "/users"), ("POST", "/users"),
                 ("PUT", "/users/{name}/role"), ("POST", "/users/{name}/password"), ("DELETE", "/users/{name}"),
-                ("GET", "/export"), ("GET", "/audit"), ("GET", "/admin/audit"), ("GET", "/admin/security")
-                } <= sweep["admin_ops"]
+                ("GET", "/export"), ("GET", "/audit"), ("GET", "/admin/audit"), ("GET", "/admin/security"),
+                ("GET", "/doctor")} <= sweep["admin_ops"]
         assert sweep["refused_therapist"] == sweep["admin_ops"]  # no more, no fewer
         assert sweep["refused_admin"] == set()
         r = therapist.get("/users")
