@@ -19,15 +19,15 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from gazetable.core.models import default_data_dir
-from gazetable.core.rig import Rig, RigError, default_rig, load_rig
+from gazetable.core.rig import Rig, RigError, SensorRole, default_rig, load_rig
 from gazetable.service.clinic.settings import ClinicConfig
 
 logger = logging.getLogger(__name__)
 
 DeviceKind = Literal["webcam", "oak", "replay", "twin"]
-StreamRole = Literal["face_cam", "child_depth", "table_depth"]
 ZenohMode = Literal["peer", "client", "router"]
 DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
+TWIN_EVENTBOX = "twin"  # eventbox.url of the twin's emulated box
 
 
 class ConfigError(ValueError):
@@ -48,7 +48,7 @@ class StreamConfig(_Model):
 
     sensor_id: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_\-]+$",
                            description="Sensor id; must match a sensor of the rig file.")
-    role: StreamRole = Field(description="What the stream is for: face_cam, child_depth or table_depth.")
+    role: SensorRole = Field(description="What the stream is for: face_cam, child_depth or table_depth.")
     width: int = Field(gt=0, le=8192, description="Requested image width in pixels.")
     height: int = Field(gt=0, le=8192, description="Requested image height in pixels.")
     fps: float = Field(gt=0, le=240, description="Requested frame rate in frames per second.")
@@ -184,7 +184,8 @@ class SessionOptions(_Model):
 class EventBoxConfig(_Model):
     """The serial event box on the table (buttons/pedal for trial markers, LED for sync flashes)."""
 
-    url: str = Field(description="Serial port or pyserial URL, e.g. /dev/gazetable/eventbox or loop://.")
+    url: str = Field(description="Serial port or pyserial URL, e.g. /dev/gazetable-eventbox or loop://; "
+                                 "`twin`: the twin's emulated box on a socat pty pair (needs a twin device).")
     baudrate: int = Field(default=115200, ge=1200, le=4_000_000, description="Serial speed in baud.")
 
 
@@ -213,6 +214,9 @@ class Config(_Model):
                 if s.sensor_id in seen:
                     raise ValueError(f"sensor {s.sensor_id!r} is configured twice (devices {seen[s.sensor_id]} and {i})")
                 seen[s.sensor_id] = i
+        if self.eventbox is not None and self.eventbox.url == TWIN_EVENTBOX and not any(
+                d.kind == "twin" for d in self.devices):
+            raise ValueError(f"eventbox.url = {TWIN_EVENTBOX!r} emulates the twin's box: it needs a twin device")
         return self
 
     def sensor_ids(self) -> list[str]:

@@ -8,7 +8,7 @@ from typing import Any, Callable, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from gazetable.core.types import Marker
+from gazetable.core.types import Marker, MarkerKind
 from gazetable.web.users import Role
 
 logger = logging.getLogger(__name__)
@@ -39,6 +39,8 @@ class PasswordChange(_Strict):
 class HealthResponse(_Strict):
     status: Literal["ok", "degraded"]
     sensors: dict[str, str] = Field(default_factory=dict, description="Sensor id -> state.")
+    stages: dict[str, int] = Field(default_factory=dict,
+                                   description="Stage name -> errors so far, for the stages that raised.")
 
 
 class ChildCreate(_Strict):
@@ -85,7 +87,7 @@ class SessionDetail(SessionOut):
 
 
 class MarkerIn(_Strict):
-    kind: Literal["trial_start", "prompt", "reward", "trial_end", "sync_flash"]
+    kind: MarkerKind
     note: str = Field(default="", max_length=500)
     target_id: str | None = Field(default=None, max_length=64)
     t_ns: int | None = Field(default=None, ge=0, description="Host-monotonic time; now when omitted.")
@@ -109,6 +111,20 @@ class ObjectOut(_Strict):
     kind: str = "object"
 
 
+class CorrectionIn(_Strict):
+    kind: Literal["wrong", "was"] = Field(description="'wrong': the decision was wrong; 'was': the child "
+                                          "looked at ``target``.")
+    target: str | None = Field(default=None, max_length=64, description="With 'was': the target id.")
+    t_s: float | None = Field(default=None, ge=0, le=86400,
+                              description="Seconds into the session (from its first stored row); now when omitted "
+                              "(a running session only).")
+    note: str = Field(default="", max_length=500)
+
+
+class NoteIn(_Strict):
+    text: str = Field(min_length=1, max_length=2000, description="Free text about the session; no names.")
+
+
 class CalibrationStatus(_Strict):
     rig_name: str
     rig_date: str
@@ -124,6 +140,8 @@ class StateOut(_Strict):
     map_target: str | None = None
     health: dict[str, dict[str, Any]] = Field(default_factory=dict)
     objects: list[dict[str, Any]] = Field(default_factory=list)
+    stage_faults: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description="Stages that raised: errors so far, the last error, whether within 10 s.")
 
 
 class UserOut(_Strict):
@@ -173,3 +191,7 @@ class Controls:
     on_session_stop: Callable[[int], None] | None = None
     on_marker: Callable[[Marker], None] | None = None
     on_object_label: Callable[[str, str], None] | None = None
+    doctor_report: Callable[[], dict[str, Any]] | None = None  # GET /doctor: the running service's checks
+    # a stored correction (its row) and, when it names a table object, its Confirmation
+    # (web/corrections.py) for the child's learned prior
+    on_correction: Callable[[dict[str, Any], Any], None] | None = None

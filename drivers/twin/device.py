@@ -2,8 +2,12 @@
 
 All sensors come from one scene clock: each ``read`` renders one instant for every sensor and
 returns their frames (truth filled). ``realtime=True`` paces reads to the scenario's fps on the
-host clock (a slow renderer then skips scene time rather than falling behind); ``realtime=False``
-renders every frame as fast as possible. The GL context belongs to the thread that reads, so
+host clock (a slow renderer then skips scene time rather than falling behind, unless
+``skip_late=False``: then every instant is rendered in order, stamped with its capture time and
+delivered late, like a camera whose frames queue up); ``realtime=False`` renders every frame as
+fast as possible. With a flash board attached (:meth:`TwinDevice.follow_flashes`), the event
+box's LED lights as the emulated box (``drivers/twin/eventbox.py``) commands, at the host times
+it wrote there. The GL context belongs to the thread that reads, so
 it is (re)created on first read in a new thread.
 """
 
@@ -18,6 +22,7 @@ from gazetable.core.rig import Rig
 from gazetable.core.types import Cue, Frame
 from gazetable.drivers.base import Device, DeviceError, StreamInfo
 from gazetable.drivers.session_format import EndOfStream
+from gazetable.drivers.twin.eventbox import FlashBoard
 from gazetable.drivers.twin.scenario import Scenario, ScenarioError, load_scenario
 from gazetable.drivers.twin.world import TwinWorld
 
@@ -29,7 +34,7 @@ class TwinDevice(Device):
 
     def __init__(self, scenario: Scenario | str | Path, *, rig: Rig, seed: int = 0, realtime: bool = True,
                  fps: float | None = None, loop: bool = True, sensor_ids: list[str] | None = None,
-                 with_ids: bool = True, device_id: str = "twin") -> None:
+                 with_ids: bool = True, device_id: str = "twin", skip_late: bool = True) -> None:
         self.device_id = device_id
         self.rig = rig
         try:
@@ -38,6 +43,7 @@ class TwinDevice(Device):
             raise DeviceError(f"{device_id}: {exc}") from exc
         self.seed = seed
         self.realtime = realtime
+        self.skip_late = skip_late
         self.fps = float(fps or self.scenario.fps)
         self.loop = loop
         self.sensor_ids = list(sensor_ids or rig.sensors)
@@ -48,6 +54,8 @@ class TwinDevice(Device):
         self._t0_ns = 0
         self._lock = threading.Lock()
         self._pending_cues: list[Cue] = []
+        self._flash_board: FlashBoard | None = None
+        self._flashes_seen = 0
 
     def _make_world(self) -> None:
         if self._world is not None:
@@ -82,6 +90,11 @@ class TwinDevice(Device):
         with self._lock:
             self._pending_cues.append(cue)
 
+    def follow_flashes(self, board: FlashBoard) -> None:
+        """Light the LED for every flash the emulated box writes on ``board`` (read before each render;
+        the box writes a flash before it begins, so no instant rendered after its onset misses it)."""
+        self._flash_board, self._flashes_seen = board, board.count()
+
     def read(self, timeout_s: float = 1.0) -> list[Frame]:
         if self._world is None:
             raise DeviceError(f"{self.device_id}: read before open")
@@ -103,8 +116,15 @@ class TwinDevice(Device):
                 return []
             if due > now:
                 time.sleep((due - now) / 1e9)
-            else:  # behind: skip to the current instant instead of queueing up lag
+            elif self.skip_late:  # behind: skip to the current instant instead of queueing up lag
                 self._seq = max(self._seq, int((now - self._t0_ns) // period_ns))
+        flashes = self._flash_board.since(self._flashes_seen) if self._flash_board is not None else []
+        self._flashes_seen += len(flashes)
+        for on_ns, dur_ns in flashes:
+            t_on = self.scene_time_s(on_ns)
+            if self.loop:
+                t_on %= self.scenario.duration_s
+            self._world.timeline.add_flash(t_on, dur_ns / 1e9)
         t_s = self._seq / self.fps
         if t_s >= self.scenario.duration_s:
             if not self.loop:

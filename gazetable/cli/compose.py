@@ -1,34 +1,42 @@
 """Wiring for the daemon commands: config -> devices, stages, store, Daemon.
 
 This is the composition root's one place that knows which driver class serves which device
-kind (the twin included, which only ``gazetable.cli`` may import) and which stages run in
-which order. Drivers still being written elsewhere are imported lazily, so a missing one is a
-clear message naming the device rather than an import error at start-up.
+kind (the twin included, which only ``gazetable.cli`` may import) and which stages it builds;
+where each runs and what it reads and writes is their spec (service/pipeline_spec.py). Drivers
+still being written elsewhere are imported lazily, so a missing one is a clear message naming
+the device rather than an import error at start-up.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import importlib
 import importlib.util
 import logging
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from gazetable.core.rig import Rig
 from gazetable.drivers.base import Device
 from gazetable.drivers.replay import ReplayDevice
-from gazetable.service.config import Config, DeviceConfig
-from gazetable.service.daemon import MAPPING_STAGES, SYNC_WAIT_FOR, Daemon
+from gazetable.service.config import TWIN_EVENTBOX, Config, DeviceConfig
+from gazetable.service.daemon import Daemon
 from gazetable.service.pipeline import StoreStage
-from gazetable.service.stage import Stage
+from gazetable.service.pipeline_spec import PipelineSpec, StageSpec, store_stage, table_stages
 from gazetable.service.store import Store, open_store
 
 logger = logging.getLogger(__name__)
 
 TWIN_MODULE = "gazetable.drivers.twin.device"
 DEFAULT_SCENARIO = "demo"
-HEAVY_PERIOD_S = 0.2  # objects, voxel-map and table-saliency update period (bench/end_to_end.py measured why)
 
 
 class WiringError(RuntimeError):
@@ -52,8 +60,12 @@ def _driver(module: str, cls: str, what: str) -> Any:
         raise
 
 
-def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
-    """One device from its config entry (``name`` is its id in logs and health)."""
+def build_device(dev: DeviceConfig, *, name: str, rig: Rig, twin_skip_late: bool = True) -> Device:
+    """One device from its config entry (``name`` is its id in logs and health).
+
+    ``twin_skip_late=False``: a live twin renders every instant in order, late, instead of
+    skipping to the present (the sync measurement needs every frame at the scenario's rate).
+    """
     what = f"devices[{name}] ({dev.kind})"
     if dev.kind == "replay":
         assert dev.file is not None  # the config model requires it
@@ -67,7 +79,7 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
         twin = _driver(TWIN_MODULE, "TwinDevice", what)
         return twin(dev.scenario or DEFAULT_SCENARIO, rig=rig, seed=dev.seed, realtime=dev.realtime,
                     loop=dev.loop is not False, sensor_ids=[s.sensor_id for s in dev.streams] or None,
-                    device_id=name)
+                    device_id=name, skip_late=twin_skip_late)
     s = dev.streams[0]  # webcams and OAKs have exactly one stream (the config model checks it)
     if dev.kind == "webcam":
         cls = _driver("gazetable.drivers.webcam", "WebcamDevice", what)
@@ -80,8 +92,68 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
                device_id=name)
 
 
-def build_devices(config: Config, *, rig: Rig) -> list[Device]:
-    return [build_device(d, name=config.device_name(i), rig=rig) for i, d in enumerate(config.devices)]
+def build_devices(config: Config, *, rig: Rig, twin_skip_late: bool = True) -> list[Device]:
+    return [build_device(d, name=config.device_name(i), rig=rig, twin_skip_late=twin_skip_late)
+            for i, d in enumerate(config.devices)]
+
+
+def device_serials(config: Config) -> dict[str, str]:
+    """Sensor id -> the serial of the configured device it comes from (webcams by udev, OAKs by MXID)."""
+    from gazetable.drivers.discovery.udev import serial_for_path
+
+    out = {}
+    for dev in config.devices:
+        serial = ""
+        if dev.kind == "oak":
+            serial = dev.mxid or ""
+        elif dev.kind == "webcam" and dev.path:
+            serial = serial_for_path(dev.path)
+        if serial:
+            out.update({s.sensor_id: serial for s in dev.streams})
+    return out
+
+
+def _die_with_parent() -> None:
+    """In a child before exec: SIGTERM it when this process dies, however (Linux prctl)."""
+    ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def eventbox_url(config: Config, devices: Sequence[Device], stack: contextlib.ExitStack) -> str:
+    """The serial URL of the configured event box; for ``twin``, the host end of a socat pty pair
+    whose other end the twin's emulated box (a process of its own) serves, lighting the twin
+    devices' LED (stopped with ``stack``)."""
+    assert config.eventbox is not None
+    if config.eventbox.url != TWIN_EVENTBOX:
+        return config.eventbox.url
+    board_cls = _driver("gazetable.drivers.twin.eventbox", "FlashBoard", "eventbox (twin)")
+    twin_cls = _driver(TWIN_MODULE, "TwinDevice", "eventbox (twin)")
+    twins = [d for d in (getattr(d, "twin", d) for d in devices) if isinstance(d, twin_cls)]
+    socat = shutil.which("socat")
+    if not twins or socat is None:
+        raise WiringError("eventbox.url = 'twin' needs a twin device and socat (deploy/apt-packages.txt)")
+    folder = Path(tempfile.mkdtemp(prefix="gazetable-eventbox-"))
+    stack.callback(shutil.rmtree, folder, ignore_errors=True)
+    host, box = folder / "host", folder / "box"
+    procs = [subprocess.Popen([socat, f"pty,raw,echo=0,link={host}", f"pty,raw,echo=0,link={box}"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent)]
+    stack.callback(lambda: [(p.terminate(), p.wait(5)) for p in reversed(procs)])
+    deadline = time.monotonic() + 5.0
+    while not (host.exists() and box.exists()):
+        if procs[0].poll() is not None or time.monotonic() > deadline:
+            raise WiringError("eventbox (twin): socat did not create its pty pair")
+        time.sleep(0.01)
+    board = board_cls(folder / "flashes", create=True)
+    stack.callback(board.close)
+    for twin in twins:
+        twin.follow_flashes(board)
+    seed = next((d.seed for d in config.devices if d.kind == "twin"), 0)
+    procs.append(subprocess.Popen([sys.executable, "-m", "gazetable.drivers.twin.eventbox", "--port", str(box),
+                                   "--board", str(board.path), "--seed", str(seed)], stdout=subprocess.PIPE, text=True,
+                                  preexec_fn=_die_with_parent))
+    ready = procs[-1].stdout.readline() if procs[-1].stdout is not None else ""  # its imports take a moment
+    if ready.strip() != "twin event box ready":
+        raise WiringError(f"eventbox (twin): the emulated box did not start (exit {procs[-1].poll()})")
+    return str(host)
 
 
 def sensor_ids_for(config: Config, devices: Sequence[Device], rig: Rig) -> list[str]:
@@ -96,10 +168,10 @@ def sensor_ids_for(config: Config, devices: Sequence[Device], rig: Rig) -> list[
     return list(dict.fromkeys(ids))
 
 
-def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None) -> list[Stage]:
-    """Perception and attention in pipeline order: face -> selector -> gaze -> objects -> map ->
-    attention -> episodes. Per-child object priors come from the store; cues and markers reach
-    the episode stage through ``inbox`` (an ``EventInbox``, shared with the bus).
+def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None) -> list[StageSpec]:
+    """Perception and attention, declared as the table's spec says (pipeline_spec.table_stages).
+    Per-child object priors come from the store; cues and markers reach the episode stage through
+    ``inbox`` (an ``EventInbox``, shared with the bus).
     """
     try:
         from gazetable.core.models import model_path, verify_model
@@ -116,36 +188,29 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True)
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
-    # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
-    # The daemon runs these four in its stage-mapping thread (service/daemon.py MAPPING_STAGES).
-    return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
-            MapStage(period_s=HEAVY_PERIOD_S), SaliencyStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
-            MapLabelsStage(),
-            AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
+    table_id = table[0] if table else None
+    return table_stages(face=face, selector=selector, gaze=gaze, objects=ObjectsStage(sensor_id=table_id),
+                        map_=MapStage(), saliency=SaliencyStage(sensor_id=table_id),
+                        map_labels=MapLabelsStage(), attention=AttentionStage(priors=priors),
+                        episodes=EpisodeStage(inbox=inbox or EventInbox(), priors=priors))
 
 
-def build_stages(config: Config, *, rig: Rig, store: Store | None, before: Sequence[Stage] = (),
-                 sinks: Sequence[Stage] = ()) -> list[Stage]:
-    """The pipeline in its order: ``before`` (perception, attention), the store, then ``sinks``."""
-    stages: list[Stage] = [*before]
-    if store is not None:
-        stages.append(StoreStage(store))
-    return stages + [*sinks]
+def pipeline_for(*, store: Store | None, before: Sequence[StageSpec] = (), sinks: Sequence[StageSpec] = (),
+                 **options: Any) -> PipelineSpec:
+    """The daemon's spec: ``before`` (perception, attention), the store, then ``sinks``; ``options``
+    are :class:`PipelineSpec`'s thread options (its defaults are the product's)."""
+    stored = [store_stage(StoreStage(store))] if store is not None else []
+    return PipelineSpec((*before, *stored, *sinks), **options)
 
 
 def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, store: Store | None = None,
-                before: Sequence[Stage] = (), sinks: Sequence[Stage] = (), open_db: bool = True,
-                close_store: bool = True, mapping_stages: Sequence[str] = MAPPING_STAGES,
-                sync_wait_for: Literal["all", "reference"] = SYNC_WAIT_FOR,
-                thread_nice: dict[str, int] | None = None, gc_freeze: bool = True) -> Daemon:
-    """A daemon wired from ``config``: its rig, devices, stages and the data directory's store.
-
-    ``mapping_stages``: the stages of the daemon's third thread (``()``: all in the analysis thread,
-    the benchmarks' baseline). ``sync_wait_for``: the synchronizer's policy (``"all"``: the
-    benchmarks' baseline). ``thread_nice``: the daemon's per-thread-kind nice increments (None:
-    its defaults; {}: none, the benchmarks' baseline). ``gc_freeze``: as the daemon's (False: the
-    benchmarks' baseline).
-    """
+                before: Sequence[StageSpec] = (), sinks: Sequence[StageSpec] = (), close_store: bool = True,
+                spec: PipelineSpec | None = None, open_db: bool = True) -> Daemon:
+    """A daemon wired from ``config``: its rig, devices, the data directory's store (none with
+    ``open_db=False``) and the pipeline ``spec`` (default: :func:`pipeline_for` of the store,
+    ``before`` and ``sinks``)."""
+    if spec is not None and (before or sinks):
+        raise ValueError("make_daemon: give the stages either as a spec or as before/sinks, not both")
     rig = config.load_rig()
     owns_store = store is None and open_db
     if owns_store:
@@ -153,10 +218,12 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
     try:
         devs = list(devices) if devices is not None else build_devices(config, rig=rig)
         ids = sensor_ids_for(config, devs, rig)
-        stages = build_stages(config, rig=rig, store=store, before=before, sinks=sinks)
-        return Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
-                      close_store=close_store, mapping_stages=mapping_stages, sync_wait_for=sync_wait_for,
-                      thread_nice=thread_nice, gc_freeze=gc_freeze)
+        spec = spec if spec is not None else pipeline_for(store=store, before=before, sinks=sinks)
+        daemon = Daemon(config, devices=devs, spec=spec, store=store, rig=rig, sensor_ids=ids,
+                        close_store=close_store)
+        # the rig's measured sensor latencies (gazetable calibrate sync) correct every frame stamp
+        daemon.synchronizer.set_offsets({k: v for k, v in rig.latency_offsets_ns().items() if k in ids})
+        return daemon
     except BaseException:
         if owns_store and store is not None:
             store.close()

@@ -9,6 +9,7 @@ the daemon's pipeline. Bound to 127.0.0.1 unless the config says otherwise.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import sys
 import threading
@@ -149,9 +150,12 @@ def child_erase(code: str = typer.Argument(..., help="The child's pseudonymous c
 
 
 def report(session: int = typer.Argument(..., help="Session id."),
-           out: Path = typer.Option(..., "--out", "-o", help="HTML file to write."),
+           out: Path = typer.Option(..., "--out", "-o", help="File to write: .pdf for the printable summary "
+                                    "(two A4 pages), else the HTML report."),
            config: Optional[Path] = ConfigOpt) -> None:
-    """Write a session's HTML report (plots embedded); the view goes into the audit log."""
+    """Write a session's report: HTML (plots embedded) or, for a .pdf name, the printable summary;
+    the view goes into the audit log."""
+    from gazetable.web.pdf import render_pdf
     from gazetable.web.report import render_report
 
     with _reading_store(config) as store:
@@ -162,7 +166,10 @@ def report(session: int = typer.Argument(..., help="Session id."),
             typer.echo(f"error: {exc} ({store.path})", err=True)
             raise typer.Exit(1) from None
         try:
-            out.write_text(render_report(data), encoding="utf-8")
+            if out.suffix.lower() == ".pdf":
+                out.write_bytes(render_pdf(data))
+            else:
+                out.write_text(render_report(data), encoding="utf-8")
         except OSError as exc:
             typer.echo(f"error: cannot write {out}: {exc.strerror or exc}", err=True)
             raise typer.Exit(1) from None
@@ -210,18 +217,18 @@ def register(app: typer.Typer) -> None:
 
 # -- running the web side next to the daemon -----------------------------------------------------
 def make_dashboard(app_config: Any, store: Any, rig: Rig, *, controls: Controls | None = None) -> "Dashboard":
-    """The viser dashboard on loopback (port: web.port + 10 unless ``web.dashboard_port`` is set)."""
+    """The viser dashboard on loopback, on port web.port + 10 (viser moves on when it is taken)."""
     from gazetable.web.dashboard import Dashboard
 
     web = app_config.web
-    port = int(getattr(web, "dashboard_port", 0) or web.port + 10)
+    port = int(web.port) + 10
     view = StoreView(store, recordings_dir=Path(app_config.data_dir) / RECORDINGS_DIR)
     return Dashboard(rig, view=view, controls=controls, host="127.0.0.1", port=port)
 
 
 def _with_dashboard(controls: Controls, dash: "Dashboard") -> Controls:
-    """Controls that also tell the dashboard when the API starts or stops a session."""
-    start, stop = controls.on_session_start, controls.on_session_stop
+    """Controls that also tell the dashboard when the API starts or stops a session or renames an object."""
+    start, stop, relabel = controls.on_session_start, controls.on_session_stop, controls.on_object_label
 
     def on_start(sid: int, code: str, allow_video: bool) -> None:
         dash.set_session(sid, code, allow_video=allow_video)
@@ -234,8 +241,12 @@ def _with_dashboard(controls: Controls, dash: "Dashboard") -> Controls:
         if stop is not None:
             stop(sid)
 
-    return Controls(on_session_start=on_start, on_session_stop=on_stop, on_marker=controls.on_marker,
-                    on_object_label=controls.on_object_label)
+    def on_label(object_id: str, label: str) -> None:
+        dash.live.relabel(object_id, label)  # the next rename checks against it at once
+        if relabel is not None:
+            relabel(object_id, label)
+
+    return dataclasses.replace(controls, on_session_start=on_start, on_session_stop=on_stop, on_object_label=on_label)
 
 
 def serving_options(web: Any) -> tuple[dict[str, Any], bool, str]:

@@ -10,6 +10,7 @@ import psycopg
 from psycopg import sql
 from psycopg.rows import dict_row
 
+from gazetable.service.clinic import pgschema
 from gazetable.service.clinic.pg import SCHEMA
 from gazetable.service.clinic.sqlpg import erase_statements
 from gazetable.service.store.replicated import REPLICATED
@@ -130,11 +131,13 @@ def session_detail(conn: psycopg.Connection, table_id: str, session_id: int) -> 
         if row is None:
             return None
         row["counts"] = {}
-        for spec in REPLICATED:
-            if spec.child == "session":
+        for spec in REPLICATED:  # (a summary's local id is its session's id: it has no session_id column)
+            if spec.child == "session" and "session_id" in dict(pgschema.reference_columns()[spec.name]):
                 row["counts"][spec.name] = cur.execute(sql.SQL(
                     "SELECT count(*) AS n FROM {} WHERE table_id = %s AND session_id = %s").format(
                     sql.Identifier(S, spec.name)), (table_id, session_id)).fetchone()["n"]
+        row["summary"] = cur.execute(f"SELECT count(*) > 0 AS has FROM {S}.summaries WHERE table_id = %s AND "
+                                     "local_id = %s", (table_id, session_id)).fetchone()["has"]
         row["episodes"] = cur.execute(
             f"SELECT kind, target, start_ns, end_ns, duration_s, caption FROM {S}.episodes WHERE table_id = %s AND "
             "session_id = %s ORDER BY start_ns", (table_id, session_id)).fetchall()

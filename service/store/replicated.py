@@ -58,6 +58,9 @@ REPLICATED: tuple[Replicated, ...] = (
     Replicated("cues", child="session"),
     Replicated("objects", child="session", key=("session_id", "object_id"), mutable=True),
     Replicated("labels", child="session"),
+    Replicated("corrections", child="session"),
+    Replicated("notes", child="session"),
+    Replicated("summaries", child="session", mutable=True),  # its row id is the session's id
     Replicated("audit", child="child_code", erasable=False),
 )
 BY_NAME = {r.name: r for r in REPLICATED}

@@ -105,7 +105,11 @@ def test_exactly_once_across_an_outage(server, cfg, tmp_path):
             _wait("first catch-up", lambda: _caught_up(r))
             server.stop()
             _fill(store, sid, 200, t0=300)  # the session goes on while the clinic is down
+            store.add_correction(sid, t_ns=310, user="ther", kind="was", system_target="robot", target="cup")
+            store.add_note(sid, user="ther", text="looked at the cup")
             store.end_session(sid)
+            store.put_summary(sid, html="<p>1</p>", pdf=b"%PDF-1 first", indices={"robot": 0.5})
+            store.put_summary(sid, html="<p>2</p>", pdf=b"%PDF-1 \x00\xff second", indices={"robot": 0.4})
             _wait("the outage noticed", lambda: r.status()["state"] == "down")
             server.start()
             _wait("catch-up after the outage", lambda: _caught_up(r) and _pairs(cfg, "tA")["gaze_samples"][-1:] == [500])
@@ -118,6 +122,11 @@ def test_exactly_once_across_an_outage(server, cfg, tmp_path):
         state = c.execute("SELECT state FROM gazetable.sessions WHERE table_id = 'tA'").fetchone()[0]
         (status,) = queries.status(c)
     assert state == "finished" and status["backlog_rows"] == 0 and status["host"] == socket.gethostname()
+    with pg.connect(cfg, autocommit=True) as c:  # the therapist's rows too; a replaced summary is the newest
+        assert c.execute("SELECT target FROM gazetable.corrections WHERE table_id = 'tA'").fetchall() == [("cup",)]
+        assert c.execute("SELECT text FROM gazetable.notes WHERE table_id = 'tA'").fetchall() == [("looked at the cup",)]
+        assert c.execute("SELECT local_id, html, pdf FROM gazetable.summaries WHERE table_id = 'tA'").fetchall() == [
+            (sid, "<p>2</p>", b"%PDF-1 \x00\xff second")]
     with sqlite3.connect(tmp_path / "gazetable.db") as c:  # the position is kept in the table's own store
         assert dict(c.execute("SELECT key, value FROM repl_state"))["pos:gaze_samples"] == "500"
 

@@ -252,7 +252,7 @@ def test_two_tables_replicate_through_outages_and_a_child_follows(clinic: Clinic
             assert 'href="/clinic/children/C1"' in web.get("/clinic/children").text
             first = sessions[0]
             detail = web.get(f"/clinic/api/sessions/{first['table_id']}/{first['session_id']}").json()
-            assert detail["child_code"] == "C1" and detail["counts"]["gaze_samples"] > 0
+            assert detail["child_code"] == "C1" and detail["counts"]["gaze_samples"] > 0 and "summary" in detail
             assert 'id="episodes"' in web.get(f"/clinic/sessions/{first['table_id']}/{first['session_id']}").text
             assert web.get("/clinic/api/sessions/tA/999999").status_code == 404
     finally:

@@ -202,3 +202,48 @@ def test_reference_mode_reuses_a_side_frame_up_to_two_periods_old():
     sync.push(_f("a", 1, t + P))  # 2.6 periods after b's frame
     fs = sync.next(0.05)
     assert fs is not None and fs.missing == ("b",)
+
+
+def test_latency_offsets_pair_frames_by_exposure_time():
+    # b's frames reach the host 70 ms (two periods and a bit) after a's of the same exposure
+    lag = {"a": 0, "b": 70_000_000}
+    plain = Synchronizer(["a", "b"], period_ns=P, buffer_len=32)
+    fixed = Synchronizer(["a", "b"], period_ns=P, buffer_len=32, offsets_ns={"b": 70_000_000})
+    for sync in (plain, fixed):
+        _feed(sync, 20, lag)
+    before = [plain.next(0.1) for _ in range(12)]
+    after = [fixed.next(0.1) for _ in range(12)]
+    # paired by arrival, a's exposure k meets b's exposure k - 2; corrected, the same exposure
+    assert {fs.frames["a"].seq - fs.frames["b"].seq for fs in before if "b" in fs.frames} == {2}
+    assert all(fs is not None and fs.frames["a"].seq == fs.frames["b"].seq for fs in after)
+    assert after[0].frames["b"].t_ns == after[0].frames["a"].t_ns  # the stamp itself is corrected
+    assert fixed.stats()["offsets_ms"] == {"b": 70.0} and fixed.stats()["sensors"]["b"]["skew_p95_ms"] == 0.0
+
+
+def test_latency_offsets_refuse_unknown_sensors_and_absurd_values():
+    sync = Synchronizer(["a", "b"], period_ns=P)
+    with pytest.raises(ValueError, match=r"sensor\(s\) \['c'\]"):
+        sync.set_offsets({"c": 1})
+    with pytest.raises(ValueError, match="1 s or more"):
+        sync.set_offsets({"a": 2_000_000_000})
+
+
+def test_reference_mode_waits_for_a_slower_sensors_frame_of_the_same_exposure():
+    """Frames pushed as they arrive (stamp order): b lags a by 50 ms. Decided on a's frame alone,
+    corrected b would be an older exposure; waiting until b's frame of that exposure is due pairs them."""
+    def run(offsets: dict[str, int]) -> list:
+        sync = Synchronizer(["a", "b"], period_ns=P, buffer_len=32, wait_for="reference", reference_sensor="a",
+                            offsets_ns=offsets, host_slack_ns=10**15)
+        arrivals = sorted((t0, sid, k) for k in range(30) for sid, t0 in
+                          (("a", 10**12 + k * P), ("b", 10**12 + k * P + 50_000_000)))
+        out = []
+        for t, sid, k in arrivals:
+            sync.push(_f(sid, k, t))
+            while (fs := sync.next(0.0)) is not None:
+                out.append(fs)
+        return out
+    raw, fixed = run({}), run({"b": 50_000_000})
+    # by arrival, a's frame k meets the b frame that had arrived, two exposures older
+    assert {fs.frames["a"].seq - fs.frames["b"].seq for fs in raw[3:] if "b" in fs.frames} == {2}
+    assert all(fs.frames["a"].seq == fs.frames["b"].seq for fs in fixed[3:]), [
+        (fs.frames["a"].seq, fs.frames.get("b") and fs.frames["b"].seq) for fs in fixed]
