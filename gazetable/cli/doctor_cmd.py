@@ -122,6 +122,7 @@ def run_doctor(config: Config, *, seconds: float) -> Report:
         rows.append(warned("event box", "-", "none configured: trial markers come from the API only",
                                   "`calibrate sync` needs one: add [eventbox] (gazetable devices config writes it)"))
     rows += checks.zenoh_rows(config.zenoh)
+    rows += checks.tls_rows(config)
     rows += [checks.model_row(config.data_dir), checks.data_dir_row(Path(config.data_dir)),
              checks.groups_row(config), checks.clock_row(real=real)]
     rows += checks.rig_rows(config, rig, serials=device_serials(config), sensor_ids=ids)

@@ -1,4 +1,5 @@
-"""The doctor's checks beyond the sensors: event box, Zenoh, model, data directory, groups, clock, rig.
+"""The doctor's checks beyond the sensors: event box, Zenoh (and its clinic certificate), model,
+data directory, groups, clock, rig.
 
 ``real`` says the config names real devices (webcams, OAKs): the table in a therapy room, where
 the embedded default rig, unmeasured latencies or an unsynchronised clock are failures. For the
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import datetime as _dt
 import grp
 import os
 import pwd
@@ -134,6 +136,28 @@ def zenoh_rows(z: ZenohConfig, *, own_listen: bool = False) -> list[Row]:
         else:
             rows.append(warned("zenoh connect", ep, f"{proto} not checked"))
     return rows
+
+
+def tls_rows(config: Config) -> list[Row]:
+    """The table's clinic certificate (``[zenoh.tls]``): valid for this table id, days left."""
+    tls = config.zenoh.tls
+    if tls is None:
+        return []
+    from gazetable.service.clinic.certs import EXPIRY_WARNING_DAYS, CertError, cert_summary, node_cert_problems
+
+    problems = node_cert_problems(ca=tls.ca, cert=tls.cert, key=tls.key, common_name=config.table_id)
+    if problems:
+        return [failed("clinic certificate", str(tls.cert), p, "gazetable certs issue/renew on the clinic CA machine, "
+                       "then copy the files here (deploy/CLINIC.md)") for p in problems]
+    try:
+        _, until = cert_summary(tls.cert)
+    except CertError as exc:
+        return [failed("clinic certificate", str(tls.cert), str(exc), "copy the certificate again")]
+    days = (until - _dt.datetime.now(_dt.timezone.utc)).total_seconds() / 86400
+    detail = f"table {config.table_id}, expires {until:%Y-%m-%d} ({days:.0f} days left)"
+    if days < EXPIRY_WARNING_DAYS:
+        return [warned("clinic certificate", str(tls.cert), detail, f"gazetable certs renew {config.table_id}")]
+    return [passed("clinic certificate", str(tls.cert), detail)]
 
 
 def rig_rows(config: Config, rig: Rig, *, serials: dict[str, str], sensor_ids: list[str],

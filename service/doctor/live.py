@@ -127,6 +127,7 @@ def live_report(config: Config, *, daemon: Any, stage: DoctorStage | None, seria
     else:
         rows.append(warned("event box", "-", "none configured: trial markers come from the API only"))
     rows += checks.zenoh_rows(config.zenoh, own_listen=True)
+    rows += checks.tls_rows(config)
     rows += [checks.model_row(config.data_dir), checks.data_dir_row(Path(config.data_dir)),
              checks.groups_row(config), checks.clock_row(real=checks.has_real_devices(config))]
     rows += checks.rig_rows(config, daemon.rig, serials=serials, sensor_ids=ids,

@@ -107,3 +107,25 @@ def test_config_refuses_plain_tcp_off_the_machine_with_the_upgrade_steps(tmp_pat
                    'cert = "certs/room9.pem"\nkey = "certs/room9.key"\n', encoding="utf-8")
     (err,) = check_config(cfg)
     assert err.startswith("zenoh.tls: ") and "not this table's id 'room1'" in err and "(line 4)" in err
+
+
+def test_doctor_shows_the_clinic_certificate_and_its_expiry(tmp_path):
+    from gazetable.service.doctor.checks import tls_rows
+
+    ca = ClinicCA(tmp_path)
+    ca.init()
+    ca.issue("room1", role="table")
+    ca.issue("room2", role="table", days=10)
+
+    def rows(table: str, cert: str):
+        files = {"ca": str(tmp_path / "ca.pem"), "cert": str(tmp_path / f"{cert}.pem"),
+                 "key": str(tmp_path / f"{cert}.key")}
+        return tls_rows(Config.model_validate({"table_id": table, "zenoh": {"tls": files}}))
+
+    (ok,) = rows("room1", "room1")
+    assert ok.status == "pass" and "days left" in ok.detail and "table room1" in ok.detail
+    (soon,) = rows("room2", "room2")
+    assert soon.status == "warn" and "gazetable certs renew room2" in soon.todo
+    (wrong,) = rows("room3", "room1")
+    assert wrong.status == "fail" and "not this table's id 'room3'" in wrong.detail
+    assert tls_rows(Config.model_validate({})) == []
