@@ -13,9 +13,9 @@ newest ``local_id`` of that table at or past it, minus when the table wrote it, 
 ``catch_up_rows_per_s``: per table, the rows arriving at the clinic from its replicator's
 reconnection until every row it wrote before the server came back is there (polled every 50 ms
 on one connection), per second; the slower table's (the reconnection backoff is printed apart),
-against the production rate of both tables together. ``lost_rows`` and
-``duplicate_rows``: every (table, local id) of every append-only replicated table at the clinic
-against each table's SQLite rows, after both stopped. Baseline in the same process on the same
+against the production rate of both tables together. ``lost_rows`` and ``duplicate_rows``:
+every (table, local id) of every replicated table keyed by its row id at the clinic against
+each table's SQLite rows, after both stopped. Baseline in the same process on the same
 server: the same gaze rows sent one INSERT and one commit per row (naive row-at-a-time
 forwarding). Last line: JSON with ``lag_p95_s``, ``catch_up_rows_per_s``, ``lost_rows``,
 ``duplicate_rows`` (and the ratios).
@@ -59,7 +59,7 @@ RATE_HZ = 30.0
 POLL_S = 0.05
 TARGET_EVERY_S = 2.0
 TABLES = ("roomA", "roomB")
-APPEND_ONLY = [r.name for r in REPLICATED if not r.key]
+BY_ROW_ID = [r.name for r in REPLICATED if not r.key]  # compared pair by pair
 STREAMED = ("gaze_samples", "attention", "episodes")  # the rows a running session adds
 
 
@@ -180,10 +180,10 @@ def _arrived(conn: psycopg.Connection, table: Table, tops: dict[str, int]) -> bo
 
 
 def compare(cfg: ClinicConfig, table_id: str, db: Path) -> tuple[int, int, int]:
-    """(lost, duplicate, unknown) rows of one table, pair by pair over the append-only tables."""
+    """(lost, duplicate, unknown) rows of one table, pair by pair over the tables keyed by row id."""
     lost = dup = unknown = 0
     with sqlite3.connect(f"file:{db}?mode=ro", uri=True) as local, pg.connect(cfg, autocommit=True) as c:
-        for name in APPEND_ONLY:
+        for name in BY_ROW_ID:
             mine = {int(r[0]) for r in local.execute(f"SELECT rowid FROM {name}")}
             theirs = [int(r[0]) for r in c.execute(f"SELECT local_id FROM {pg.SCHEMA}.{name} WHERE table_id = %s",
                                                    (table_id,))]
@@ -314,7 +314,7 @@ def main() -> None:
     ratio_naive = r["catch_up_rows_per_s"] / r["naive_rows_per_s"]
     print(f"production {r['production_rows_per_s']:.0f} rows/s (both tables): catch-up x{ratio_prod:.1f} "
           f"(goal >= 10); baseline one commit per row {r['naive_rows_per_s']:.0f} rows/s: x{ratio_naive:.1f}")
-    print(f"pair by pair ({', '.join(APPEND_ONLY)}): lost {r['lost_rows']}, duplicate {r['duplicate_rows']}, "
+    print(f"pair by pair ({', '.join(BY_ROW_ID)}): lost {r['lost_rows']}, duplicate {r['duplicate_rows']}, "
           f"unknown {r['unknown_rows']}; gaze rows per table {r['rows']}")
     print(json.dumps({"lag_p95_s": round(lag["p95"], 4), "catch_up_rows_per_s": round(r["catch_up_rows_per_s"], 1),
                       "lost_rows": r["lost_rows"], "duplicate_rows": r["duplicate_rows"],
