@@ -83,10 +83,10 @@ def aim_eye(visual_dir_head: np.ndarray, kappa_dir: np.ndarray) -> tuple[np.ndar
     return R, R @ kappa_dir
 
 
-def upper_lid_offset_mm(R_head_eye: np.ndarray) -> float:
+def upper_lid_offset_mm(R_head_eye: np.ndarray, *, eyeball_radius_mm: float = EYEBALL_RADIUS_MM) -> float:
     """Vertical displacement of the upper lid (mm, + up): it tracks the top of the iris."""
     optical = R_head_eye[:, 0]
-    return float(0.9 * EYEBALL_RADIUS_MM * np.clip(optical[2], -0.6, 0.6))
+    return float(0.9 * eyeball_radius_mm * np.clip(optical[2], -0.6, 0.6))
 
 
 def blink_closure(t_s: float, blink_starts_s: np.ndarray, *, close_s: float = 0.08, shut_s: float = 0.05,

@@ -1,8 +1,14 @@
-"""A metric 3D head built from a real face photo (``skimage.data.astronaut()``).
+"""A metric 3D head built from a real face photo: an identity (``IDENTITIES``).
 
-The face is MediaPipe's 478-landmark mesh of the photo (triangles from MediaPipe's own
-tessellation), frontalised with the photo's facial transformation, scaled to a chosen
-inter-pupillary distance and textured with the photo itself. Around it: an ellipsoid cranium
+Two frontal portraits ship with the libraries we depend on: ``astronaut`` (``skimage.data``,
+the face every accuracy figure was tuned on) and ``grace_hopper`` (matplotlib's
+``mpl-data/sample_data/grace_hopper.jpg``, held out: never used for tuning). The face is
+MediaPipe's 478-landmark mesh of the photo (landmarked once, the cached landmarks ship in
+``assets/``; triangles from MediaPipe's own tessellation), frontalised with the photo's facial
+transformation, scaled to a chosen inter-pupillary distance and textured with the photo itself.
+Child proportions: ``lower_face_scale`` shortens the face below the eyes (a 5-8 year old's
+midface and jaw are smaller relative to the eyes than an adult's) and ``eyeball_radius_mm`` sets
+the eye's size (axial length about 22 mm at that age against 24 mm in adults). Around it: an ellipsoid cranium
 with hair, ears and a neck, so silhouettes look like a head. Where the photo saw the face very
 obliquely, the texture fades to the measured skin tone instead of stretching.
 
@@ -22,9 +28,11 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-# Built once, offline, by build_landmarks_asset (MediaPipe on the photo); 7 kB.
+# Built once, offline, by build_landmarks_asset (MediaPipe on the photo); 7 kB each.
 ASSET_DIR = Path(__file__).parent / "assets"
-LANDMARKS_ASSET = ASSET_DIR / "astronaut_landmarks.npz"
+IDENTITIES = ("astronaut", "grace_hopper")
+TUNING_IDENTITY = "astronaut"
+HELD_OUT_IDENTITY = "grace_hopper"
 
 # MediaPipe landmark indices (the person's right eye is on the photo's left).
 IRIS_RIGHT, IRIS_LEFT = 468, 473
@@ -36,6 +44,7 @@ EYEBALL_RADIUS_MM = 12.0
 # render's head yaw within ~1-2 deg at 30 deg (measured; 1.0 read ~4 deg low, 1.6 ~2 deg high).
 DEPTH_GAIN = 1.3
 IRIS_RADIUS_MM = 5.85
+LOWER_FACE_FROM_IPD = 0.2  # the face below the eyes starts this far (x ipd) under the iris line
 
 
 class HeadAssetError(RuntimeError):
@@ -59,17 +68,31 @@ class HeadModel:
     cranium_axes_mm: np.ndarray
     ipd_mm: float
     skin_rgb: np.ndarray              # mean skin colour of the photo, 0..1
+    identity: str = TUNING_IDENTITY
+    eyeball_radius_mm: float = EYEBALL_RADIUS_MM
 
 
-@lru_cache(maxsize=1)
-def _photo_landmarks() -> tuple[np.ndarray, np.ndarray, int]:
-    if not LANDMARKS_ASSET.is_file():
-        raise HeadAssetError(f"{LANDMARKS_ASSET} missing; run `python -m gazetable.drivers.twin.head`")
-    d = np.load(LANDMARKS_ASSET)
+def _check_identity(identity: str) -> None:
+    if identity not in IDENTITIES:
+        raise HeadAssetError(f"unknown face identity {identity!r}; known: {list(IDENTITIES)}")
+
+
+def landmarks_asset(identity: str) -> Path:
+    _check_identity(identity)
+    return ASSET_DIR / f"{identity}_landmarks.npz"
+
+
+@lru_cache(maxsize=len(IDENTITIES))
+def _photo_landmarks(identity: str) -> tuple[np.ndarray, np.ndarray, int, int]:
+    """Normalised landmarks, the photo's head transform, and the photo's width and height."""
+    path = landmarks_asset(identity)
+    if not path.is_file():
+        raise HeadAssetError(f"{path} missing; run `python -m gazetable.drivers.twin.head --identity {identity}`")
+    d = np.load(path)
     lms, T, size = d["landmarks"], d["transform"], d["image_size"]
     if lms.shape != (478, 3) or T.shape != (4, 4):
-        raise HeadAssetError(f"{LANDMARKS_ASSET}: landmarks {lms.shape}, transform {T.shape}; expected (478,3), (4,4)")
-    return lms, T, int(size[1])
+        raise HeadAssetError(f"{path}: landmarks {lms.shape}, transform {T.shape}; expected (478,3), (4,4)")
+    return lms, T, int(size[1]), int(size[0])
 
 
 @lru_cache(maxsize=1)
@@ -80,11 +103,21 @@ def face_triangles() -> np.ndarray:
     return edges.reshape(-1, 3, 2)[:, :, 0].copy()
 
 
-@lru_cache(maxsize=1)
-def photo_rgb() -> np.ndarray:
-    """The face photo (512x512 RGB uint8)."""
-    import skimage.data
-    return np.ascontiguousarray(skimage.data.astronaut())
+@lru_cache(maxsize=len(IDENTITIES))
+def photo_rgb(identity: str = TUNING_IDENTITY) -> np.ndarray:
+    """The identity's face photo (RGB uint8; astronaut 512x512, grace_hopper 512 wide, 600 high)."""
+    _check_identity(identity)
+    if identity == "astronaut":
+        import skimage.data
+        return np.ascontiguousarray(skimage.data.astronaut())
+    import cv2
+    from matplotlib import cbook
+
+    path = cbook.get_sample_data("grace_hopper.jpg", asfileobj=False)
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise HeadAssetError(f"{path}: cannot read matplotlib's sample photo")
+    return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
 def _vertex_normals(v: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -131,21 +164,25 @@ def _lid_weights(v: np.ndarray, eye: str) -> tuple[np.ndarray, np.ndarray, np.nd
 
 
 @lru_cache(maxsize=8)
-def build_head(ipd_mm: float = 55.0, *, depth_gain: float = DEPTH_GAIN) -> HeadModel:
-    """The head scaled so the iris centres are ``ipd_mm`` apart (child about 55, adult 63).
+def build_head(ipd_mm: float = 55.0, *, depth_gain: float = DEPTH_GAIN, identity: str = TUNING_IDENTITY,
+               lower_face_scale: float = 1.0, eyeball_radius_mm: float = EYEBALL_RADIUS_MM) -> HeadModel:
+    """The head scaled so the iris centres are ``ipd_mm`` apart (child about 52-55, adult 63).
 
-    ``depth_gain`` scales the face's relief (0 gives a flat photo card, a benchmark baseline).
+    ``depth_gain`` scales the face's relief (0 gives a flat photo card, a benchmark baseline);
+    ``lower_face_scale`` the face's height below the eyes; ``eyeball_radius_mm`` the eyes.
     """
-    lms, T, width = _photo_landmarks()
-    px = lms * np.array([width, width, width * depth_gain])  # MediaPipe z is on the x scale
+    lms, T, width, height = _photo_landmarks(identity)
+    px = lms * np.array([width, height, width * depth_gain])  # MediaPipe z is on the x scale
     cam = np.stack([px[:, 0], -px[:, 1], -px[:, 2]], axis=1)  # OpenGL-like: y up, z to viewer
     cam -= 0.5 * (cam[IRIS_LEFT] + cam[IRIS_RIGHT])
     front = cam @ T[:3, :3]  # R^T p per row: undo the photo's head rotation
     head = np.stack([front[:, 2], front[:, 0], front[:, 1]], axis=1)
     scale = ipd_mm / np.linalg.norm(head[IRIS_LEFT] - head[IRIS_RIGHT])
     v = head * scale
+    z0 = -LOWER_FACE_FROM_IPD * ipd_mm  # below the lower lids: shortened, continuously
+    v[:, 2] = np.where(v[:, 2] < z0, z0 + (v[:, 2] - z0) * lower_face_scale, v[:, 2])
     tris = face_triangles()
-    img = photo_rgb()
+    img = photo_rgb(identity)
     uv = lms[:, :2].copy()
     # Drop triangles inside the eye openings (the eyeballs show through).
     cen = v[tris].mean(axis=1)
@@ -162,7 +199,7 @@ def build_head(ipd_mm: float = 55.0, *, depth_gain: float = DEPTH_GAIN) -> HeadM
         n = -n
     photo_n = n[:, [1, 2, 0]] @ T[:3, :3].T  # normals as the photo saw them (z toward the camera)
     weight = np.clip((photo_n[:, 2] - 0.30) / 0.35, 0.0, 1.0)
-    uvpx = np.clip((uv * width).astype(int), 0, width - 1)
+    uvpx = np.clip((uv * [width, height]).astype(int), 0, [width - 1, height - 1])
     frontal = weight[:468] > 0.9
     skin = img[uvpx[:468][frontal, 1], uvpx[:468][frontal, 0]].astype(np.float64)
     skin_rgb = np.median(skin, axis=0) / 255.0
@@ -171,7 +208,7 @@ def build_head(ipd_mm: float = 55.0, *, depth_gain: float = DEPTH_GAIN) -> HeadM
     for eye, iris in (("left", IRIS_LEFT), ("right", IRIS_RIGHT)):
         lid_up[eye], lid_lo[eye], gap[eye] = _lid_weights(v, eye)
         # The iris landmark lies on the cornea; the eyeball centre sits behind it.
-        centres[eye] = v[iris] - np.array([np.sqrt(EYEBALL_RADIUS_MM ** 2 - IRIS_RADIUS_MM ** 2) + 1.5, 0.0, 0.0])
+        centres[eye] = v[iris] - np.array([np.sqrt(eyeball_radius_mm ** 2 - IRIS_RADIUS_MM ** 2) + 1.5, 0.0, 0.0])
         corners[eye] = v[list(EYE_CORNERS[eye])].copy()
     axes = np.empty(3)
     axes[0] = 1.6 * ipd_mm
@@ -186,7 +223,8 @@ def build_head(ipd_mm: float = 55.0, *, depth_gain: float = DEPTH_GAIN) -> HeadM
         lo_x, hi_x = (mid, hi_x) if np.min(f) >= 1.0 else (lo_x, mid)
     centre = np.array([lo_x + 0.02 * ipd_mm, 0.0, zc])
     logger.debug("head ipd %.1f mm: cranium centre %s axes %s", ipd_mm, centre, axes)
-    return HeadModel(v, uv, weight, tris, lid_up, lid_lo, gap, centres, corners, centre, axes, float(ipd_mm), skin_rgb)
+    return HeadModel(v, uv, weight, tris, lid_up, lid_lo, gap, centres, corners, centre, axes, float(ipd_mm), skin_rgb,
+                     identity, float(eyeball_radius_mm))
 
 
 def deform_lids(head: HeadModel, *, upper_mm: dict[str, float], closure: dict[str, float]) -> np.ndarray:
@@ -201,22 +239,22 @@ def deform_lids(head: HeadModel, *, upper_mm: dict[str, float], closure: dict[st
         v[:, 2] += dz_up + dz_lo
         moved = (wu + wl) > 1e-3
         ec = head.eyeball_centres_mm[eye]
-        r = EYEBALL_RADIUS_MM + 0.8
+        r = head.eyeball_radius_mm + 0.8
         d2 = (v[:, 1] - ec[1]) ** 2 + (v[:, 2] - ec[2]) ** 2
         x_min = ec[0] + np.sqrt(np.clip(r * r - d2, 0.0, None))
         v[:, 0] = np.where(moved & (d2 < r * r), np.maximum(v[:, 0], x_min), v[:, 0])
     return v
 
 
-def build_landmarks_asset(*, out_path: Path = LANDMARKS_ASSET) -> Path:
-    """Detect the astronaut's face landmarks and save them with the photo's head rotation."""
+def build_landmarks_asset(identity: str = TUNING_IDENTITY, *, out_path: Path | None = None) -> Path:
+    """Detect an identity's face landmarks and save them with the photo's head rotation."""
     import mediapipe as mp
-    import skimage.data
     from mediapipe.tasks.python import BaseOptions, vision
 
     from gazetable.core.models import require_model
 
-    img = np.ascontiguousarray(skimage.data.astronaut())
+    out_path = out_path or landmarks_asset(identity)
+    img = photo_rgb(identity)
     opts = vision.FaceLandmarkerOptions(base_options=BaseOptions(model_asset_path=str(require_model())),
                                         output_facial_transformation_matrixes=True, num_faces=1)
     landmarker = vision.FaceLandmarker.create_from_options(opts)
@@ -225,7 +263,7 @@ def build_landmarks_asset(*, out_path: Path = LANDMARKS_ASSET) -> Path:
     finally:
         landmarker.close()  # its __del__ fails at interpreter exit
     if not res.face_landmarks:
-        raise RuntimeError("face landmarker found no face in skimage.data.astronaut()")
+        raise RuntimeError(f"face landmarker found no face in the {identity} photo")
     lms = np.array([[p.x, p.y, p.z] for p in res.face_landmarks[0]], dtype=np.float64)
     T = np.asarray(res.facial_transformation_matrixes[0], dtype=np.float64)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -235,5 +273,9 @@ def build_landmarks_asset(*, out_path: Path = LANDMARKS_ASSET) -> Path:
 
 
 if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Landmark an identity's photo once into assets/.")
+    ap.add_argument("--identity", default=TUNING_IDENTITY, choices=IDENTITIES)
     logging.basicConfig(level=logging.INFO)
-    print(build_landmarks_asset())
+    print(build_landmarks_asset(ap.parse_args().identity))

@@ -1,15 +1,22 @@
 """Scenario files: a TOML script of the child over time (see ``scenarios/*.toml``).
 
 Top level: ``name``, ``description``, ``duration_s``, ``fps``; tables ``[child]`` (``ipd_mm``,
-``position_mm`` eye midpoint), ``[led]`` (``period_s``, ``on_s``, ``offset_s``, ``latency_ms``
-per sensor), ``[blinks]`` (``rate_per_min``), ``[cue_response]`` (``mode`` react|ignore,
-``delay_s``, ``hold_s``); arrays ``[[objects]]`` (``id``, ``shape`` box|cylinder|sphere,
-``size_mm``, ``colour`` 0..255, ``position_mm`` [x, y] on the table), ``[[occluders]]``
-(``centre_mm``, ``size_mm``), ``[[script]]`` fixations in order (``look_at`` = object id, target
-id, ``"point"`` with ``point_mm``, or ``"ahead"``; ``hold_s``; optional ``head_yaw_deg``,
-``head_pitch_deg``, ``eye_yaw_deg``, ``eye_pitch_deg``, ``saccade_s``) and ``[[events]]``
-(``t_s``, ``kind`` blink|move|leave|return|cue, with ``object``/``to_mm`` for move and
-``who``/``target`` for cue). Every error names the file, the line and the field.
+``position_mm`` eye midpoint, ``face`` identity (head.IDENTITIES), ``lower_face_scale`` and
+``eyeball_radius_mm``: the child's proportions), ``[therapist]`` (``offset_mm``: where the
+therapist's head is from the rig's point; the rig is only what was measured), ``[led]`` (``period_s``, ``on_s``, ``offset_s``,
+``latency_ms`` per sensor), ``[blinks]`` (``rate_per_min``), ``[cue_response]`` (``mode``
+react|ignore, ``delay_s``, ``hold_s``); arrays ``[[objects]]`` (``id``, ``shape``
+box|cylinder|sphere, ``size_mm``, ``colour`` 0..255, ``position_mm`` [x, y] on the table),
+``[[occluders]]`` (``centre_mm``, ``size_mm``: boxes anywhere, e.g. a wall between toys or a
+prop held beside a face), ``[[script]]`` fixations in order (``look_at`` = object id, target id,
+``"point"`` with ``point_mm``, or ``"ahead"``; ``hold_s``; optional ``head_yaw_deg``,
+``head_pitch_deg``, ``eye_yaw_deg``, ``eye_pitch_deg``, ``saccade_s``, and for an object or
+target ``offset_deg`` [left, up]: a point that many degrees from its centre as the child sees
+it, a near-miss) and ``[[events]]`` (``t_s``, ``kind`` blink|move|leave|return|cue|robot, with
+``object``/``to_mm`` for move; ``who``/``target`` and optional ``delay_s``/``react`` (this cue's
+own response) for cue; ``yaw_deg``/``pitch_deg``/``offset_mm`` for robot: its head turns to
+that yaw (+ its left) and pitch (+ up) from facing the child and moves by ``offset_mm`` from
+the rig's point). Every error names the file, the line and the field.
 """
 
 from __future__ import annotations
@@ -25,11 +32,12 @@ from typing import Any
 import numpy as np
 
 from gazetable.core.rig import Rig
+from gazetable.drivers.twin.head import EYEBALL_RADIUS_MM, IDENTITIES, TUNING_IDENTITY
 from gazetable.drivers.twin.scene import SHAPES
 
 logger = logging.getLogger(__name__)
 
-EVENT_KINDS = ("blink", "move", "leave", "return", "cue")
+EVENT_KINDS = ("blink", "move", "leave", "return", "cue", "robot")
 SPECIAL_LOOKS = ("point", "ahead")
 
 
@@ -58,6 +66,7 @@ class Fixation:
     eye_yaw_deg: float = 0.0
     eye_pitch_deg: float = 0.0
     saccade_s: float | None = None
+    offset_deg: np.ndarray | None = None  # [left, up] from the object's / target's centre
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,6 +77,11 @@ class Event:
     to_mm: np.ndarray | None = None
     who: str = ""
     target: str = ""
+    delay_s: float | None = None  # cue: this cue's response delay (default the scenario's)
+    reacts: bool | None = None    # cue: whether the child follows it (default: the scenario's mode)
+    yaw_deg: float = 0.0          # robot: head yaw (+ its left) and pitch (+ up) from facing the child
+    pitch_deg: float = 0.0
+    offset_mm: np.ndarray | None = None  # robot: head position from the rig's point (table frame)
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +105,10 @@ class Scenario:
     cue_delay_s: float = 0.8
     cue_hold_s: float = 2.0
     source: str = ""
+    identity: str = TUNING_IDENTITY
+    lower_face_scale: float = 1.0
+    eyeball_radius_mm: float = EYEBALL_RADIUS_MM
+    therapist_offset_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 class _Ctx:
@@ -168,9 +186,21 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
     if not 45.0 <= ipd <= 75.0:
         raise ctx.fail("child", None, "ipd_mm", f"{ipd} outside 45..75 mm")
     eye = _get(ctx, child, "position_mm", float, table="child", default=None, n=3) if "position_mm" in child else None
+    face = _get(ctx, child, "face", str, table="child", default=TUNING_IDENTITY)
+    if face not in IDENTITIES:
+        raise ctx.fail("child", None, "face", f"{face!r} is not one of {IDENTITIES}")
+    lower = _get(ctx, child, "lower_face_scale", float, table="child", default=1.0)
+    if not 0.6 <= lower <= 1.2:
+        raise ctx.fail("child", None, "lower_face_scale", f"{lower} outside 0.6..1.2")
+    eyeball = _get(ctx, child, "eyeball_radius_mm", float, table="child", default=EYEBALL_RADIUS_MM)
+    if not 9.5 <= eyeball <= 13.0:
+        raise ctx.fail("child", None, "eyeball_radius_mm", f"{eyeball} outside 9.5..13 mm")
     if eye is not None and (eye[2] < 100.0 or np.all(np.abs(eye[:2]) < np.asarray(rig.table_size_mm) / 2.0)):
         raise ctx.fail("child", None, "position_mm", f"{eye.tolist()}: the eyes must be beside the table, "
                        "at least 100 mm above its top")
+    ther = _get(ctx, doc.get("therapist", {}), "offset_mm", float, table="therapist", n=3, default=np.zeros(3))
+    if np.linalg.norm(ther) > 300:
+        raise ctx.fail("therapist", None, "offset_mm", f"{ther.tolist()}: more than 300 mm from the rig's point")
     half = np.asarray(rig.table_size_mm) / 2.0
     objects: list[ObjectSpec] = []
     for i, o in enumerate(doc.get("objects", [])):
@@ -211,10 +241,13 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
         for k in ("head_yaw_deg", "head_pitch_deg"):
             if opt[k] is not None and abs(opt[k]) > 90:
                 raise ctx.fail("script", i, k, f"{opt[k]} outside -90..90 deg")
+        off = _get(ctx, f, "offset_deg", float, table="script", index=i, n=2) if "offset_deg" in f else None
+        if off is not None and (look in SPECIAL_LOOKS or np.any(np.abs(off) > 45)):
+            raise ctx.fail("script", i, "offset_deg", "needs an object or target to look beside, within 45 deg")
         script.append(Fixation(look, hold, point, opt["head_yaw_deg"], opt["head_pitch_deg"],
                                _get(ctx, f, "eye_yaw_deg", float, table="script", index=i, default=0.0),
                                _get(ctx, f, "eye_pitch_deg", float, table="script", index=i, default=0.0),
-                               opt["saccade_s"]))
+                               opt["saccade_s"], off))
     if not script:
         raise ctx.fail("script", None, None, "a scenario needs at least one [[script]] fixation")
     events: list[Event] = []
@@ -239,7 +272,21 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
             tgt = _get(ctx, e, "target", str, table="events", index=i)
             if tgt not in ids and tgt not in rig.targets:
                 raise ctx.fail("events", i, "target", f"unknown object or target {tgt!r}")
-            ev = Event(t, kind, who=who, target=tgt)
+            delay = _get(ctx, e, "delay_s", float, table="events", index=i, default=None)
+            if delay is not None and not 0.0 <= delay <= 10.0:
+                raise ctx.fail("events", i, "delay_s", f"{delay} outside 0..10 s")
+            ev = Event(t, kind, who=who, target=tgt, delay_s=delay,
+                       reacts=_get(ctx, e, "react", bool, table="events", index=i, default=None))
+        elif kind == "robot":
+            if "robot" not in rig.targets:
+                raise ctx.fail("events", i, "kind", "a robot event needs a rig with a robot target")
+            yaw, pitch = (_get(ctx, e, k, float, table="events", index=i, default=0.0) for k in ("yaw_deg", "pitch_deg"))
+            if abs(yaw) > 90 or abs(pitch) > 60:
+                raise ctx.fail("events", i, "yaw_deg" if abs(yaw) > 90 else "pitch_deg", "outside yaw -90..90, pitch -60..60 deg")
+            off = _get(ctx, e, "offset_mm", float, table="events", index=i, n=3, default=np.zeros(3))
+            if np.linalg.norm(off) > 400:
+                raise ctx.fail("events", i, "offset_mm", f"{off.tolist()}: more than 400 mm from the rig's point")
+            ev = Event(t, kind, yaw_deg=yaw, pitch_deg=pitch, offset_mm=off)
         events.append(ev)
     led = doc.get("led", {})
     lat = led.get("latency_ms", {})
@@ -258,7 +305,7 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
         {k: float(v) for k, v in lat.items()},
         _get(ctx, doc.get("blinks", {}), "rate_per_min", float, table="blinks", default=12.0),
         mode, _get(ctx, cue, "delay_s", float, table="cue_response", default=0.8),
-        _get(ctx, cue, "hold_s", float, table="cue_response", default=2.0), source)
+        _get(ctx, cue, "hold_s", float, table="cue_response", default=2.0), source, face, lower, eyeball, ther)
 
 
 def scenario_names() -> list[str]:

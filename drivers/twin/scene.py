@@ -19,7 +19,7 @@ from gazetable.core.rig import Rig
 from gazetable.drivers.twin import ids
 from gazetable.drivers.twin.eyes import EyeLooks
 from gazetable.drivers.twin.gl import CameraTarget, GlContext, GpuMesh, gl_matrix
-from gazetable.drivers.twin.head import EYEBALL_RADIUS_MM, HeadModel, build_head, deform_lids, photo_rgb
+from gazetable.drivers.twin.head import HeadModel, build_head, deform_lids, photo_rgb
 from gazetable.drivers.twin.meshes import Mesh, box, cylinder, ellipsoid, sphere, triangle_normals
 
 logger = logging.getLogger(__name__)
@@ -82,6 +82,9 @@ class SceneState:
     # the board frame has its origin at the image's first pixel corner, x along image columns,
     # y along rows, z out of the printed face.
     board: tuple[Pose, np.ndarray, tuple[float, float]] | None = None
+    # The robot's head (x out of its face, z up); None: at the rig's point, facing the child.
+    robot_head: Pose | None = None
+    therapist_mm: np.ndarray | None = None  # the therapist's head centre; None: at the rig's point
 
 
 def _scale_pose(pose: Pose, scale: np.ndarray) -> np.ndarray:
@@ -99,15 +102,14 @@ def _translate(t: np.ndarray, scale: np.ndarray | float = 1.0) -> np.ndarray:
 class SceneRenderer:
     """Draws :class:`SceneState`s into the rig's sensors (one GL context, reused)."""
 
-    def __init__(self, rig: Rig, *, seed: int = 0, ipd_mm: float = 55.0, sensor_ids: list[str] | None = None,
-                 depth_gain: float | None = None) -> None:
+    def __init__(self, rig: Rig, *, seed: int = 0, sensor_ids: list[str] | None = None,
+                 head: HeadModel | None = None) -> None:
         self.rig = rig
         self.looks = EyeLooks.from_seed(seed)
         self.light = Lighting.from_seed(seed)
         wall = np.random.default_rng(np.random.SeedSequence([seed, 0x3A11])).uniform(0.45, 0.8)
         self.room_rgb = tuple(float(c) for c in np.array([1.0, 0.98, 0.93]) * wall)
-        self.head: HeadModel = (build_head(float(ipd_mm)) if depth_gain is None
-                                else build_head(float(ipd_mm), depth_gain=float(depth_gain)))
+        self.head: HeadModel = head if head is not None else build_head()
         self.gl = GlContext()
         sids = sensor_ids or list(rig.sensors)
         self._inside_room = {sid: bool(np.all(np.abs(rig.sensor(sid).T_table_sensor.t - ROOM_CENTRE_MM)
@@ -120,7 +122,7 @@ class SceneRenderer:
         self._face_mesh = Mesh(h.face_vertices_mm, triangle_normals(h.face_vertices_mm, h.face_triangles),
                                h.face_uv, h.face_triangles)
         self.face = up(self._face_mesh, aux=h.face_photo_weight, dynamic=True)
-        self.photo = self.gl.texture(photo_rgb())
+        self.photo = self.gl.texture(photo_rgb(h.identity))
         # Tessellation only shapes silhouettes (pupil/iris edges are per fragment), and llvmpipe
         # pays per triangle: keep spheres coarse.
         self.unit_sphere = up(sphere(1.0, rows=20, cols=28))
@@ -128,7 +130,7 @@ class SceneRenderer:
         self.unit_box = up(box(np.ones(3)))
         self.unit_cyl = up(cylinder(1.0, 1.0))
         self.cranium = up(ellipsoid(h.cranium_axes_mm, rows=24, cols=32))
-        self.eyeball = up(sphere(EYEBALL_RADIUS_MM, rows=20, cols=28))
+        self.eyeball = up(sphere(h.eyeball_radius_mm, rows=20, cols=28))
         self._last_lids: tuple | None = None
         self._board_tex: tuple[int, moderngl.Texture] | None = None
 
@@ -179,8 +181,8 @@ class SceneRenderer:
         torso_c = T.t + np.array([-0.9 * ipd, 0.0, -5.0 * ipd])
         self._draw(self.unit_box, _translate(torso_c, [2.2 * ipd, 5.5 * ipd, 4.0 * ipd]), oid=ids.CLOTHES,
                    colour=(0.25, 0.35, 0.6))
-        self.gl.set_all("u_eye", (float(np.arcsin(lk.pupil_radius_mm / EYEBALL_RADIUS_MM)),
-                                  float(np.arcsin(lk.iris_radius_mm / EYEBALL_RADIUS_MM)), lk.iris_seed, 0.0))
+        self.gl.set_all("u_eye", (float(np.arcsin(lk.pupil_radius_mm / h.eyeball_radius_mm)),
+                                  float(np.arcsin(lk.iris_radius_mm / h.eyeball_radius_mm)), lk.iris_seed, 0.0))
         for eye in ("left", "right"):
             R = state.R_head_eye.get(eye, np.eye(3))
             m = np.eye(4)
@@ -201,16 +203,18 @@ class SceneRenderer:
                    colour=self.room_rgb)
         for tid, tgt in rig.targets.items():
             if tgt.kind == "robot":
-                c = np.asarray(tgt.position_mm, dtype=np.float64)
+                rest = np.asarray(tgt.position_mm, dtype=np.float64)
+                head = state.robot_head or Pose(np.diag([-1.0, -1.0, 1.0]), rest)
+                c = head.t
                 r = float(np.max(tgt.size_mm)) / 2.0
                 self._draw(self.unit_sphere, _translate(c, r), oid=ids.ROBOT, colour=(0.85, 0.87, 0.9))
-                for side in (1.0, -1.0):
-                    self._draw(self.small_sphere, _translate(c + [-0.85 * r, side * 0.35 * r, 0.15 * r], 0.16 * r),
-                               oid=ids.ROBOT, colour=(0.05, 0.1, 0.2))
+                for side in (1.0, -1.0):  # its eyes, on the face (head frame x forward, y left)
+                    self._draw(self.small_sphere, _translate(head.apply(np.array([0.85 * r, side * 0.35 * r, 0.15 * r])),
+                                                             0.16 * r), oid=ids.ROBOT, colour=(0.05, 0.1, 0.2))
                 self._draw(self.unit_cyl, _translate([c[0], c[1], 0.0], [0.35 * r, 0.35 * r, c[2] - r]), oid=ids.ROBOT,
                            colour=(0.6, 0.62, 0.66))
             elif tgt.kind == "therapist":
-                c = np.asarray(tgt.position_mm, dtype=np.float64)
+                c = np.asarray(tgt.position_mm if state.therapist_mm is None else state.therapist_mm, dtype=np.float64)
                 self._draw(self.unit_sphere, _translate(c, [80.0, 75.0, 105.0]), oid=ids.THERAPIST,
                            colour=(0.8, 0.62, 0.52))
                 self._draw(self.unit_box, _translate(c - [0.0, 0.0, 330.0], [250.0, 380.0, 450.0]), oid=ids.THERAPIST,

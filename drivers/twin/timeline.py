@@ -1,8 +1,11 @@
-"""Evaluates a :class:`~.scenario.Scenario` at any scene time: head, eyes, lids, objects, LED.
+"""Evaluates a :class:`~.scenario.Scenario` at any scene time: head, eyes, lids, objects, LED,
+the robot's head.
 
 Deterministic from the seed: blinks (Poisson at the scenario's rate), head sway and the
 default head share of a gaze shift are drawn once in the constructor. Cue reactions are the
-only state added later (:meth:`Timeline.add_cue`).
+only state added later (:meth:`Timeline.add_cue`). What the child looks at (``looked_at``) is
+the fixated object or target, or, for a point (``"point"``, a near-miss ``offset_deg``), the
+object or target whose drawn volume holds it, else ``elsewhere``.
 """
 
 from __future__ import annotations
@@ -25,6 +28,9 @@ logger = logging.getLogger(__name__)
 HEAD_MOVE_S = 0.35
 HEAD_PITCH_SHARE = 0.55  # children bow the head for much of a look down at the table
 MOVE_S = 1.0  # an object moved by the therapist slides for this long
+ROBOT_MOVE_S = 0.6  # the robot's head turns (and leans) for this long
+ROBOT_REST_R = np.diag([-1.0, -1.0, 1.0])  # the robot's head faces the child (-x), its left is -y
+THERAPIST_HEAD_RADII_MM = np.array([80.0, 75.0, 105.0])  # as scene.py draws the therapist's head
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,6 +49,7 @@ class Moment:
     head_yaw_deg: float
     head_pitch_deg: float
     cue: dict | None
+    robot_head: Pose | None = None  # T_table_robothead (x out of its face), when the rig has a robot
 
 
 def _min_jerk(s: np.ndarray | float) -> np.ndarray | float:
@@ -75,11 +82,16 @@ class Timeline:
         self.cue_fixations: list[tuple[float, Fixation, dict]] = []
         for e in scenario.events:
             if e.kind == "cue":
-                self.add_cue(e.t_s, who=e.who, target=e.target, cue_id=f"script-{e.t_s:g}")
+                self.add_cue(e.t_s, who=e.who, target=e.target, cue_id=f"script-{e.t_s:g}", reacts=e.reacts,
+                             delay_s=e.delay_s)
+        self.robot_moves = [e for e in scenario.events if e.kind == "robot"]
 
-    def add_cue(self, t_s: float, *, who: str, target: str, cue_id: str = "") -> None:
-        """A cue at ``t_s``; a reacting child looks at ``target`` after the scenario's delay."""
-        info = {"t_s": t_s, "who": who, "target": target, "cue_id": cue_id, "reacts": self.sc.cue_mode == "react"}
+    def add_cue(self, t_s: float, *, who: str, target: str, cue_id: str = "", reacts: bool | None = None,
+                delay_s: float | None = None) -> None:
+        """A cue at ``t_s``; a reacting child looks at ``target`` after the delay (default: the scenario's)."""
+        info = {"t_s": t_s, "who": who, "target": target, "cue_id": cue_id,
+                "reacts": self.sc.cue_mode == "react" if reacts is None else bool(reacts),
+                "delay_s": self.sc.cue_delay_s if delay_s is None else float(delay_s)}
         self.cue_fixations.append((t_s, Fixation(target, self.sc.cue_hold_s), info))
         self.cue_fixations.sort(key=lambda c: c[0])
 
@@ -94,6 +106,21 @@ class Timeline:
             out.append(SceneObject(o.object_id, o.shape, o.size_mm, o.colour_rgb, pos, o.yaw_deg, o.index))
         return out
 
+    def robot_head_at(self, t_s: float) -> Pose | None:
+        """The robot's head pose: from facing the child at the rig's point, each robot event turns
+        (and moves) it by a minimum-jerk motion of ``ROBOT_MOVE_S``."""
+        tgt = self.rig.targets.get("robot")
+        if tgt is None:
+            return None
+        now = np.zeros(5)  # yaw, pitch, offset x y z
+        for e in self.robot_moves:
+            if t_s <= e.t_s:
+                break
+            goal = np.r_[e.yaw_deg, e.pitch_deg, e.offset_mm if e.offset_mm is not None else np.zeros(3)]
+            now = now + (goal - now) * float(_min_jerk((t_s - e.t_s) / ROBOT_MOVE_S))
+        return Pose(ROBOT_REST_R @ fick_rotation(float(now[0]), float(now[1])),
+                    np.asarray(tgt.position_mm, dtype=np.float64) + now[2:])
+
     def present_at(self, t_s: float) -> bool:
         present = True
         for e in self.sc.events:
@@ -104,36 +131,59 @@ class Timeline:
     def _active(self, t_s: float) -> tuple[int, float, Fixation, dict | None]:
         """(index, start, fixation, cue info) of what the child does at ``t_s``."""
         for tc, fix, info in reversed(self.cue_fixations):
-            start = tc + self.sc.cue_delay_s
+            start = tc + info["delay_s"]
             if info["reacts"] and start <= t_s < start + fix.hold_s:
                 return -1, start, fix, info
         i = int(np.searchsorted(self.fix_starts, t_s, side="right") - 1)
         return i, float(self.fix_starts[max(i, 0)]), self.fixations[max(i, 0)], None
 
-    def _point(self, fix: Fixation, objects: dict[str, SceneObject], head_R: np.ndarray, head_t: np.ndarray) -> np.ndarray:
-        if fix.look_at in objects:
-            return objects[fix.look_at].centre_mm()
-        if fix.look_at in self.rig.targets:
-            return np.asarray(self.rig.targets[fix.look_at].position_mm, dtype=np.float64)
+    def _centre(self, look_at: str, objects: dict[str, SceneObject], robot: Pose | None) -> np.ndarray:
+        if look_at in objects:
+            return objects[look_at].centre_mm()
+        if look_at == "robot" and robot is not None:
+            return robot.t.copy()
+        c = np.asarray(self.rig.targets[look_at].position_mm, dtype=np.float64)
+        return c + self.sc.therapist_offset_mm if self.rig.targets[look_at].kind == "therapist" else c
+
+    def _point(self, fix: Fixation, objects: dict[str, SceneObject], head_R: np.ndarray, head_t: np.ndarray,
+               robot: Pose | None = None) -> np.ndarray:
+        if fix.look_at in objects or fix.look_at in self.rig.targets:
+            c = self._centre(fix.look_at, objects, robot)
+            if fix.offset_deg is None:
+                return c
+            # a near-miss: the direction from the eyes turned by [left, up], at the centre's distance
+            to = c - self.eye_mm
+            yaw, pitch = (float(a) for a in yaw_pitch_deg(to))
+            d = fick_rotation(yaw + float(fix.offset_deg[0]), pitch + float(fix.offset_deg[1]))[:, 0]
+            return self.eye_mm + d * float(np.linalg.norm(to))
         if fix.look_at == "point":
             return np.asarray(fix.point_mm, dtype=np.float64)
         d = fick_rotation(fix.eye_yaw_deg, fix.eye_pitch_deg)[:, 0]  # "ahead": relative to the head
         return head_t + head_R @ d * 1000.0
 
-    def _head_angles(self, fix: Fixation, objects: dict[str, SceneObject]) -> tuple[float, float]:
+    def _head_angles(self, fix: Fixation, objects: dict[str, SceneObject], robot: Pose | None) -> tuple[float, float]:
         if fix.look_at == "ahead" or (fix.head_yaw_deg is not None and fix.head_pitch_deg is not None):
             return float(fix.head_yaw_deg or 0.0), float(fix.head_pitch_deg or 0.0)
-        p = self._point(fix, objects, np.eye(3), self.eye_mm)
+        p = self._point(fix, objects, np.eye(3), self.eye_mm, robot)
         yaw, pitch = (float(a) for a in yaw_pitch_deg(p - self.eye_mm))
         return (fix.head_yaw_deg if fix.head_yaw_deg is not None else self.head_share * yaw,
                 fix.head_pitch_deg if fix.head_pitch_deg is not None else HEAD_PITCH_SHARE * pitch)
 
-    def _looked_at(self, fix: Fixation, point: np.ndarray, objects: dict[str, SceneObject]) -> str:
-        if fix.look_at in objects or fix.look_at in self.rig.targets:
+    def _looked_at(self, fix: Fixation, point: np.ndarray, objects: dict[str, SceneObject], robot: Pose | None) -> str:
+        if (fix.look_at in objects or fix.look_at in self.rig.targets) and fix.offset_deg is None:
             return fix.look_at
         for o in objects.values():
             if np.all(np.abs(point - o.centre_mm()) <= o.size_mm / 2.0 + 5.0):
                 return o.object_id
+        for tid, tgt in self.rig.targets.items():  # inside the head as the scene draws it
+            if tgt.kind == "robot":
+                r = float(np.max(tgt.size_mm)) / 2.0
+                if np.linalg.norm(point - self._centre(tid, objects, robot)) <= r:
+                    return tid
+            elif tgt.kind == "therapist":
+                rel = (point - self._centre(tid, objects, robot)) / THERAPIST_HEAD_RADII_MM
+                if float(rel @ rel) <= 1.0:
+                    return tid
         return ELSEWHERE
 
     # -- the whole instant ----------------------------------------------------------------------
@@ -145,19 +195,23 @@ class Timeline:
         on = t_s >= self.sc.led_offset_s and led_phase < self.sc.led_on_s
         state.led_on = {sid: on for sid in self.rig.sensors}
         present = self.present_at(t_s)
+        robot = self.robot_head_at(t_s)
+        state.robot_head = robot
+        state.therapist_mm = next((self._centre(k, by_id, robot) for k, v in self.rig.targets.items()
+                                   if v.kind == "therapist"), None)
         i, start, fix, cue = self._active(t_s)
         prev = self.fixations[i - 1] if i > 0 else (self.fixations[max(i, 0)] if cue is None else self._active(start - 1e-3)[2])
         # Head: a minimum-jerk move from the previous fixation's head angles.
-        y1, p1 = self._head_angles(fix, by_id)
-        y0, p0 = self._head_angles(prev, by_id)
+        y1, p1 = self._head_angles(fix, by_id, robot)
+        y0, p0 = self._head_angles(prev, by_id, robot)
         s = float(_min_jerk((t_s - start) / HEAD_MOVE_S))
         yaw, pitch = y0 + (y1 - y0) * s, p0 + (p1 - p0) * s
         sway = 2.0 * np.sin(2 * np.pi * np.array([0.21, 0.17, 0.13]) * t_s + self.sway_phase)
         R = fick_rotation(yaw, pitch)
         T = Pose(R, self.eye_mm + sway)
         centres = {e: T.apply(self.head.eyeball_centres_mm[e]) for e in ("left", "right")}
-        target = self._point(fix, by_id, R, T.t)
-        before = self._point(prev, by_id, R, T.t)
+        target = self._point(fix, by_id, R, T.t, robot)
+        before = self._point(prev, by_id, R, T.t, robot)
         mid = 0.5 * (centres["left"] + centres["right"])
         amp = float(np.degrees(np.arccos(np.clip(normalize(target - mid) @ normalize(before - mid), -1, 1))))
         sacc = fix.saccade_s if fix.saccade_s is not None else 0.021 + 0.0022 * amp
@@ -169,10 +223,10 @@ class Timeline:
             d = normalize((1 - w) * normalize(before - centres[e]) + w * normalize(target - centres[e]))
             R_he, va_head = aim_eye(R.T @ d, self.looks.kappa_dir(e))
             state.R_head_eye[e] = R_he
-            state.lid_upper_mm[e] = upper_lid_offset_mm(R_he)
+            state.lid_upper_mm[e] = upper_lid_offset_mm(R_he, eyeball_radius_mm=self.head.eyeball_radius_mm)
             state.lid_closure[e] = closure
             vis[e], opt[e] = R @ va_head, R @ R_he[:, 0]
         state.T_table_head = T if present else None
-        looked = self._looked_at(fix, target, by_id) if present and not in_sacc else ELSEWHERE
+        looked = self._looked_at(fix, target, by_id, robot) if present and not in_sacc else ELSEWHERE
         return Moment(state, looked, target if present else None, in_sacc, closure, present, vis, opt, centres,
-                      yaw, pitch, cue)
+                      yaw, pitch, cue, robot)

@@ -15,6 +15,9 @@ Keys (table frame, mm, unit vectors; per-image values in distorted pixels of tha
 - ``gaze``: ``{"origin_mm" (midpoint of the eyeball centres), "direction", "fixation_point_mm"}``
   or ``None``; ``looked_at``: object id, ``robot``, ``therapist`` or ``elsewhere`` (also during
   saccades and when away); ``in_saccade``, ``blink`` (closure)
+- ``robot``: the robot's head ``{"position_mm", "R"}`` (table frame; R's columns its forward,
+  left, up) or ``None`` without a robot target; ``therapist_mm``: the therapist's head centre
+  (or ``None``)
 - ``objects``: ``{id: {"shape", "centre_mm", "size_mm"}}``; ``led_on``: the event box LED as
   this sensor sees it; ``cue``: the cue being reacted to (``{"t_s", "who", "target", ...}``) or
   ``None``
@@ -37,7 +40,7 @@ import numpy as np
 from gazetable.core.rig import Rig
 from gazetable.drivers.twin import ids
 from gazetable.drivers.twin.eyes import EyeLooks
-from gazetable.drivers.twin.head import EYEBALL_RADIUS_MM, HeadModel
+from gazetable.drivers.twin.head import HeadModel
 from gazetable.drivers.twin.timeline import Moment
 
 logger = logging.getLogger(__name__)
@@ -62,7 +65,7 @@ def common_truth(m: Moment, *, scenario: str, seed: int, head: HeadModel, looks:
         head_d = {"R": _l(T.R), "t_mm": _l(T.t), "yaw_deg": round(m.head_yaw_deg, 6), "pitch_deg": round(m.head_pitch_deg, 6)}
         for e in EYES:
             c = m.eyeball_centres_mm[e]
-            pupil = c + m.optical_axes[e] * np.sqrt(EYEBALL_RADIUS_MM ** 2 - looks.pupil_radius_mm ** 2)
+            pupil = c + m.optical_axes[e] * np.sqrt(head.eyeball_radius_mm ** 2 - looks.pupil_radius_mm ** 2)
             eyes[e] = {"eyeball_centre_mm": _l(c), "pupil_centre_mm": _l(pupil), "optical_axis": _l(m.optical_axes[e]),
                        "visual_axis": _l(m.visual_axes[e]), "kappa_deg": [looks.kappa_nasal_deg, looks.kappa_up_deg],
                        "iris_radius_mm": looks.iris_radius_mm, "pupil_radius_mm": looks.pupil_radius_mm,
@@ -80,6 +83,8 @@ def common_truth(m: Moment, *, scenario: str, seed: int, head: HeadModel, looks:
         "objects": {o.object_id: {"shape": o.shape, "centre_mm": _l(o.centre_mm()), "size_mm": _l(o.size_mm)}
                     for o in st.objects},
         "cue": m.cue,
+        "robot": None if m.robot_head is None else {"position_mm": _l(m.robot_head.t), "R": _l(m.robot_head.R)},
+        "therapist_mm": _l(st.therapist_mm),
     }
 
 

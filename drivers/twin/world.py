@@ -17,6 +17,7 @@ import numpy as np
 
 from gazetable.core.rig import Rig
 from gazetable.core.types import Frame
+from gazetable.drivers.twin.head import DEPTH_GAIN, build_head
 from gazetable.drivers.twin.scenario import Scenario, load_scenario
 from gazetable.drivers.twin.scene import SceneRenderer
 from gazetable.drivers.twin.timeline import Moment, Timeline
@@ -70,8 +71,11 @@ class TwinWorld:
         self.sensor_ids = list(sensor_ids or rig.sensors)
         rig.require(self.sensor_ids)
         self.with_ids = with_ids
-        self.renderer = SceneRenderer(rig, seed=self.seed, ipd_mm=self.scenario.ipd_mm, sensor_ids=self.sensor_ids,
-                                      depth_gain=depth_gain)
+        sc = self.scenario
+        head = build_head(sc.ipd_mm, depth_gain=DEPTH_GAIN if depth_gain is None else float(depth_gain),
+                          identity=sc.identity, lower_face_scale=sc.lower_face_scale,
+                          eyeball_radius_mm=sc.eyeball_radius_mm)
+        self.renderer = SceneRenderer(rig, seed=self.seed, sensor_ids=self.sensor_ids, head=head)
         self.timeline = Timeline(self.scenario, rig=rig, head=self.renderer.head, looks=self.renderer.looks, seed=self.seed)
         self.latency_ns = {sid: int(1e6 * self.scenario.led_latency_ms.get(sid, DEFAULT_LATENCY_MS.get(sid, 40.0)))
                            for sid in self.sensor_ids}

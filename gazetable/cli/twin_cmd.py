@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from gazetable.core.rig import RigError, default_rig, load_rig
+from gazetable.drivers.twin.head import DEPTH_GAIN, IDENTITIES
 from gazetable.drivers.twin.scenario import ScenarioError, load_scenario, scenario_names
 from gazetable.drivers.twin.session import cached_session, render_session
 
@@ -36,6 +37,8 @@ def render_cmd(
     rig: Path = typer.Option(None, help="Rig file (default: the built-in twin table)."),
     codec: str = typer.Option("MJPG", help="MJPG (quality 95) or FFV1 (lossless)."),
     ids: bool = typer.Option(True, help="Also store per-pixel id buffers as <sensor>.ids/NNNNNN.png."),
+    identity: str = typer.Option(None, help=f"The child's face, one of {list(IDENTITIES)} (default: the scenario's)."),
+    relief: float = typer.Option(None, help=f"Depth relief of the face (default {DEPTH_GAIN})."),
 ) -> None:
     """Pre-render SCENARIO into a recorded session that `gazetable replay` and benchmarks read."""
     r = _rig(rig)
@@ -56,7 +59,7 @@ def render_cmd(
 
         try:
             path = render_session(sc, out, rig=r, seed=seed, seconds=seconds, fps=fps, codec=codec, with_ids=ids,
-                                  progress=progress)
+                                  progress=progress, identity=identity, depth_gain=relief)
         except (FileExistsError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
@@ -82,6 +85,8 @@ def cache_cmd(
     seconds: float = typer.Option(None, help="Length (default: the scenario's)."),
     fps: float = typer.Option(None, help="Frames per second (default: the scenario's)."),
     rig: Path = typer.Option(None, help="Rig file (default: built-in)."),
+    identity: str = typer.Option(None, help=f"The child's face, one of {list(IDENTITIES)} (default: the scenario's)."),
+    relief: float = typer.Option(None, help=f"Depth relief of the face (default {DEPTH_GAIN})."),
 ) -> None:
     """Pre-render SCENARIO once into the data directory (reused while nothing changed); print its folder.
 
@@ -92,7 +97,8 @@ def cache_cmd(
                   TimeRemainingColumn(), transient=True, console=Console(stderr=True)) as bar:
         task = bar.add_task("render", total=None)
         try:
-            path = cached_session(scenario, rig=r, seed=seed, seconds=seconds, fps=fps,
+            path = cached_session(scenario, rig=r, seed=seed, seconds=seconds, fps=fps, identity=identity,
+                                  depth_gain=relief,
                                   progress=lambda done, total: bar.update(task, completed=done, total=total))
         except (ScenarioError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
