@@ -198,8 +198,20 @@ class Marker(WireMessage):
     target_id: str | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class RobotPose(WireMessage):
+    """The robot's head pose in the table frame, as the robot measures it (its own clock)."""
+
+    SCHEMA: ClassVar[str] = "gazetable.robot_pose/1"
+    t_ns: int  # the robot's clock when the pose was measured (need not be the table's)
+    position_mm: Vec3  # head centre, table frame (the base registered through the rig's robot target)
+    orientation_wxyz: tuple[float, float, float, float]  # unit quaternion, head -> table (x out of its face)
+    latency_ms: float = 0.0  # measurement to send, as the robot declares it
+    target_id: str = "robot"  # the rig target this head is
+
+
 WIRE_TYPES: tuple[type[WireMessage], ...] = (
-    GazeRay, AttentionEstimate, Episode, SensorHealth, TableObject, Cue, Marker,
+    GazeRay, AttentionEstimate, Episode, SensorHealth, TableObject, Cue, Marker, RobotPose,
 )
 
 

@@ -1,5 +1,5 @@
-"""The robot's side of the Zenoh interface: subscribe to episodes/attention/objects, publish cues
-and markers, and follow the daemon's liveliness token.
+"""The robot's side of the Zenoh interface: subscribe to episodes/attention/objects, publish cues,
+markers and its head pose, and follow the daemon's liveliness token.
 
 Peer mode (default) keeps retrying its connect endpoints, so the robot can start before the
 daemon and reconnects after it restarts; client mode (through a clinic's router) retries opening.
@@ -77,7 +77,7 @@ class RobotBus:
         for topic in self._handlers:
             self._subs.append(s.declare_subscriber(f"{self.prefix}/{topic}", self._dispatcher(topic)))
         self._subs.append(s.liveliness().declare_subscriber(f"{self.prefix}/alive", self._on_alive, history=True))
-        for key in ("cue", "marker"):
+        for key in ("cue", "marker", "robot/pose"):
             self._pubs[key] = s.declare_publisher(f"{self.prefix}/{key}")
 
     def _dispatcher(self, topic: str) -> Callable[[zenoh.Sample], None]:

@@ -102,13 +102,14 @@ def _merge_controls(first: Any, second: Any) -> Any:
 
 
 def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | None], inbox: Any = None,
-             cue_sinks: list[Callable[[Any], None]] | None = None) -> Any:
+             cue_sinks: list[Callable[[Any], None]] | None = None, robot_pose: Any = None) -> Any:
     """The table's Zenoh session (explicit endpoints, no multicast).
 
     Cues and markers that arrive go to the store (in the running session) and, when ``inbox``
     is given, to the episode stage (joint attention, trial structure). Cues also go to every
     callable in ``cue_sinks`` (filled later: the twin devices' ``handle_cue``, so the scripted
-    child reacts to the robot's live cues).
+    child reacts to the robot's live cues). The robot's head poses go to ``robot_pose`` (the
+    attention stage's ``RobotPoseInput``).
     """
     from gazetable.service.bus import BusConfig, TableBus
 
@@ -133,7 +134,8 @@ def open_bus(config: Config, *, store: Store, session_id: Callable[[], int | Non
             except Exception:  # noqa: BLE001 - a device's cue hook must not break the bus callback
                 logger.exception("cue sink failed for cue %s", getattr(cue, "cue_id", "?"))
     return TableBus(bus_cfg, on_cue=keep(store.add_cue, on_cue),
-                    on_marker=keep(store.add_marker, inbox.put_marker if inbox is not None else None)).open()
+                    on_marker=keep(store.add_marker, inbox.put_marker if inbox is not None else None),
+                    on_robot_pose=robot_pose.put if robot_pose is not None else None).open()
 
 
 def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = None, bus: Any = None) -> Any:
@@ -152,8 +154,8 @@ def open_eventbox(config: Config, *, store: Store, daemon: Daemon, inbox: Any = 
     return EventBox(config.eventbox.url, on_marker=on_marker, baudrate=config.eventbox.baudrate).start()
 
 
-def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
-                       noise_scale: float) -> tuple[list[Any], list[Stage]]:
+def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any, noise_scale: float,
+                       robot_pose: Any = None) -> tuple[list[Any], list[Stage]]:
     """Twin devices wrapped in truth taps and the stages with perception bypassed (see twin_gaze)."""
     from gazetable.cli.compose import build_devices
     from gazetable.cli.twin_gaze import TruthTap, TwinGazeStage
@@ -164,8 +166,17 @@ def observation_stages(config: Config, *, rig: Rig, store: Store, inbox: Any,
     devices = [TruthTap(d) if isinstance(d, TwinDevice) else d for d in build_devices(config, rig=rig)]
     taps = [d for d in devices if isinstance(d, TruthTap)]
     priors = PriorBook(store)
-    return devices, [TwinGazeStage(taps, rig=rig, noise_scale=noise_scale), AttentionStage(priors=priors),
-                     EpisodeStage(inbox=inbox, priors=priors)]
+    return devices, [TwinGazeStage(taps, rig=rig, noise_scale=noise_scale),
+                     AttentionStage(priors=priors, robot_pose=robot_pose), EpisodeStage(inbox=inbox, priors=priors)]
+
+
+def _log_robot_poses(poses: Any) -> None:
+    """At stop: what arrived on ``robot/pose`` (taken, malformed, stale) and how often it was used."""
+    s = poses.stats()
+    if s["ok"] or s["malformed"] or s["stale"]:
+        logger.info("robot poses: %d taken, %d malformed, %d stale; %d FrameSets used a pose, %d the rig's "
+                    "point after poses stopped", s["ok"], s["malformed"], s["stale"], s["frames_posed"],
+                    s["frames_fallback"])
 
 
 def serve(config: Config, *, duration_s: float | None = None, with_web: bool = False,
@@ -200,24 +211,28 @@ def _serve(config: Config, guard: ExitGuard | None, *, duration_s: float | None,
             sinks: list[Stage] = []
             before: list[Stage] = []
             inbox = None
+            robot_pose = None
             devices = None
             if gaze not in ("perception", "observation"):
                 raise ValueError(f"--gaze: {gaze!r} is not perception or observation")
             if with_analysis:
                 from gazetable.service.attention import EventInbox
+                from gazetable.service.attention.robot_pose import RobotPoseInput
 
                 inbox = EventInbox()
+                robot_pose = RobotPoseInput.from_rig(rig)
+                stack.callback(_log_robot_poses, robot_pose)
                 if gaze == "observation":
                     devices, before = observation_stages(config, rig=rig, store=store, inbox=inbox,
-                                                         noise_scale=gaze_noise)
+                                                         noise_scale=gaze_noise, robot_pose=robot_pose)
                 else:
-                    before = analysis_stages(config, rig=rig, store=store, inbox=inbox)
+                    before = analysis_stages(config, rig=rig, store=store, inbox=inbox, robot_pose=robot_pose)
             holder: dict[str, Daemon] = {}
             cue_sinks: list[Callable[[Any], None]] = []
             if with_bus:
                 from gazetable.service.bus import BusStage
 
-                bus = open_bus(config, store=store, inbox=inbox, cue_sinks=cue_sinks,
+                bus = open_bus(config, store=store, inbox=inbox, cue_sinks=cue_sinks, robot_pose=robot_pose,
                                session_id=lambda: holder["d"].session_id if "d" in holder else None)
                 stack.callback(during("bus close", bus.close))
                 sinks.append(BusStage(bus))

@@ -22,6 +22,7 @@ from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, pos
 from gazetable.service.attention.prepared import DEFAULT_TABLE_MARGIN_MM, above_table, point_labels
 from gazetable.service.attention.prepared import boxes_key as _boxes_key
 from gazetable.service.attention.prior import PriorBook, features
+from gazetable.service.attention.robot_pose import RobotPoseInput
 from gazetable.service.attention.table import TablePlane, segment_objects, table_points
 from gazetable.service.attention.tracker import ObjectTracker
 from gazetable.service.attention.visibility import attended_points
@@ -153,8 +154,10 @@ class AttentionStage:
     def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
                  saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 2.0,
                  map_voxel_mm: float = 6.0, heatmap_sensor: str | None = None,
-                 table_margin_mm: float = DEFAULT_TABLE_MARGIN_MM, saliency_period_s: float = 0.0) -> None:
+                 table_margin_mm: float = DEFAULT_TABLE_MARGIN_MM, saliency_period_s: float = 0.0,
+                 robot_pose: RobotPoseInput | None = None) -> None:
         self.priors = priors or PriorBook()
+        self.robot_pose = robot_pose  # the robot's head from the bus (else the rig's point)
         self.model = model
         self.saliency_sensor = saliency_sensor
         self.epsilon_deg, self.theta_deg = epsilon_deg, theta_deg
@@ -239,6 +242,8 @@ class AttentionStage:
         t_ns = frameset.t_ref_ns
         try:
             objs = list(ctx.objects) or static_targets(ctx.rig, t_ns)
+            if self.robot_pose is not None:
+                objs = self.robot_pose.apply(objs)
             ctx.objects = objs
             if not objs:
                 raise ValueError("no targets")

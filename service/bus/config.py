@@ -144,3 +144,7 @@ class TableKeys:
     @property
     def marker(self) -> str:
         return f"{self.prefix}/marker"
+
+    @property
+    def robot_pose(self) -> str:
+        return f"{self.prefix}/robot/pose"

@@ -17,7 +17,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import zenoh
 
-from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, SensorHealth,
+from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, RobotPose, SensorHealth,
                                   TableObject)
 from gazetable.service.bus.config import BusConfig, TableKeys, zenoh_config
 from gazetable.service.bus.inputs import InputDecoder
@@ -47,16 +47,18 @@ _OWNER_WAIT_S = 1.0  # how long a start waits for an existing owner's answers
 class TableBus:
     """One table on Zenoh. Use as a context manager or call :meth:`open` / :meth:`close`.
 
-    ``on_cue`` / ``on_marker`` receive decoded inputs (e.g. ``EventInbox.put_cue``); they run
-    on Zenoh's thread and must not block.
+    ``on_cue`` / ``on_marker`` / ``on_robot_pose`` receive decoded inputs (e.g.
+    ``EventInbox.put_cue``, ``RobotPoseInput.put``); they run on Zenoh's thread and must not block.
     """
 
     def __init__(self, config: BusConfig, *, on_cue: Callable[[Cue], object] | None = None,
-                 on_marker: Callable[[Marker], object] | None = None) -> None:
+                 on_marker: Callable[[Marker], object] | None = None,
+                 on_robot_pose: Callable[[RobotPose], object] | None = None) -> None:
         self.config = config
         self.keys = TableKeys(config.table_id)
         self._cue_in = InputDecoder("cue", Cue, on_cue or (lambda _m: None))
         self._marker_in = InputDecoder("marker", Marker, on_marker or (lambda _m: None))
+        self._pose_in = InputDecoder("robot_pose", RobotPose, on_robot_pose or (lambda _m: None))
         self._session: zenoh.Session | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._decls: list[Any] = []
@@ -115,6 +117,8 @@ class TableBus:
                                  allowed_origin=remote),
             s.declare_subscriber(k.marker,
                                  lambda smp: self._marker_in.feed(smp.payload.to_bytes()),
+                                 allowed_origin=remote),
+            s.declare_subscriber(k.robot_pose, lambda smp: self._pose_in.feed(smp.payload.to_bytes()),
                                  allowed_origin=remote),
         ]
         logger.info("bus open: table %s, mode %s, listen %s, connect %s", self.config.table_id,
@@ -257,4 +261,4 @@ class TableBus:
     def stats(self) -> dict[str, Any]:
         """Published counts per key and input counts (``ok``, fault kinds, ``malformed``)."""
         return {"published": dict(self._published), "cue": self._cue_in.stats(),
-                "marker": self._marker_in.stats()}
+                "marker": self._marker_in.stats(), "robot_pose": self._pose_in.stats()}

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from typing import Any, Mapping, Sequence
 
-from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, SensorHealth,
+from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, RobotPose, SensorHealth,
                                   TableObject)
 from gazetable.core.wire import WireMessage
 
@@ -102,9 +102,9 @@ def envelope_schemas() -> dict[str, dict[str, Any]]:
 KEY_SCHEMAS: dict[str, str] = {
     "gaze": "gaze", "attention": "attention", "episodes": "episode",
     "health/<sensor>": "health", "objects": "objects", "state": "state", "session": "session",
-    "cue": "cue", "marker": "marker",
+    "cue": "cue", "marker": "marker", "robot/pose": "robot_pose",
 }
 MESSAGE_SCHEMAS: dict[str, type[WireMessage]] = {
     "gaze": GazeRay, "attention": AttentionEstimate, "episode": Episode, "health": SensorHealth,
-    "object": TableObject, "cue": Cue, "marker": Marker,
+    "object": TableObject, "cue": Cue, "marker": Marker, "robot_pose": RobotPose,
 }

@@ -7,7 +7,7 @@ import json
 import jsonschema
 import pytest
 
-from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, SensorHealth,
+from gazetable.core.types import (AttentionEstimate, Cue, Episode, GazeRay, Marker, RobotPose, SensorHealth,
                                   TableObject)
 from gazetable.service.bus import BusConfig, BusConfigError, TableKeys
 from gazetable.service.bus.config import zenoh_config
@@ -26,6 +26,7 @@ SAMPLES = {
     "health": HEALTH, "object": OBJ,
     "cue": Cue(3, "robot", "cup", "c1"),
     "marker": Marker(4, "sync_flash", "event_box", "led", None),
+    "robot_pose": RobotPose(5, (600.0, 40.0, 330.0), (0.0, 0.0, 0.0, 1.0), 15.0),
 }
 
 

@@ -6,7 +6,7 @@ import math
 import jsonschema
 import pytest
 
-from gazetable.core.types import (WIRE_TYPES, AttentionEstimate, Cue, Episode, GazeRay, Marker,
+from gazetable.core.types import (WIRE_TYPES, AttentionEstimate, Cue, Episode, GazeRay, Marker, RobotPose,
                                   SensorHealth, TableObject)
 from gazetable.core.wire import WireError
 
@@ -22,6 +22,7 @@ SAMPLES = [
                 extent_mm=(60.0, 60.0, 60.0), mean_uv=(-20.0, 60.0), size_mm=60.0, last_seen_ns=99),
     Cue(t_ns=7, who="robot", target_id="obj1", cue_id="c1"),
     Marker(t_ns=8, kind="reward", source="bus", note="well done", target_id="obj1"),
+    RobotPose(t_ns=9, position_mm=(650.0, 0.0, 350.0), orientation_wxyz=(0.0, 0.0, 0.0, 1.0), latency_ms=12.0),
 ]
 
 
