@@ -54,6 +54,12 @@ class Device(abc.ABC):
         frames on a slow host); the capture thread adds them to the sensor's health drops."""
         return {}
 
+    def held_by_consumer(self) -> bool:
+        """Whether the last empty ``read`` was the consumer holding the device back (a replay
+        paced by the pipeline, drivers/pace.py), not a device that failed to deliver: the
+        capture thread's stall watchdog does not count that wait."""
+        return False
+
     @abc.abstractmethod
     def close(self) -> None:
         """Release the device; safe to call twice or after a failed open."""

@@ -255,6 +255,9 @@ class CaptureThread:
                 self._set("lost", str(e))
                 return f"read failed ({e})"
             now = time.monotonic()
+            if not frames and self.device.held_by_consumer():
+                last_frame_s = now  # waiting for the pipeline is not a stall
+                continue
             if not frames:
                 if now - last_frame_s > limit_s:
                     what = "no first frame" if limit_s != self.stall_s else "no frame"

@@ -24,6 +24,7 @@ import numpy as np
 from gazetable.core.encoded import EncodedImage
 from gazetable.core.types import Frame
 from gazetable.drivers.base import Device, StreamInfo
+from gazetable.drivers.pace import ConsumerPace
 from gazetable.drivers.session_format import (EndOfStream, SessionFormatError, SessionManifest, SessionStream,
                                               read_manifest)
 
@@ -88,6 +89,8 @@ class ReplayDevice(Device):
         start_ns: host time the session's first stamp maps to (default: when :meth:`open` runs).
         timestamps: ``"shifted"`` (onto the host clock, above) or ``"recorded"`` (verbatim).
         max_lag_s: in realtime, frames this overdue are skipped (counted in ``skipped``).
+        pace: without realtime, hold each frame until the consumer is near it (drivers/pace.py):
+            every FrameSet processed, as fast as the pipeline takes them.
         depth_cache: decode each depth folder once into a raw ``.<sensor>.depth.u16`` file beside
             it and play depth from that raw file (a real OAK delivers raw depth; inflating a
             640x400 16-bit PNG costs ~4 ms a frame, which a looped demo or benchmark need not
@@ -97,7 +100,8 @@ class ReplayDevice(Device):
     def __init__(self, path: str | Path, *, realtime: bool = True, loop: bool = False, speed: float = 1.0,
                  sensors: list[str] | None = None, start_ns: int | None = None,
                  timestamps: Literal["shifted", "recorded"] = "shifted", max_lag_s: float = 0.1,
-                 device_id: str | None = None, depth_cache: bool = False, encoded: bool = False) -> None:
+                 device_id: str | None = None, depth_cache: bool = False, encoded: bool = False,
+                 pace: ConsumerPace | None = None) -> None:
         if speed <= 0:
             raise ValueError(f"replay speed must be > 0, got {speed}")
         if loop and timestamps == "recorded":
@@ -129,6 +133,7 @@ class ReplayDevice(Device):
         # MJPG frames handed out as their JPEG (decoded by whoever looks: core/encoded.py), as a
         # webcam in raw mode does; FFV1 videos are always decoded here
         self.encoded = encoded
+        self.pace = pace
         self._depth_maps: list[tuple[Any, int] | None] = []
 
     @property
@@ -239,6 +244,8 @@ class ReplayDevice(Device):
             if self._pos >= len(self._sched_t):
                 return []
         t_first = int(self._sched_t[self._pos])
+        if self.pace is not None and not self.realtime and not self.pace.wait(self._host_ns(t_first), timeout_s):
+            return []
         if self.realtime:
             wait_s = (self._host_ns(t_first) - time.monotonic_ns()) / 1e9
             if wait_s > timeout_s:
@@ -281,6 +288,14 @@ class ReplayDevice(Device):
 
     def source_drops(self) -> dict[str, int]:
         return dict(self.skipped_by_sensor)
+
+    def held_by_consumer(self) -> bool:
+        return self.pace is not None and self.pace.holding
+
+    @property
+    def start_ns(self) -> int:
+        """The host time the session's first stamp maps to (valid after :meth:`open`)."""
+        return self._start_ns
 
     def _decode(self, k: int, i: int) -> Frame:
         s, ix, cap = self._streams[k], self._indexes[k], self._caps[k]

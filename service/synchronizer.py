@@ -10,7 +10,8 @@ A tick is decided as soon as every sensor is settled (a frame at or after it, or
 before it that the sensor's next frame would be farther), or once the newest frame of any
 sensor is past ``t_ref + tolerance + grace`` (the data clock: a host running uniformly late
 still gets complete sets), or, when nothing arrives at all, once the host clock is
-``host_slack`` past that. Ticks that can no longer
+``host_slack`` past that (not for a source paced by its consumer, ``host_clock = False``: its
+stamps run behind the host clock and its pauses are no stall). Ticks that can no longer
 be served (every buffered frame is past them: a consumer that fell behind or a total outage)
 are skipped and counted as dropped; :meth:`Synchronizer.next_latest` hands a consumer that fell
 behind the newest FrameSets and counts the older ones as superseded. ``push`` only appends under
@@ -115,6 +116,8 @@ class Synchronizer:
         self._t_ref: int | None = None
         self._snapped = False
         self._newest_ns = 0
+        # False for a source paced by its consumer (a replay paced by the pipeline): only the data decide
+        self.host_clock = True
         self._seq = 0
         self._emitted = 0
         self._complete = 0
@@ -161,13 +164,17 @@ class Synchronizer:
         return dropped
 
     # -- consumer side -------------------------------------------------------------------
+    def _now_ns(self) -> int:
+        """The host clock, or (``host_clock`` False) the newest stamp: then the data alone decide."""
+        return time.monotonic_ns() if self.host_clock else self._newest_ns
+
     def _first_tick(self) -> int | None:
         ref = self._s[self.reference_sensor].buf
         if ref:
             return ref[0].t_ns
         firsts = [s.buf[0].t_ns for s in self._s.values() if s.buf]
         # without the reference sensor, start from the others once it has had a period to show up
-        if firsts and max(time.monotonic_ns(), self._newest_ns) - min(firsts) > self.period_ns:
+        if firsts and max(self._now_ns(), self._newest_ns) - min(firsts) > self.period_ns:
             return min(firsts)
         return None
 
@@ -183,7 +190,7 @@ class Synchronizer:
             return
         lead = min(oldest) - self.tolerance_ns - self._t_ref
         deadline = self._t_ref + self.tolerance_ns + self.grace_ns
-        if lead > 0 and (self._newest_ns >= deadline or time.monotonic_ns() >= deadline + self.host_slack_ns):
+        if lead > 0 and (self._newest_ns >= deadline or self._now_ns() >= deadline + self.host_slack_ns):
             n = -(-lead // self.period_ns)
             self._skipped += n
             self._t_ref = self._snap(self._t_ref + n * self.period_ns)
@@ -197,7 +204,7 @@ class Synchronizer:
         # the data clock (newest frame seen) decides first, so a host that runs uniformly late
         # still gets complete sets; the host clock only breaks a total stall, after host_slack
         deadline = self._t_ref + self.tolerance_ns + self.grace_ns
-        now = time.monotonic_ns()
+        now = self._now_ns()
         decide = ready or self._newest_ns >= deadline or now >= deadline + self.host_slack_ns
         return decide, deadline + self.host_slack_ns - now
 

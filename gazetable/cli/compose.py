@@ -11,17 +11,19 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 from gazetable.core.rig import Rig
 from gazetable.drivers.base import Device
+from gazetable.drivers.pace import ConsumerPace
 from gazetable.drivers.replay import ReplayDevice
+from gazetable.drivers.session_format import SessionFormatError, read_manifest
 from gazetable.service.config import Config, DeviceConfig
 from gazetable.service.daemon import MAPPING_STAGES, SYNC_WAIT_FOR, Daemon
 from gazetable.service.pipeline import StoreStage
-from gazetable.service.stage import Stage
+from gazetable.service.stage import FrameContext, Stage
 from gazetable.service.store import Store, open_store
 
 logger = logging.getLogger(__name__)
@@ -29,6 +31,7 @@ logger = logging.getLogger(__name__)
 TWIN_MODULE = "gazetable.drivers.twin.device"
 DEFAULT_SCENARIO = "demo"
 HEAVY_PERIOD_S = 0.2  # objects, voxel-map and table-saliency update period (bench/end_to_end.py measured why)
+PACE_LEAD_PERIODS = 3.5
 
 
 class WiringError(RuntimeError):
@@ -61,8 +64,10 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
         # At sensor rate MJPG frames stay encoded until a stage looks at them (core/encoded.py); an
         # as-fast-as-possible replay (offline re-analysis) decodes in its capture threads, on the
         # spare core, and is paced by that as before
+        # without pacing at the recorded timing, paced by the pipeline: every FrameSet is processed
+        pace = None if dev.realtime else ConsumerPace(lead_ns=_pace_lead_ns(dev.file))
         return ReplayDevice(dev.file, realtime=dev.realtime, loop=bool(dev.loop), sensors=sensors, device_id=name,
-                            encoded=dev.realtime)
+                            encoded=dev.realtime, pace=pace)
     if dev.kind == "twin":
         twin = _driver(TWIN_MODULE, "TwinDevice", what)
         return twin(dev.scenario or DEFAULT_SCENARIO, rig=rig, seed=dev.seed, realtime=dev.realtime,
@@ -78,6 +83,17 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
     cls = _driver("gazetable.drivers.oak", "OakDevice", what)
     return cls(dev.mxid, sensor_id=s.sensor_id, role=s.role, width=s.width, height=s.height, fps=s.fps,
                device_id=name)
+
+
+def _pace_lead_ns(session: Path) -> int:
+    """How far a paced replay may run ahead of the last finished FrameSet: 3.5 periods, so at most
+    three FrameSets are in flight (what the perception thread's backlog and the hand-off hold
+    without superseding one), and the data still decide a tick whose reference frame is missing."""
+    try:
+        fps = max((s.info.fps for s in read_manifest(session).streams), default=30.0)
+    except SessionFormatError:
+        fps = 30.0  # the capture thread reports the damaged session when it opens it
+    return int(PACE_LEAD_PERIODS * 1e9 / fps)
 
 
 def build_devices(config: Config, *, rig: Rig) -> list[Device]:
@@ -96,10 +112,14 @@ def sensor_ids_for(config: Config, devices: Sequence[Device], rig: Rig) -> list[
     return list(dict.fromkeys(ids))
 
 
-def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None) -> list[Stage]:
+def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None, robot_pose: Any = None,
+                    child_params: Mapping[str, Any] | None = None) -> list[Stage]:
     """Perception and attention in pipeline order: face -> selector -> gaze -> objects -> map ->
     attention -> episodes. Per-child object priors come from the store; cues and markers reach
-    the episode stage through ``inbox`` (an ``EventInbox``, shared with the bus).
+    the episode stage through ``inbox`` (an ``EventInbox``, shared with the bus); the robot's
+    head poses reach attention through ``robot_pose`` (a ``RobotPoseInput``, fed by the bus).
+    ``child_params``: per-child gaze model parameters (``GazeModelParams`` by child code) the
+    gaze stage uses for those children.
     """
     try:
         from gazetable.core.models import model_path, verify_model
@@ -113,7 +133,8 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     path = model_path(data_dir=config.data_dir)
     verify_model(path)  # ModelError: names the file, the expected hash and `gazetable models fetch`
     # the selector's periodic checks of the other cameras run beside the perception thread
-    face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True)
+    face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True,
+                                                   child_params=child_params)
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
     # Objects and the map at 5 Hz: the table changes slowly, and two cores must keep the gaze path at 30 Hz.
@@ -121,7 +142,8 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapStage(period_s=HEAVY_PERIOD_S), SaliencyStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapLabelsStage(),
-            AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S), EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
+            AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S, robot_pose=robot_pose),
+            EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
 
 
 def build_stages(config: Config, *, rig: Rig, store: Store | None, before: Sequence[Stage] = (),
@@ -154,13 +176,26 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
         devs = list(devices) if devices is not None else build_devices(config, rig=rig)
         ids = sensor_ids_for(config, devs, rig)
         stages = build_stages(config, rig=rig, store=store, before=before, sinks=sinks)
-        return Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
-                      close_store=close_store, mapping_stages=mapping_stages, sync_wait_for=sync_wait_for,
-                      thread_nice=thread_nice, gc_freeze=gc_freeze)
+        paces = [d.pace for d in devs if isinstance(d, ReplayDevice) and d.pace is not None]
+        daemon = Daemon(config, devices=devs, stages=stages, store=store, rig=rig, sensor_ids=ids,
+                        close_store=close_store, mapping_stages=mapping_stages, sync_wait_for=sync_wait_for,
+                        thread_nice=thread_nice, gc_freeze=gc_freeze,
+                        on_frameset=_report_to(paces) if paces else None)
+        if paces:  # the replay waits for the pipeline: its pauses are no stall, its stamps lag the host clock
+            daemon.synchronizer.host_clock = False
+        return daemon
     except BaseException:
         if owns_store and store is not None:
             store.close()
         raise
+
+
+def _report_to(paces: Sequence[ConsumerPace]) -> Callable[[FrameContext], None]:
+    """The daemon's per-FrameSet callback that lets paced replays run on."""
+    def on_frameset(ctx: FrameContext) -> None:
+        for p in paces:
+            p.done(ctx.frameset.t_ref_ns)
+    return on_frameset
 
 
 def replay_config(base: Config, session: Path, *, realtime: bool = True, loop: bool = False) -> Config:

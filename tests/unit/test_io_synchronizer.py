@@ -202,3 +202,22 @@ def test_reference_mode_reuses_a_side_frame_up_to_two_periods_old():
     sync.push(_f("a", 1, t + P))  # 2.6 periods after b's frame
     fs = sync.next(0.05)
     assert fs is not None and fs.missing == ("b",)
+
+
+def test_a_paced_source_is_decided_by_its_data_not_the_host_clock():
+    """Stamps far behind the host clock (a replay paced by the pipeline) and a pause in its data:
+    with ``host_clock`` False no tick is given up to the host clock (none decided missing)."""
+    live = Synchronizer(["a", "b"], period_ns=P, wait_for="reference")
+    paced = Synchronizer(["a", "b"], period_ns=P, wait_for="reference")
+    paced.host_clock = False
+    t = time.monotonic_ns() - 10**10  # ten seconds behind the host clock
+    for sync in (live, paced):
+        sync.push(_f("b", 0, t - 5_000_000))
+        sync.push(_f("a", 0, t))
+        assert (fs := sync.next(0.05)) is not None and not fs.missing
+        sync.push(_f("b", 1, t + P - 5_000_000))  # the reference frame of the next tick is not in yet
+    assert live.next(0.05) is not None  # the host clock gave the tick up: a FrameSet without it
+    assert paced.next(0.3) is None  # waits for the data
+    paced.push(_f("a", 1, t + P))
+    fs = paced.next(0.05)
+    assert fs is not None and not fs.missing and fs.t_ref_ns == t + P
