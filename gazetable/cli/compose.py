@@ -61,10 +61,9 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig) -> Device:
     if dev.kind == "replay":
         assert dev.file is not None  # the config model requires it
         sensors = [s.sensor_id for s in dev.streams] or None
-        # At sensor rate MJPG frames stay encoded until a stage looks at them (core/encoded.py); an
-        # as-fast-as-possible replay (offline re-analysis) decodes in its capture threads, on the
-        # spare core, and is paced by that as before
-        # without pacing at the recorded timing, paced by the pipeline: every FrameSet is processed
+        # At sensor rate MJPG frames stay encoded until a stage looks at them (core/encoded.py); a
+        # replay without real-time pacing (offline re-analysis) decodes in its capture threads, on
+        # the spare core, and is paced by the pipeline (drivers/pace.py): every FrameSet is processed
         pace = None if dev.realtime else ConsumerPace(lead_ns=_pace_lead_ns(dev.file))
         return ReplayDevice(dev.file, realtime=dev.realtime, loop=bool(dev.loop), sensors=sensors, device_id=name,
                             encoded=dev.realtime, pace=pace)
