@@ -36,11 +36,18 @@ def cache_dir() -> Path:
 
 
 def ensure_session(scenario: str, *, rig: Rig, seed: int, fps: float, seconds: float | None,
-                   root: Path | None = None, sensors: tuple[str, ...] = SENSORS) -> Path:
-    """The session folder of this render, rendering it (without id buffers) when not cached."""
+                   root: Path | None = None, sensors: tuple[str, ...] = SENSORS, identity: str | None = None,
+                   depth_gain: float | None = None) -> Path:
+    """The session folder of this render, rendering it (without id buffers) when not cached.
+
+    ``identity`` / ``depth_gain``: the child's face and its relief (drivers/twin/head.py); other
+    than the tuning face at the default relief they are part of the folder's name."""
+    from gazetable.drivers.twin.head import DEPTH_GAIN, TUNING_IDENTITY
     from gazetable.drivers.twin.session import render_session
 
     name = f"{Path(scenario).stem}_s{seed}_f{fps:g}_d{seconds if seconds is not None else 'all'}_{len(sensors)}"
+    if (identity or TUNING_IDENTITY) != TUNING_IDENTITY or (depth_gain is not None and depth_gain != DEPTH_GAIN):
+        name += f"_{identity or TUNING_IDENTITY}_relief{depth_gain if depth_gain is not None else DEPTH_GAIN:g}"
     out = (root or cache_dir()) / name
     if (out / "manifest.json").is_file() and (out / ".complete").is_file():
         return out
@@ -49,7 +56,7 @@ def ensure_session(scenario: str, *, rig: Rig, seed: int, fps: float, seconds: f
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     render_session(scenario, out, rig=rig, seed=seed, fps=fps, seconds=seconds, with_ids=False,
-                   sensor_ids=list(sensors))
+                   sensor_ids=list(sensors), identity=identity, depth_gain=depth_gain)
     (out / ".complete").write_text("ok\n")
     logger.info("rendered %s in %.1f s", out, time.perf_counter() - t0)
     return out
@@ -101,6 +108,27 @@ def gaze_truth(truth: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
     if not g:
         return None
     return np.asarray(g["origin_mm"], dtype=float), np.asarray(g["direction"], dtype=float)
+
+
+CAMERA_YAW_BINS_DEG = ((0, 10), (10, 20), (20, 30), (30, 45), (45, 90))
+
+
+def camera_relative_yaw_deg(head_R_table: np.ndarray, T_table_cam: Any) -> float:
+    """The angle between the head's forward axis and the direction back along the camera's optical
+    axis (0 = facing that camera), degrees: the yaw the camera the selector used sees."""
+    fwd = np.asarray(head_R_table, dtype=float)[:, 0]
+    back = -np.asarray(T_table_cam.R)[:, 2]
+    return float(np.degrees(np.arccos(np.clip(float(fwd @ back), -1.0, 1.0))))
+
+
+def camera_yaw_bin(yaw_deg: float) -> str:
+    return next((f"{lo}-{hi}" for lo, hi in CAMERA_YAW_BINS_DEG if lo <= yaw_deg < hi), "90+")
+
+
+def camera_yaw_deg(truth: dict[str, Any], T_table_cam: Any) -> float | None:
+    """:func:`camera_relative_yaw_deg` of a frame's truth, or None when the child is away."""
+    h = common(truth).get("head")
+    return None if not h else camera_relative_yaw_deg(np.asarray(h["R"], dtype=float), T_table_cam)
 
 
 def head_yaw_deg(truth: dict[str, Any]) -> float | None:
