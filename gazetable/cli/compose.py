@@ -118,13 +118,15 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     the episode stage through ``inbox`` (an ``EventInbox``, shared with the bus); the robot's
     head poses reach attention through ``robot_pose`` (a ``RobotPoseInput``, fed by the bus).
     ``child_params``: per-child gaze model parameters (``GazeModelParams`` by child code) the
-    gaze stage uses for those children.
+    gaze stage uses for those children (and the posterior expects their calibrated gaze error).
     """
     try:
         from gazetable.core.models import model_path, verify_model
         from gazetable.service.attention import AttentionStage, EpisodeStage, EventInbox, MapStage, ObjectsStage
+        from gazetable.service.attention.gaze_error import ErrorModels
         from gazetable.service.attention.prior import PriorBook
         from gazetable.service.attention.prepared import MapLabelsStage
+        from gazetable.service.attention.saccades import SaccadeGate
         from gazetable.service.attention.saliency_stage import SaliencyStage
         from gazetable.service.perception import build_perception_stages
     except ImportError as exc:
@@ -141,7 +143,9 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     return [face, selector, gaze, ObjectsStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapStage(period_s=HEAVY_PERIOD_S), SaliencyStage(sensor_id=table[0] if table else None, period_s=HEAVY_PERIOD_S),
             MapLabelsStage(),
-            AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S, robot_pose=robot_pose),
+            AttentionStage(priors=priors, saliency_period_s=HEAVY_PERIOD_S, robot_pose=robot_pose,
+                           error_models=ErrorModels(c for c, p in (child_params or {}).items() if p.calibrated),
+                           saccades=SaccadeGate()),
             EpisodeStage(inbox=inbox or EventInbox(), priors=priors)]
 
 

@@ -17,12 +17,14 @@ from gazetable.core.rig import Rig, SensorSpec
 from gazetable.core.types import ELSEWHERE, AttentionEstimate, FrameSet, TableObject, vec3
 from gazetable.service.attention.episodes import EpisodeTracker
 from gazetable.service.attention.events import EventInbox
+from gazetable.service.attention.gaze_error import ErrorModels
 from gazetable.service.attention.heatmap import attention_heatmap, mean_in_boxes, saliency_map
 from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, posterior
 from gazetable.service.attention.prepared import DEFAULT_TABLE_MARGIN_MM, above_table, point_labels
 from gazetable.service.attention.prepared import boxes_key as _boxes_key
 from gazetable.service.attention.prior import PriorBook, features
 from gazetable.service.attention.robot_pose import RobotPoseInput
+from gazetable.service.attention.saccades import SaccadeGate
 from gazetable.service.attention.table import TablePlane, segment_objects, table_points
 from gazetable.service.attention.tracker import ObjectTracker
 from gazetable.service.attention.visibility import attended_points
@@ -155,9 +157,13 @@ class AttentionStage:
                  saliency_sensor: str | None = None, epsilon_deg: float = 15.0, theta_deg: float = 2.0,
                  map_voxel_mm: float = 6.0, heatmap_sensor: str | None = None,
                  table_margin_mm: float = DEFAULT_TABLE_MARGIN_MM, saliency_period_s: float = 0.0,
-                 robot_pose: RobotPoseInput | None = None) -> None:
+                 robot_pose: RobotPoseInput | None = None, error_models: ErrorModels | None = None,
+                 saccades: SaccadeGate | None = None) -> None:
         self.priors = priors or PriorBook()
+        self.saccades = saccades  # "elsewhere" while the gaze is in flight (None: decided as any ray)
         self.robot_pose = robot_pose  # the robot's head from the bus (else the rig's point)
+        # the gaze error by child and camera-relative yaw (None: ``model`` at the table yaw)
+        self.error_models = error_models
         self.model = model
         self.saliency_sensor = saliency_sensor
         self.epsilon_deg, self.theta_deg = epsilon_deg, theta_deg
@@ -256,8 +262,14 @@ class AttentionStage:
             ts = TargetSet(tuple(o.object_id for o in objs), np.array([o.centroid_mm for o in objs]),
                            np.array([0.5 * max(o.extent_mm) for o in objs]),
                            self._saliency(frameset, ctx.rig, objs, ctx.extras.get("saliency_map")), prior_p)
-            est = posterior(ctx.gaze, ts, model=self.model, t_ns=ctx.gaze.t_ns if ctx.gaze is not None else t_ns)
+            em = self.error_models
+            model = em.for_child(ctx.child_code) if em is not None else self.model
+            ray = em.at_camera_yaw(ctx.gaze, ctx.rig) if em is not None and ctx.gaze is not None else ctx.gaze
+            est = posterior(ray, ts, model=model, t_ns=ctx.gaze.t_ns if ctx.gaze is not None else t_ns)
             ctx.extras["attention_reason"] = "ok" if est.map_target != ELSEWHERE else "elsewhere"
+            if self.saccades is not None and self.saccades.in_saccade(ctx.gaze):
+                est = AttentionEstimate(est.t_ns, {ELSEWHERE: 1.0}, ELSEWHERE, 1.0, est.sensor_id, est.gaze_confidence)
+                ctx.extras["attention_reason"] = "saccade"
             pts = ctx.extras.get("map_points_mm")
             labels = None
             prep = ctx.extras.get("map_labels")  # prepared in the mapping thread (prepared.py)
@@ -270,7 +282,7 @@ class AttentionStage:
             if isinstance(pts, np.ndarray) and pts.size and ctx.gaze is not None and est.map_target != ELSEWHERE:
                 if labels is None:
                     labels = self._point_labels(pts, objs)
-                sh, _ = self.model.sigma_deg(ctx.gaze.head_yaw_deg)
+                sh, _ = model.sigma_deg(ray.head_yaw_deg)
                 w = attended_points(
                     pts, np.asarray(ctx.gaze.origin_mm), np.asarray(ctx.gaze.direction),
                     epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
