@@ -161,6 +161,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--identity", default=HELD_OUT_IDENTITY, help="the held-out face, reported beside the tuning one")
     ap.add_argument("--no-realtime", action="store_true", help="skip the real-time pass")
     ap.add_argument("--no-variants", action="store_true", help="skip the held-out face and the reliefs")
+    ap.add_argument("--variant-seconds", type=float, default=VARIANT_S,
+                    help="the first seconds of session_mix the variants (and their tuning-face baseline) cover")
     ap.add_argument("--reliefs", default=",".join(f"{g:g}" for g in RELIEFS),
                     help="head reliefs (DEPTH_GAIN) of the relief variants; the spread needs all three")
     ap.add_argument("--variant-seeds", default="0,1,2", help="seeds of the held-out face, the reliefs and the "
@@ -187,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         reliefs = {float(g) for g in args.reliefs.split(",") if g.strip()}
     except ValueError:
         ap.error(f"--reliefs: not a comma-separated list of numbers: {args.reliefs!r}")
+    if not 0 < args.variant_seconds <= 600:
+        ap.error(f"--variant-seconds: expected 0 < s <= 600, got {args.variant_seconds:g}")
     if reliefs - set(RELIEFS):
         ap.error(f"--reliefs: {sorted(reliefs - set(RELIEFS))} not among {list(RELIEFS)}")
     log: list[str] = []
@@ -203,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             sess = prep.render(scn, rig_path=args.rig, seed=seed, identity=TUNING_IDENTITY, depth_gain=DEPTH_GAIN,
                                seconds=QUICK_S if args.quick else None)
             # session_mix's first lap: the tuning face beside the held-out face and the reliefs
-            first = (VARIANT_S, [relief[DEPTH_GAIN]]) if scn == "session_mix" and not args.quick else None
+            first = (args.variant_seconds, [relief[DEPTH_GAIN]]) if scn == "session_mix" and not args.quick else None
             _, fr = one(f"seed {seed} {scn} calibrated", sess, scenario=scn, rig_path=rig_path, true_rig=true_rig,
                         params=params, realtime=False, into=[cal, per_scn[scn]] + ([after] if seed in variant_seeds else []),
                         log=log, first_s=first)
@@ -227,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
                             seconds=None)
             p, inf = prep.child_fit(c, rig_path, child=CHILD)
             sess = prep.render("session_mix", rig_path=args.rig, seed=seed, identity=ident, depth_gain=gain,
-                               seconds=VARIANT_S)
+                               seconds=args.variant_seconds)
             one(f"seed {seed} session_mix {ident} relief {gain:g} calibrated (fit residual {inf['residual_deg']:.2f} deg)",
                 sess, scenario="session_mix", rig_path=rig_path, true_rig=true_rig, params=p, realtime=False,
                 into=into, log=log)
@@ -290,7 +294,7 @@ def report(args: Any, seeds: list[int], scenarios: list[str], cal: Scores, unc: 
     if held.frames.n:
         base = relief[DEPTH_GAIN].frames.accuracy
         print(f"held-out face {args.identity}: frame accuracy {hold:.3f} vs tuning face {base:.3f} on the same "
-              f"{VARIANT_S:g} s (gap {base - hold:+.3f}; > 0.05 is a finding for docs/BENCHMARKS.md)")
+              f"{args.variant_seconds:g} s (gap {base - hold:+.3f}; > 0.05 is a finding for docs/BENCHMARKS.md)")
     if rel:
         print("head relief (DEPTH_GAIN): " + ", ".join(f"{g:g}: {a:.3f}" for g, a in sorted(rel.items()))
               + f"; spread {spread:.3f}")

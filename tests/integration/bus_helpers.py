@@ -42,3 +42,11 @@ def read_lines(proc: subprocess.Popen[str], *, timeout_s: float = 30.0) -> list[
     out, err = proc.communicate(timeout=timeout_s)
     assert proc.returncode == 0, err
     return [json.loads(line) for line in out.splitlines() if line.strip()]
+
+
+def collect_lines(proc: subprocess.Popen[str], into: list[dict[str, Any]]) -> None:
+    """Append each JSON line ``proc`` prints to ``into`` until it exits (a reader thread's target)."""
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        if line.strip():
+            into.append(json.loads(line))

@@ -21,7 +21,7 @@ import zenoh
 from gazetable.core.models import model_path
 from gazetable.service.bus import client_config
 from gazetable.service.bus.schemas import load_schema
-from tests.integration.bus_helpers import free_port, start_listener
+from tests.integration.bus_helpers import collect_lines, free_port, start_listener
 from tests.procs import communicate_or_diagnose
 
 MAX_RUN_S = 120.0
@@ -54,13 +54,6 @@ def _stop(proc: subprocess.Popen[str]) -> tuple[str, str]:
         return "", ""
 
 
-def _collect(proc: subprocess.Popen[str], into: list[dict[str, Any]]) -> None:
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        if line.strip():
-            into.append(json.loads(line))
-
-
 @pytest.fixture(scope="module")
 def daemon_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp("daemon")
@@ -87,8 +80,8 @@ def daemon_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                                liveliness=True)
         lines: list[dict[str, Any]] = []
         alive_lines: list[dict[str, Any]] = []
-        readers = [threading.Thread(target=_collect, args=(data, lines), daemon=True),
-                   threading.Thread(target=_collect, args=(alive, alive_lines), daemon=True)]
+        readers = [threading.Thread(target=collect_lines, args=(data, lines), daemon=True),
+                   threading.Thread(target=collect_lines, args=(alive, alive_lines), daemon=True)]
         for t in readers:
             t.start()
 

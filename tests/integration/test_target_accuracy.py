@@ -8,7 +8,6 @@ with child proportions and the face stage finds it."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import subprocess
 import sys
@@ -27,20 +26,13 @@ from gazetable.drivers.twin.head import HELD_OUT_IDENTITY
 from gazetable.drivers.twin.scenario import load_scenario
 from gazetable.drivers.twin.session import render_session
 from gazetable.service.store import open_store
-from tests.integration.bus_helpers import free_port, start_listener
+from tests.integration.bus_helpers import collect_lines, free_port, start_listener
 from tests.procs import communicate_or_diagnose
 
 SECONDS = 5.0  # red box, the robot, the green cup: 150 FrameSets of five sensors
 TABLE = "tacc"
 GOAL = 0.92  # bench/target_accuracy.py's frame-accuracy goal
 ENV = dict(os.environ, DEPTHAI_PROTOCOL="usb", DEPTHAI_TELEMETRY="0")
-
-
-def _collect(proc: subprocess.Popen[str], into: list[dict[str, Any]]) -> None:
-    assert proc.stdout is not None
-    for line in proc.stdout:
-        if line.strip():
-            into.append(json.loads(line))
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +51,7 @@ def replayed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                    f'[session]\nchild_code = "CI01"\n', encoding="utf-8")
     listener = start_listener(f"gazetable/{TABLE}/*", ep, count=0, timeout_s=170.0)
     lines: list[dict[str, Any]] = []
-    reader = threading.Thread(target=_collect, args=(listener, lines), daemon=True)
+    reader = threading.Thread(target=collect_lines, args=(listener, lines), daemon=True)
     reader.start()
     t0 = time.monotonic()
     daemon = subprocess.Popen([sys.executable, "-m", "gazetable", "replay", str(session), "--fast", "--bus",
