@@ -42,6 +42,7 @@ def ensure_session(scenario: str, *, rig: Rig, seed: int, fps: float, seconds: f
 
     ``identity`` / ``depth_gain``: the child's face and its relief (drivers/twin/head.py); other
     than the tuning face at the default relief they are part of the folder's name."""
+    from gazetable.core.progress import Progress
     from gazetable.drivers.twin.head import DEPTH_GAIN, TUNING_IDENTITY
     from gazetable.drivers.twin.session import render_session
 
@@ -51,13 +52,16 @@ def ensure_session(scenario: str, *, rig: Rig, seed: int, fps: float, seconds: f
     out = (root or cache_dir()) / name
     if (out / "manifest.json").is_file() and (out / ".complete").is_file():
         return out
-    if out.exists():
-        shutil.rmtree(out)  # a half-written render from an interrupted run
+    tmp = out.with_name(f".{out.name}.partial")  # rendered beside, renamed: never half-written
+    shutil.rmtree(tmp, ignore_errors=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    render_session(scenario, out, rig=rig, seed=seed, fps=fps, seconds=seconds, with_ids=False,
-                   sensor_ids=list(sensors), identity=identity, depth_gain=depth_gain)
-    (out / ".complete").write_text("ok\n")
+    with Progress(f"rendering twin cache {name}", log=logger) as bar:
+        render_session(scenario, tmp, rig=rig, seed=seed, fps=fps, seconds=seconds, with_ids=False,
+                       sensor_ids=list(sensors), identity=identity, depth_gain=depth_gain, progress=bar.update)
+    (tmp / ".complete").write_text("ok\n")
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
     logger.info("rendered %s in %.1f s", out, time.perf_counter() - t0)
     return out
 

@@ -52,9 +52,11 @@ class TruthGazeStage:
 
 
 def truth_gaze(truth: SessionTruth, start_ns: Callable[[], int]) -> Callable[[list[Any]], list[Any]]:
-    """A ``gaze_stages`` hook for run_pass: the perception stages replaced by the truth."""
-    def replace(stages: list[Any]) -> list[Any]:
-        for st in stages[:3]:
-            st.close()
-        return [TruthGazeStage(truth, start_ns), *stages[3:]]
+    """A hook for run_pass: the perception stages' specs (face, selector, gaze) replaced by the truth's."""
+    from gazetable.service.pipeline_spec import ANALYSIS, StageSpec
+
+    def replace(specs: list[Any]) -> list[Any]:
+        for sp in specs[:3]:
+            sp.stage.close()
+        return [StageSpec(TruthGazeStage(truth, start_ns), ANALYSIS, writes=("gaze", "selected_sensor")), *specs[3:]]
     return replace

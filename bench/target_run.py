@@ -195,6 +195,7 @@ def run_pass(session: Path, truth: SessionTruth, *, rig_path: Path | None, param
     from gazetable.service.attention import EventInbox
     from gazetable.service.attention.robot_pose import RobotPoseInput
     from gazetable.service.bus import BusStage
+    from gazetable.service.pipeline_spec import bus_stage
     from gazetable.service.config import Config, SessionOptions, ZenohConfig
     from gazetable.service.store import open_store
 
@@ -214,15 +215,15 @@ def run_pass(session: Path, truth: SessionTruth, *, rig_path: Path | None, param
             before = analysis_stages(cfg, rig=rig, store=store, inbox=inbox, robot_pose=poses,
                                      child_params={CHILD: params} if params is not None else None)
             if before_fixes:
-                for st in before:
-                    if st.name == "attention":
-                        st.error_models, st.saccades = None, None
+                for sp in before:
+                    if sp.stage.name == "attention":
+                        sp.stage.error_models, sp.stage.saccades = None, None
             holder: dict[str, Any] = {}
             if "gaze" in oracle:
                 before = truth_gaze(truth, lambda: holder["d"].devices[0].start_ns)(before)
             bus = open_bus(cfg, store=store, inbox=inbox, robot_pose=poses,
                            session_id=lambda: holder["d"].session_id if "d" in holder else None)
-            daemon = make_daemon(cfg, store=store, before=before, sinks=[BusStage(bus)], close_store=False)
+            daemon = make_daemon(cfg, store=store, before=before, sinks=[bus_stage(BusStage(bus))], close_store=False)
             holder["d"] = daemon
             listener = Listener(endpoint)
             bus.wait_for_subscribers("attention", timeout_s=10.0)

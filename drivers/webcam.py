@@ -23,8 +23,9 @@ import cv2
 import numpy as np
 
 from gazetable.core.encoded import EncodedImage
+from gazetable.core.rig import SensorRole
 from gazetable.core.types import Frame
-from gazetable.drivers.base import Device, DeviceError, StreamInfo, StreamRole
+from gazetable.drivers.base import Device, DeviceError, StreamInfo
 from gazetable.drivers.session_format import EndOfStream
 
 logger = logging.getLogger(__name__)
@@ -58,12 +59,12 @@ class WebcamDevice(Device):
         encoded: keep a camera's MJPG frames encoded until a stage looks at them (cameras only).
     """
 
-    def __init__(self, source: int | str, *, sensor_id: str, role: StreamRole = "face_cam", width: int = 1280,
+    def __init__(self, source: int | str, *, sensor_id: str, role: SensorRole = "face_cam", width: int = 1280,
                  height: int = 720, fps: float = 30.0, fourcc: str = "MJPG", realtime: bool = True,
                  loop: bool = False, device_id: str | None = None, encoded: bool = False) -> None:
         self.kind, self.source = _classify(source)
         self.sensor_id = sensor_id
-        self.role: StreamRole = role
+        self.role: SensorRole = role
         self.want = (int(width), int(height), float(fps))
         self.fourcc = fourcc
         self.realtime = realtime
@@ -76,6 +77,7 @@ class WebcamDevice(Device):
         self._period_ns = int(1e9 / fps)
         self.encoded = encoded
         self._raw = False  # raw MJPG granted by the driver (checked on every frame too)
+        self.granted_fourcc = ""  # the pixel format the camera granted (cameras, after open)
 
     def _describe(self) -> str:
         return f"{self.device_id} ({self.kind} {self.source!r})"
@@ -115,6 +117,7 @@ class WebcamDevice(Device):
         if camera:
             code = int(cap.get(cv2.CAP_PROP_FOURCC))
             got_cc = "".join(chr((code >> 8 * i) & 0xFF) for i in range(4))
+            self.granted_fourcc = got_cc
             if (got_w, got_h) != self.want[:2] or abs(got_fps - self.want[2]) > 0.5 or got_cc != self.fourcc:
                 logger.warning("%s: asked %dx%d@%.0f %s, got %dx%d@%.1f %s", self._describe(), *self.want,
                                self.fourcc, got_w, got_h, got_fps, got_cc)

@@ -17,6 +17,14 @@ are skipped and counted as dropped; :meth:`Synchronizer.next_latest` hands a con
 behind the newest FrameSets and counts the older ones as superseded. ``push`` only appends under
 a short lock: it never blocks a capture thread.
 
+Every sensor's measured latency (``offsets_ns``, the rig's ``calibrate sync`` figures) is
+subtracted from its frames' stamps as they are pushed, so FrameSets pair frames by exposure
+time, not by when each sensor's frame reached the host; FrameSets carry the corrected frames.
+A sensor slower than the reference then delivers its frame of the reference's exposure later
+than the reference does, so in ``"reference"`` mode a tick also waits for it: until that frame
+is in or the data clock (the newest uncorrected stamp, i.e. arrival) is past the instant it was
+due, at most ``lookback`` after the reference's frame. Without offsets nothing waits.
+
 ``wait_for="reference"`` is the low-latency policy of the daemon: a tick is decided as soon as
 the reference sensor's frame for it arrives (the selector makes that the tracked face camera,
 :meth:`Synchronizer.set_reference`), and every other sensor contributes its frame nearest to the
@@ -24,15 +32,15 @@ reference time among those already buffered within ``[t_ref - lookback, t_ref + 
 (lookback default 2 periods). Waiting for all five free-running sensors costs the phase spread
 of their frames (about two thirds of a period at the median) before the face is even looked
 at; here a depth or side-camera frame may be up to a period older instead, and may serve two
-consecutive FrameSets when its next frame is late (counted as ``reused_frames``). Two periods,
-not 1.5: a sensor whose frame lands 0.6 periods after the reference's is otherwise missing
-whenever that frame is delivered ~20 ms late (12 incomplete FrameSets in 600 s of
-bench/end_to_end.py, each a side camera or depth unit, never the reference).
+consecutive FrameSets when its next frame is late (counted as ``reused_frames``). The lookback
+is two periods so that a sensor whose frame lands 0.6 periods after the reference's is still
+found when that frame is delivered ~20 ms late.
 """
 
 from __future__ import annotations
 
 import collections
+import dataclasses
 import logging
 import threading
 import time
@@ -48,6 +56,7 @@ from gazetable.drivers.capture import frame_problem
 logger = logging.getLogger(__name__)
 
 _SKEW_HISTORY = 2048
+SyncPolicy = Literal["all", "reference"]  # decide a FrameSet when every sensor is in / the reference is
 
 
 @dataclass(slots=True)
@@ -83,12 +92,14 @@ class Synchronizer:
             the reference sensor's frame is there; see the module doc).
         lookback_ns: in ``"reference"`` mode, how much older than the reference time another
             sensor's frame may be (default 2 periods).
+        offsets_ns: per-sensor latency subtracted from every frame's stamp (see the module doc).
     """
 
     def __init__(self, sensor_ids: list[str], *, period_ns: int, tolerance_ns: int | None = None,
                  grace_ns: int | None = None, host_slack_ns: int | None = None, reference_sensor: str | None = None,
                  streams: Mapping[str, StreamInfo] | None = None, buffer_len: int = 8,
-                 wait_for: Literal["all", "reference"] = "all", lookback_ns: int | None = None) -> None:
+                 wait_for: SyncPolicy = "all", lookback_ns: int | None = None,
+                 offsets_ns: Mapping[str, int] | None = None) -> None:
         if not sensor_ids:
             raise ValueError("Synchronizer needs at least one sensor id")
         if period_ns <= 0:
@@ -118,6 +129,7 @@ class Synchronizer:
         self._newest_ns = 0
         # False for a source paced by its consumer (a replay paced by the pipeline): only the data decide
         self.host_clock = True
+        self._newest_raw_ns = 0  # newest stamp before the latency correction: the data clock of arrivals
         self._seq = 0
         self._emitted = 0
         self._complete = 0
@@ -131,6 +143,19 @@ class Synchronizer:
         self._unknown = 0
         self._reused = 0
         self._reference_changes = 0
+        self.offsets_ns: dict[str, int] = {}
+        self.set_offsets(offsets_ns or {})
+
+    def set_offsets(self, offsets_ns: Mapping[str, int]) -> None:
+        """Replace the per-sensor latencies subtracted from frame stamps (before frames flow)."""
+        unknown = sorted(set(offsets_ns) - set(self._s))
+        if unknown:
+            raise ValueError(f"latency offsets for sensor(s) {unknown} not synchronised here ({self.sensor_ids})")
+        big = {k: v for k, v in offsets_ns.items() if abs(int(v)) >= 1_000_000_000}
+        if big:
+            raise ValueError(f"latency offsets of 1 s or more are not a sensor latency: {big} ns")
+        with self._cv:
+            self.offsets_ns = {k: int(v) for k, v in offsets_ns.items() if int(v) != 0}
 
     # -- producer side -------------------------------------------------------------------
     def push(self, frame: Frame) -> int:
@@ -140,6 +165,10 @@ class Synchronizer:
             if s is None:
                 self._unknown += 1
                 return 0
+            self._newest_raw_ns = max(self._newest_raw_ns, frame.t_ns)
+            offset = self.offsets_ns.get(frame.sensor_id)
+            if offset:
+                frame = dataclasses.replace(frame, t_ns=frame.t_ns - offset)
             problem = frame_problem(frame, s.info, s.last_t_ns)
             if problem is not None:
                 s.bad += 1
@@ -211,11 +240,20 @@ class Synchronizer:
     def _ready(self) -> bool:
         assert self._t_ref is not None
         t = self._t_ref
-        if self.wait_for == "reference":  # the reference frame of this tick is in: nothing else waits
+        if self.wait_for == "reference":  # the reference frame of this tick is in; slower sensors: see module doc
             ref = self._s[self.reference_sensor].buf
-            return self._snapped and bool(ref) and ref[-1].t_ns >= t
-        return all(s.buf and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
-                   for s in self._s.values())
+            if not (self._snapped and ref and ref[-1].t_ns >= t):
+                return False
+            if not self.offsets_ns:
+                return True
+            due = t + self.offsets_ns.get(self.reference_sensor, 0) + self.lookback_ns
+            return all(self._settled(s, t) or self._newest_raw_ns >= min(t + self.offsets_ns.get(sid, 0), due)
+                       for sid, s in self._s.items())
+        return all(self._settled(s, t) for s in self._s.values())
+
+    @staticmethod
+    def _settled(s: _Sensor, t: int) -> bool:
+        return bool(s.buf) and (s.buf[-1].t_ns >= t or t - s.buf[-1].t_ns < 0.4 * s.period_ns)
 
     def _decided_by_data(self) -> bool:
         """Whether the frames already buffered decide the current tick (not the host clock)."""
@@ -363,4 +401,4 @@ class Synchronizer:
                     "bad_frames": sum(s.bad for s in self._s.values()), "unknown_sensor_frames": self._unknown,
                     "wait_for": self.wait_for, "reference_sensor": self.reference_sensor,
                     "reference_changes": self._reference_changes, "reused_frames": self._reused,
-                    "sensors": per}
+                    "offsets_ms": {k: v / 1e6 for k, v in self.offsets_ns.items()}, "sensors": per}

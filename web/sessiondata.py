@@ -35,10 +35,15 @@ class SessionData:
     att_t_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     att_target: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=object))
     att_probability: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # a decision made on a usable gaze; without one (face lost, blink) the frame is missing data
+    att_valid: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     episodes: list[dict[str, Any]] = field(default_factory=list)
     markers: list[dict[str, Any]] = field(default_factory=list)
     cues: list[dict[str, Any]] = field(default_factory=list)
     labels: dict[str, str] = field(default_factory=dict)
+    corrections: list[dict[str, Any]] = field(default_factory=list)
+    notes: list[dict[str, Any]] = field(default_factory=list)
+    calibration: dict[str, Any] = field(default_factory=dict)
 
     @property
     def session_id(self) -> int:
@@ -55,13 +60,19 @@ class SessionData:
     def label(self, target: str) -> str:
         return self.labels.get(target, target)
 
+    def valid(self) -> np.ndarray:
+        """Which attention rows rest on a usable gaze (all, when the column was not loaded)."""
+        return self.att_valid if self.att_valid.size == self.att_t_ns.size else np.ones(self.att_t_ns.size, bool)
+
     def dwell_s(self) -> dict[str, float]:
-        """Seconds the MAP target was each target (frame durations, gaps capped)."""
+        """Seconds the MAP target was each target (frame durations, gaps capped; frames without
+        a usable gaze count for nothing: missing data, not looking elsewhere)."""
         if self.att_t_ns.size < 2:
             return {}
         dt = np.diff(self.att_t_ns).astype(float) / 1e9
         dt = np.append(dt, np.median(dt))
         dt[dt > MAX_FRAME_GAP_S] = 0.0
+        dt[~self.valid()] = 0.0
         targets, inv = np.unique(self.att_target.astype(str), return_inverse=True)
         sums = np.bincount(inv, weights=dt, minlength=targets.size)
         return {str(t): float(s) for t, s in zip(targets, sums)}
@@ -84,13 +95,13 @@ class SessionData:
         buf = io.StringIO()
         w = csv.writer(buf)
         w.writerow(["t_ns", "ox_mm", "oy_mm", "oz_mm", "dx", "dy", "dz", "confidence", "sensor_id", "source",
-                    "map_target", "map_probability"])
+                    "map_target", "map_label", "map_probability"])
         target, prob = self._attention_at(self.gaze_t_ns)
         for i in range(self.gaze_t_ns.size):  # export, not per frame: a plain loop over rows is fine
             o, d = self.gaze_origin_mm[i], self.gaze_direction[i]
             w.writerow([int(self.gaze_t_ns[i]), *(f"{x:.2f}" for x in o), *(f"{x:.5f}" for x in d),
                         f"{self.gaze_confidence[i]:.3f}", self.gaze_sensor[i], self.gaze_source[i],
-                        target[i], f"{prob[i]:.3f}"])
+                        target[i], self.label(str(target[i])) if target[i] else "", f"{prob[i]:.3f}"])
         return buf.getvalue()
 
     def to_json(self) -> str:
@@ -102,6 +113,7 @@ class SessionData:
             "attention": {"t_ns": self.att_t_ns.tolist(), "map_target": self.att_target.tolist(),
                           "map_probability": self.att_probability.tolist()},
             "episodes": self.episodes, "markers": self.markers, "cues": self.cues, "labels": self.labels,
+            "corrections": self.corrections, "notes": self.notes, "calibration": self.calibration,
         })
 
     def _attention_at(self, t_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -52,6 +52,24 @@ def session_out(d: dict[str, Any]) -> dict[str, Any]:
             "extra": extra}
 
 
+def session_calibration(row: dict[str, Any], store: Any) -> dict[str, Any]:
+    """The calibration a session ran with: its rig (name, date, per-sensor reprojection error)
+    and the child's gaze model (date), from the session row and the child's parameters."""
+    rig = row.get("rig") if isinstance(row.get("rig"), dict) else {}
+    sensors = {sid: {"role": s.get("role", ""), "rms_px": s.get("rms_px"), "date": s.get("date", "")}
+               for sid, s in (rig.get("sensors") or {}).items() if isinstance(s, dict)}
+    out: dict[str, Any] = {"rig_name": rig.get("name", ""), "rig_date": rig.get("date", ""), "sensors": sensors,
+                           "gaze_model": None}
+    code = row.get("child_code")
+    text = store.get_child_param(code, "gaze_model") if code else None
+    if text:
+        try:
+            out["gaze_model"] = json.loads(text)
+        except json.JSONDecodeError:
+            logger.warning("child %s: stored gaze_model is not JSON; shown as missing", code)
+    return out
+
+
 class StoreView:
     """Routes' access to the store (reads on the store's reader, writes on its writer thread)."""
 
@@ -80,8 +98,9 @@ class StoreView:
             self.store.set_child_param(code, "note", json.dumps(note))
         return next(c for c in self.list_children() if c["code"] == code)
 
-    def erase_child(self, code: str) -> dict[str, int]:
-        """Every row of the child (the store) and every recording folder of their sessions."""
+    def erase_child(self, code: str, *, who: str) -> dict[str, int]:
+        """Every row of the child (the store) and every recording folder of their sessions; the
+        erasure's audit row (counts only) commits with the rows."""
         if not self._child_exists(code):
             raise StoreViewError(f"no child {code!r} in the store")
         sessions = self.store.list_sessions(child_code=code)
@@ -89,23 +108,28 @@ class StoreView:
         if running:
             raise StoreViewError(f"child {code!r} has session {running[0]} running; stop it before erasing",
                                  status=409)
-        session_ids = [session_out(s)["session_id"] for s in sessions]
-        erased = dict(self.store.erase_child(code))
-        erased["recording_files"] = self._erase_recordings(session_ids)
+        folders = self._recordings([session_out(s)["session_id"] for s in sessions])
+        files = sum(1 for f in folders for p in f.rglob("*") if p.is_file())
+        erased = dict(self.store.erase_child(code, who=who, detail=f"recording files {files}" if files else ""))
+        for folder in folders:
+            shutil.rmtree(folder)
+            logger.info("erased recording %s", folder)
+        erased["recording_files"] = files
         return erased
 
-    def _erase_recordings(self, session_ids: list[int]) -> int:
+    def _recordings(self, session_ids: list[int]) -> list[Path]:
         if self.recordings_dir is None:
-            return 0
-        removed = 0
-        for sid in session_ids:
-            for pattern in RECORDING_NAMES:
-                folder = self.recordings_dir / pattern.format(id=sid)
-                if folder.is_dir():
-                    removed += sum(1 for p in folder.rglob("*") if p.is_file())
-                    shutil.rmtree(folder)
-                    logger.info("erased recording %s", folder)
-        return removed
+            return []
+        return [self.recordings_dir / pattern.format(id=sid) for sid in session_ids for pattern in RECORDING_NAMES
+                if (self.recordings_dir / pattern.format(id=sid)).is_dir()]
+
+    def audit(self, who: str, action: str, *, session_id: int | None = None, child_code: str | None = None,
+              detail: str = "") -> None:
+        """An access to a child's data, in the store's audit log (the session's child when not given)."""
+        if child_code is None and session_id is not None:
+            row = self.store.session(session_id)
+            child_code = row.get("child_code") if row else None
+        self.store.add_audit(who=who, action=action, child_code=child_code, session_id=session_id, detail=detail)
 
     # -- sessions ------------------------------------------------------------------------------
     def list_sessions(self, *, child_code: str | None = None) -> list[dict[str, Any]]:
@@ -184,8 +208,16 @@ class StoreView:
             data.att_t_ns = np.array([a.t_ns for a in att], dtype=np.int64)
             data.att_target = np.array([a.map_target for a in att], dtype=object)
             data.att_probability = np.array([a.map_probability for a in att], dtype=float)
+            data.att_valid = np.array([a.gaze_confidence > 0 for a in att], dtype=bool)
         data.episodes = [e.to_dict() for e in self.store.episodes(session_id)]
         data.markers = [m.to_dict() for m in self.store.markers(session_id)]
         data.cues = [c.to_dict() for c in self.store.cues(session_id)]
         data.labels = {o.object_id: o.label for o in self.store.objects(session_id) if o.label}
+        rig = self._session_row(session_id).get("rig") or {}
+        for tid, t in (rig.get("targets") or {}).items():  # the robot and the therapist, as the rig names them
+            if isinstance(t, dict) and t.get("label"):
+                data.labels.setdefault(tid, str(t["label"]))
+        data.corrections = self.store.corrections(session_id)
+        data.notes = self.store.notes(session_id)
+        data.calibration = session_calibration(self._session_row(session_id), self.store)
         return data

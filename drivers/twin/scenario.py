@@ -3,8 +3,10 @@
 Top level: ``name``, ``description``, ``duration_s``, ``fps``; tables ``[child]`` (``ipd_mm``,
 ``position_mm`` eye midpoint, ``face`` identity (head.IDENTITIES), ``lower_face_scale`` and
 ``eyeball_radius_mm``: the child's proportions), ``[therapist]`` (``offset_mm``: where the
-therapist's head is from the rig's point; the rig is only what was measured), ``[led]`` (``period_s``, ``on_s``, ``offset_s``,
-``latency_ms`` per sensor), ``[blinks]`` (``rate_per_min``), ``[cue_response]`` (``mode``
+therapist's head is from the rig's point; the rig is only what was measured), ``[led]``
+(``period_s``, ``on_s``, ``offset_s``; ``period_s = 0``: the LED lights only when the emulated
+event box is told to flash; ``latency_ms`` per sensor, or ``"drawn"``: per seed from fixed
+ranges, see ``world.py``), ``[blinks]`` (``rate_per_min``), ``[cue_response]`` (``mode``
 react|ignore, ``delay_s``, ``hold_s``); arrays ``[[objects]]`` (``id``, ``shape``
 box|cylinder|sphere, ``size_mm``, ``colour`` 0..255, ``position_mm`` [x, y] on the table),
 ``[[occluders]]`` (``centre_mm``, ``size_mm``: boxes anywhere, e.g. a wall between toys or a
@@ -109,6 +111,7 @@ class Scenario:
     lower_face_scale: float = 1.0
     eyeball_radius_mm: float = EYEBALL_RADIUS_MM
     therapist_offset_mm: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    led_latency_drawn: bool = False
 
 
 class _Ctx:
@@ -290,6 +293,13 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
         events.append(ev)
     led = doc.get("led", {})
     lat = led.get("latency_ms", {})
+    drawn = lat == "drawn"
+    if drawn:
+        lat = {}
+    elif not isinstance(lat, dict):
+        raise ctx.fail("led", None, "latency_ms", f"expected a table of sensor = ms or \"drawn\", got {lat!r}")
+    if _get(ctx, led, "period_s", float, table="led", default=4.0) < 0:
+        raise ctx.fail("led", None, "period_s", "must be >= 0 (0: only commanded flashes)")
     for sid in lat:
         if sid not in rig.sensors:
             raise ctx.fail("led", None, "latency_ms", f"unknown sensor {sid!r} (rig has {sorted(rig.sensors)})")
@@ -305,7 +315,7 @@ def parse_scenario(text: str, *, rig: Rig, source: str = "<scenario>") -> Scenar
         {k: float(v) for k, v in lat.items()},
         _get(ctx, doc.get("blinks", {}), "rate_per_min", float, table="blinks", default=12.0),
         mode, _get(ctx, cue, "delay_s", float, table="cue_response", default=0.8),
-        _get(ctx, cue, "hold_s", float, table="cue_response", default=2.0), source, face, lower, eyeball, ther)
+        _get(ctx, cue, "hold_s", float, table="cue_response", default=2.0), source, face, lower, eyeball, ther, drawn)
 
 
 def scenario_names() -> list[str]:

@@ -325,6 +325,9 @@ def gaze_cmd(child: str = typer.Option(..., "--child", help="The child's pseudon
                 d = compare_fits(GazeModelParams.from_dict(json.loads(prev)), p)
                 console.print(f"previous fit differs by {d:.2f} deg on average")
             db.set_child_param(child, "gaze_model", json.dumps({**p.to_dict(), "date": _dt.date.today().isoformat()}))
+            from gazetable.service.store.audit import local_who
+            db.add_audit(who=local_who(), action="calibrated", child_code=child,
+                         detail=f"gaze model, residual {result.residual_deg:.2f} deg")
             db.flush()
         finally:
             db.close()
@@ -395,3 +398,8 @@ def capture_cmd(config: Optional[Path] = typer.Option(None, "--config", help="Se
         for d in opened:
             d.close()
     console.print(f"{len(found)} detections saved under [bold]{out}[/]; next: gazetable calibrate run --from {out}")
+
+
+from gazetable.cli import calibrate_sync  # noqa: E402  (its `sync` command joins this group)
+
+calibrate_sync.register(app)

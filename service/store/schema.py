@@ -130,7 +130,63 @@ CREATE TABLE cues (
 CREATE INDEX cues_by_session ON cues (session_id, t_ns);
 """
 
-MIGRATIONS: tuple[str, ...] = (_V1,)
+# The audit log of access to children's data: who, when, what. Append-only (triggers refuse
+# UPDATE and DELETE). No foreign keys: a row outlives the session or child it names (erasure
+# leaves its own row, which carries the pseudonymous code and row counts, no data of the child).
+_V2_AUDIT = """
+CREATE TABLE audit (
+    id INTEGER PRIMARY KEY,
+    t_s REAL NOT NULL,                    -- Unix time (filtering)
+    at TEXT NOT NULL,                     -- the same, local ISO time with offset (reading)
+    who TEXT NOT NULL,                    -- an account name, or local:<os user> for a command
+    action TEXT NOT NULL,
+    child_code TEXT,
+    session_id INTEGER,
+    detail TEXT NOT NULL DEFAULT ''
+);
+CREATE INDEX audit_by_time ON audit (t_s);
+CREATE INDEX audit_by_child ON audit (child_code, t_s);
+CREATE TRIGGER audit_no_update BEFORE UPDATE ON audit
+BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+CREATE TRIGGER audit_no_delete BEFORE DELETE ON audit
+BEGIN SELECT RAISE(ABORT, 'the audit log is append-only'); END;
+"""
+
+# Version 3: the therapist's side of a session: corrections of the system's decisions (supervised
+# autonomy; the child's prior learns from those naming an object), free-text notes, and the
+# summary written when the session stops (report HTML, PDF and the attention indices).
+_V3_THERAPIST = """
+CREATE TABLE corrections (
+    id INTEGER PRIMARY KEY,               -- also the order two therapists' corrections arrived in
+    session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    t_ns INTEGER NOT NULL,                -- the moment corrected, on the session's clock
+    created TEXT NOT NULL,                -- when the correction was made (wall clock)
+    user TEXT NOT NULL,
+    kind TEXT NOT NULL CHECK (kind IN ('wrong', 'was')),
+    system_target TEXT NOT NULL,          -- what the system had decided at t_ns
+    target TEXT,                          -- 'was': what the child looked at; NULL for 'wrong'
+    live INTEGER NOT NULL,                -- 1: made during the session, at the table
+    note TEXT NOT NULL DEFAULT ''
+);
+CREATE INDEX corrections_by_session ON corrections (session_id, id);
+CREATE TABLE notes (
+    id INTEGER PRIMARY KEY,
+    session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    created TEXT NOT NULL,
+    user TEXT NOT NULL,
+    text TEXT NOT NULL
+);
+CREATE INDEX notes_by_session ON notes (session_id, id);
+CREATE TABLE summaries (
+    session_id INTEGER PRIMARY KEY REFERENCES sessions(id) ON DELETE CASCADE,
+    created TEXT NOT NULL,
+    html TEXT NOT NULL,
+    pdf BLOB NOT NULL,
+    indices_json TEXT NOT NULL
+);
+"""
+
+MIGRATIONS: tuple[str, ...] = (_V1, _V2_AUDIT, _V3_THERAPIST)
 SCHEMA_VERSION = len(MIGRATIONS)
 
 

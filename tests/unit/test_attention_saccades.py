@@ -47,6 +47,5 @@ def test_attention_says_elsewhere_in_flight() -> None:
         fs = FrameSet(k, k * P, {})
         ctx = FrameContext(fs, rig, gaze=ray, objects=static_targets(rig, k * P))
         stage.process(fs, ctx)
-        out.append((ctx.attention.map_target, ctx.extras["attention_reason"]))
-    assert [t for t, _ in out] == ["robot", "robot", ELSEWHERE, ELSEWHERE, "robot"]
-    assert out[2][1] == "saccade"
+        out.append(ctx.attention.map_target)
+    assert out == ["robot", "robot", ELSEWHERE, ELSEWHERE, "robot"]

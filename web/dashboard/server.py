@@ -1,7 +1,8 @@
 """The Dashboard: a viser server on loopback with the scene, the therapist's panels and replay.
 
-It is reached only through the API's proxy (``/dashboard/``, behind the login); viser itself
-listens on 127.0.0.1 and may move to the next free port, so callers read :attr:`port`.
+It is reached only through the API's proxy (``/dashboard/``, behind the login): viser listens
+on 127.0.0.1 (moving to the next free port when taken) and answers only requests carrying the
+per-start secret of :attr:`upstream` (see :mod:`~gazetable.web.dashboard.guard`).
 Panels act through the same StoreView and Controls as the REST routes.
 """
 
@@ -10,17 +11,20 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
-import viser
 
 from gazetable.core.rig import Rig
 from gazetable.core.types import Marker
+from gazetable.web.dashboard.guard import start_viser
 from gazetable.web.dashboard.live import LiveFrame, LiveState
+from gazetable.web.dashboard.panel import live_panel_frame
 from gazetable.web.dashboard.replay import ReplayPanel
 from gazetable.web.dashboard.scene import SceneView
+from gazetable.web.labels import LabelError, check_label
 from gazetable.web.models import Controls
+from gazetable.web.palette import ColourBook
 from gazetable.web.storeview import StoreView, StoreViewError
 
 logger = logging.getLogger(__name__)
@@ -46,22 +50,25 @@ class Dashboard:
         self.rig = rig
         self.view = view
         self.controls = controls or Controls()
-        self.live = LiveState()
+        colours = ColourBook(rig.targets)  # one colour per target in the scene and the live panel
+        self.live = LiveState(rig, colours=colours)
         self.min_period_s = 1.0 / max_rate_hz
         self._last_draw = float("-inf")
         self._last_heat = float("-inf")
         self._last_thumb = float("-inf")
         self._draw_lock = threading.Lock()
         self.replaying = False
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        # Who has the dashboard open (set by whoever serves it); audit rows of panel reads name them.
+        self.viewers: Callable[[], list[str]] = lambda: []
+        self.server, self.upstream, self.guard = start_viser(host=host, port=port)
         self.server.gui.configure_theme(control_width="medium", show_logo=False)
         pos, look = initial_camera_mm or ((-1500.0, -900.0, 1100.0), (0.0, 0.0, 0.0))
         self.server.initial_camera.position = np.asarray(pos, float) / 1000.0
         self.server.initial_camera.look_at = np.asarray(look, float) / 1000.0
-        self.scene = SceneView(self.server, rig)
+        self.scene = SceneView(self.server, rig, colours=colours)
         self._build_panels()
         self.replay = ReplayPanel(self)
-        logger.info("dashboard (viser) on %s:%d", host, self.port)
+        logger.info("dashboard (viser) started on loopback, reachable through the API's /dashboard/ only")
 
     @property
     def port(self) -> int:
@@ -73,6 +80,7 @@ class Dashboard:
     # -- panels --------------------------------------------------------------------------------
     def _build_panels(self) -> None:
         gui = self.server.gui
+        self._live_panel = gui.add_html(live_panel_frame())  # the panel at the table (web/pages/live.py)
         with gui.add_folder("Session"):
             self._child = gui.add_text("Child code", initial_value="")
             self._video = gui.add_checkbox("Allow video", initial_value=False,
@@ -97,16 +105,21 @@ class Dashboard:
         self._markers.on_click(lambda ev: self._on_marker(str(ev.target.value)))
         self._obj_rename.on_click(lambda _: self.rename_object(str(self._obj_pick.value), self._obj_label.value))
         self._obj_ids: tuple[str, ...] = ()
+        self._objects_drawn: list[dict[str, Any]] = []
 
     def rename_object(self, object_id: str, label: str) -> bool:
         """Label an object (stored with the running session, pushed to the pipeline)."""
-        label = label.strip()
-        if object_id not in self._obj_ids or not label or any(c in label for c in "<>\x00"):
-            self._say(f"Not renamed: pick an object on the table and give a label (got {object_id!r}, {label!r}).")
+        try:
+            if object_id not in self._obj_ids:
+                raise LabelError(f"pick an object on the table (got {object_id!r})")
+            label = check_label(label, object_id=object_id, objects=self._objects_drawn)
+        except LabelError as exc:
+            self._say(f"Not renamed: {exc}.")
             return False
         sid = self.live.session_id
         if self.view is not None and sid is not None:
             self.view.label_object(sid, object_id, label)
+        self.live.relabel(object_id, label)
         if self.controls.on_object_label is not None:
             self.controls.on_object_label(object_id, label)
         self._say(f"Object {object_id} is now **{label}**.")
@@ -190,6 +203,7 @@ class Dashboard:
             self._draw_lock.release()
 
     def draw(self, fr: LiveFrame) -> None:
+        self._objects_drawn = fr.objects
         ids = tuple(sorted(str(o["object_id"]) for o in fr.objects))
         if ids != self._obj_ids:
             self._obj_ids = ids
@@ -197,18 +211,26 @@ class Dashboard:
         self.scene.update_objects(fr.objects, fr.posterior, fr.map_target)
         self.scene.update_head(fr.head_mm, fr.head_R)
         self.scene.update_gaze(fr.gaze_origin_mm, fr.gaze_direction, confidence=fr.gaze_confidence)
+        looking = self.live.panel.label(fr.map_target) if self.live.panel and fr.map_target else "-"
         self._tracking_md.content = (f"**{fr.selected_sensor or 'no camera'}** tracks"
                                      f"{': ' + fr.selection_reason if fr.selection_reason else ''}.  \n"
-                                     f"Looking at: **{fr.map_target or '-'}**")
-        self._health_md.content = health_markdown(fr.health)
+                                     f"Looking at: **{looking}**")
+        self._health_md.content = health_markdown(fr.health, fr.stage_faults)
 
 
-def health_markdown(health: dict[str, dict[str, Any]]) -> str:
+def health_markdown(health: dict[str, dict[str, Any]], stage_faults: dict[str, dict[str, Any]] | None = None) -> str:
+    """The sensors' states and, when a stage raised, the stages with their error counts and last error."""
     if not health:
-        return "_no sensor reports yet_"
-    rows = [f"| {sid} | {h.get('state')} | {float(h.get('fps', 0.0)):.1f} | {h.get('drops', 0)} |"
-            for sid, h in sorted(health.items())]
-    return "| sensor | state | fps | drops |\n|---|---|---|---|\n" + "\n".join(rows)
+        out = "_no sensor reports yet_"
+    else:
+        rows = [f"| {sid} | {h.get('state')} | {float(h.get('fps', 0.0)):.1f} | {h.get('drops', 0)} |"
+                for sid, h in sorted(health.items())]
+        out = "| sensor | state | fps | drops |\n|---|---|---|---|\n" + "\n".join(rows)
+    if stage_faults:
+        rows = [f"| {name} | {f.get('errors', 0)}{' (now)' if f.get('recent') else ''} | "
+                f"{str(f.get('last_error', '')).replace('|', '/')[:80]} |" for name, f in sorted(stage_faults.items())]
+        out += "\n\n| stage | errors | last error |\n|---|---|---|\n" + "\n".join(rows)
+    return out
 
 
 def dwell_markdown(dwell: dict[str, float], objects: list[dict[str, Any]]) -> str:
