@@ -15,7 +15,7 @@ contact as episodes, joint attention per cue. Beside them: the held-out face (``
 the three head reliefs, camera-relative yaw bins, and a real-time pass of session_mix (its
 frame rate and dropped share, on the first seed's whole session_mix). The variants run the first
 ``VARIANT_S`` of session_mix. Default: seeds 0-4 (renders ~2.5 CPU-hours once, then ~60-90 min a run on two
-loaded cores); ``--quick``: seed 0, the first 8 s of session_mix, calibrated and uncalibrated.
+loaded cores); ``--quick``: seed 0, the first 5 s of session_mix, calibrated and uncalibrated.
 Last line: JSON (the issue's keys).
 """
 
@@ -51,7 +51,7 @@ logger = logging.getLogger("bench.target_accuracy")
 SCENARIOS = ("session_mix", "eye_contact", "joint_attention")
 RELIEFS = (1.0, DEPTH_GAIN, 1.6)
 VARIANT_S = 24.0  # session_mix's first lap of its script: every class of it
-QUICK_S = 8.0
+QUICK_S = 5.0
 SANTOS_2024 = 0.795  # mean accuracy therapist / robot / other, 12 autistic children (IEEE TNSRE 32:2220)
 CHONG_2020 = (0.936, 0.943)  # eye-contact precision / recall (Nature Communications 11:6386)
 GOALS = {"frame_accuracy": 0.92, "balanced_accuracy": 0.85, "eye_contact_precision": 0.95,

@@ -76,10 +76,9 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig, twin_skip_late: bool
         sensors = [s.sensor_id for s in dev.streams] or None
         # At sensor rate MJPG frames stay encoded until a stage looks at them (core/encoded.py); a
         # replay without real-time pacing (offline re-analysis) decodes in its capture threads, on
-        # the spare core, and is paced by the pipeline (drivers/pace.py): every FrameSet is processed
-        pace = None if dev.realtime else ConsumerPace(lead_ns=_pace_lead_ns(dev.file))
+        # the spare core; a daemon paces it by its pipeline (make_daemon), a recorder by its writes
         return ReplayDevice(dev.file, realtime=dev.realtime, loop=bool(dev.loop), sensors=sensors, device_id=name,
-                            encoded=dev.realtime, pace=pace)
+                            encoded=dev.realtime)
     if dev.kind == "twin":
         twin = _driver(TWIN_MODULE, "TwinDevice", what)
         return twin(dev.scenario or DEFAULT_SCENARIO, rig=rig, seed=dev.seed, realtime=dev.realtime,
@@ -244,6 +243,9 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
         devs = list(devices) if devices is not None else build_devices(config, rig=rig)
         ids = sensor_ids_for(config, devs, rig)
         spec = spec if spec is not None else pipeline_for(store=store, before=before, sinks=sinks)
+        for d in devs:  # a replay without real-time pacing runs as fast as this pipeline takes it
+            if isinstance(d, ReplayDevice) and not d.realtime and d.pace is None:
+                d.pace = ConsumerPace(lead_ns=_pace_lead_ns(d.path))
         paces = [d.pace for d in devs if isinstance(d, ReplayDevice) and d.pace is not None]
         daemon = Daemon(config, devices=devs, spec=spec, store=store, rig=rig, sensor_ids=ids,
                         close_store=close_store, on_frameset=_report_to(paces) if paces else None)
