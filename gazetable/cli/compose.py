@@ -20,23 +20,27 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from gazetable.core.rig import Rig
 from gazetable.drivers.base import Device
+from gazetable.drivers.pace import ConsumerPace
 from gazetable.drivers.replay import ReplayDevice
+from gazetable.drivers.session_format import SessionFormatError, read_manifest
 from gazetable.service.config import TWIN_EVENTBOX, Config, DeviceConfig
 from gazetable.service.daemon import Daemon
 from gazetable.service.pipeline import StoreStage
 from gazetable.service.pipeline_spec import PipelineSpec, StageSpec, store_stage, table_stages
+from gazetable.service.stage import FrameContext
 from gazetable.service.store import Store, open_store
 
 logger = logging.getLogger(__name__)
 
 TWIN_MODULE = "gazetable.drivers.twin.device"
 DEFAULT_SCENARIO = "demo"
+PACE_LEAD_PERIODS = 3.5
 
 
 class WiringError(RuntimeError):
@@ -70,9 +74,9 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig, twin_skip_late: bool
     if dev.kind == "replay":
         assert dev.file is not None  # the config model requires it
         sensors = [s.sensor_id for s in dev.streams] or None
-        # At sensor rate MJPG frames stay encoded until a stage looks at them (core/encoded.py); an
-        # as-fast-as-possible replay (offline re-analysis) decodes in its capture threads, on the
-        # spare core, and is paced by that as before
+        # At sensor rate MJPG frames stay encoded until a stage looks at them (core/encoded.py); a
+        # replay without real-time pacing (offline re-analysis) decodes in its capture threads, on
+        # the spare core; a daemon paces it by its pipeline (make_daemon), a recorder by its writes
         return ReplayDevice(dev.file, realtime=dev.realtime, loop=bool(dev.loop), sensors=sensors, device_id=name,
                             encoded=dev.realtime)
     if dev.kind == "twin":
@@ -90,6 +94,17 @@ def build_device(dev: DeviceConfig, *, name: str, rig: Rig, twin_skip_late: bool
     cls = _driver("gazetable.drivers.oak", "OakDevice", what)
     return cls(dev.mxid, sensor_id=s.sensor_id, role=s.role, width=s.width, height=s.height, fps=s.fps,
                device_id=name)
+
+
+def _pace_lead_ns(session: Path) -> int:
+    """How far a paced replay may run ahead of the last finished FrameSet: 3.5 periods, so at most
+    three FrameSets are in flight (what the perception thread's backlog and the hand-off hold
+    without superseding one), and the data still decide a tick whose reference frame is missing."""
+    try:
+        fps = max((s.info.fps for s in read_manifest(session).streams), default=30.0)
+    except SessionFormatError:
+        fps = 30.0  # the capture thread reports the damaged session when it opens it
+    return int(PACE_LEAD_PERIODS * 1e9 / fps)
 
 
 def build_devices(config: Config, *, rig: Rig, twin_skip_late: bool = True) -> list[Device]:
@@ -168,16 +183,22 @@ def sensor_ids_for(config: Config, devices: Sequence[Device], rig: Rig) -> list[
     return list(dict.fromkeys(ids))
 
 
-def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None) -> list[StageSpec]:
+def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any = None, robot_pose: Any = None,
+                    child_params: Mapping[str, Any] | None = None) -> list[StageSpec]:
     """Perception and attention, declared as the table's spec says (pipeline_spec.table_stages).
     Per-child object priors come from the store; cues and markers reach the episode stage through
-    ``inbox`` (an ``EventInbox``, shared with the bus).
+    ``inbox`` (an ``EventInbox``, shared with the bus); the robot's head poses reach attention
+    through ``robot_pose`` (a ``RobotPoseInput``, fed by the bus). ``child_params``: per-child gaze
+    model parameters (``GazeModelParams`` by child code) the gaze stage uses for those children
+    (and the posterior expects their calibrated gaze error).
     """
     try:
         from gazetable.core.models import model_path, verify_model
         from gazetable.service.attention import AttentionStage, EpisodeStage, EventInbox, MapStage, ObjectsStage
+        from gazetable.service.attention.gaze_error import ErrorModels
         from gazetable.service.attention.prior import PriorBook
         from gazetable.service.attention.prepared import MapLabelsStage
+        from gazetable.service.attention.saccades import SaccadeGate
         from gazetable.service.attention.saliency_stage import SaliencyStage
         from gazetable.service.perception import build_perception_stages
     except ImportError as exc:
@@ -185,13 +206,16 @@ def analysis_stages(config: Config, *, rig: Rig, store: Store | None, inbox: Any
     path = model_path(data_dir=config.data_dir)
     verify_model(path)  # ModelError: names the file, the expected hash and `gazetable models fetch`
     # the selector's periodic checks of the other cameras run beside the perception thread
-    face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True)
+    face, selector, gaze = build_perception_stages(rig, model_path=path, background_checks=True,
+                                                   child_params=child_params)
     priors = PriorBook(store)
     table = [s.sensor_id for s in rig.by_role("table_depth")]
     table_id = table[0] if table else None
+    attention = AttentionStage(priors=priors, robot_pose=robot_pose, saccades=SaccadeGate(),
+                               error_models=ErrorModels(c for c, p in (child_params or {}).items() if p.calibrated))
     return table_stages(face=face, selector=selector, gaze=gaze, objects=ObjectsStage(sensor_id=table_id),
                         map_=MapStage(), saliency=SaliencyStage(sensor_id=table_id),
-                        map_labels=MapLabelsStage(), attention=AttentionStage(priors=priors),
+                        map_labels=MapLabelsStage(), attention=attention,
                         episodes=EpisodeStage(inbox=inbox or EventInbox(), priors=priors))
 
 
@@ -219,8 +243,14 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
         devs = list(devices) if devices is not None else build_devices(config, rig=rig)
         ids = sensor_ids_for(config, devs, rig)
         spec = spec if spec is not None else pipeline_for(store=store, before=before, sinks=sinks)
+        for d in devs:  # a replay without real-time pacing runs as fast as this pipeline takes it
+            if isinstance(d, ReplayDevice) and not d.realtime and d.pace is None:
+                d.pace = ConsumerPace(lead_ns=_pace_lead_ns(d.path))
+        paces = [d.pace for d in devs if isinstance(d, ReplayDevice) and d.pace is not None]
         daemon = Daemon(config, devices=devs, spec=spec, store=store, rig=rig, sensor_ids=ids,
-                        close_store=close_store)
+                        close_store=close_store, on_frameset=_report_to(paces) if paces else None)
+        if paces:  # the replay waits for the pipeline: its pauses are no stall, its stamps lag the host clock
+            daemon.synchronizer.host_clock = False
         # the rig's measured sensor latencies (gazetable calibrate sync) correct every frame stamp
         daemon.synchronizer.set_offsets({k: v for k, v in rig.latency_offsets_ns().items() if k in ids})
         return daemon
@@ -228,6 +258,14 @@ def make_daemon(config: Config, *, devices: Sequence[Device] | None = None, stor
         if owns_store and store is not None:
             store.close()
         raise
+
+
+def _report_to(paces: Sequence[ConsumerPace]) -> Callable[[FrameContext], None]:
+    """The daemon's per-FrameSet callback that lets paced replays run on."""
+    def on_frameset(ctx: FrameContext) -> None:
+        for p in paces:
+            p.done(ctx.frameset.t_ref_ns)
+    return on_frameset
 
 
 def replay_config(base: Config, session: Path, *, realtime: bool = True, loop: bool = False) -> Config:

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 from gazetable.core.progress import Progress
 from gazetable.core.rig import RigError, default_rig, load_rig
+from gazetable.drivers.twin.head import DEPTH_GAIN, IDENTITIES
 from gazetable.drivers.twin.scenario import ScenarioError, load_scenario, scenario_names
 from gazetable.drivers.twin.session import cached_session, render_session
 
@@ -34,6 +35,8 @@ def render_cmd(
     rig: Path = typer.Option(None, help="Rig file (default: the built-in twin table)."),
     codec: str = typer.Option("MJPG", help="MJPG (quality 95) or FFV1 (lossless)."),
     ids: bool = typer.Option(True, help="Also store per-pixel id buffers as <sensor>.ids/NNNNNN.png."),
+    identity: str = typer.Option(None, help=f"The child's face, one of {list(IDENTITIES)} (default: the scenario's)."),
+    relief: float = typer.Option(None, help=f"Depth relief of the face (default {DEPTH_GAIN})."),
 ) -> None:
     """Pre-render SCENARIO into a recorded session that `gazetable replay` and benchmarks read."""
     r = _rig(rig)
@@ -48,7 +51,7 @@ def render_cmd(
     with Progress(f"rendering {sc.name} seed {seed}", log=logger) as bar:
         try:
             path = render_session(sc, out, rig=r, seed=seed, seconds=seconds, fps=fps, codec=codec, with_ids=ids,
-                                  progress=bar.update)
+                                  progress=bar.update, identity=identity, depth_gain=relief)
         except (FileExistsError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)
@@ -74,6 +77,8 @@ def cache_cmd(
     seconds: float = typer.Option(None, help="Length (default: the scenario's)."),
     fps: float = typer.Option(None, help="Frames per second (default: the scenario's)."),
     rig: Path = typer.Option(None, help="Rig file (default: built-in)."),
+    identity: str = typer.Option(None, help=f"The child's face, one of {list(IDENTITIES)} (default: the scenario's)."),
+    relief: float = typer.Option(None, help=f"Depth relief of the face (default {DEPTH_GAIN})."),
 ) -> None:
     """Pre-render SCENARIO once into the data directory (reused while nothing changed); print its folder.
 
@@ -82,7 +87,8 @@ def cache_cmd(
     r = _rig(rig)
     with Progress(f"rendering {scenario} seed {seed} (cached)", log=logger) as bar:
         try:
-            path = cached_session(scenario, rig=r, seed=seed, seconds=seconds, fps=fps, progress=bar.update)
+            path = cached_session(scenario, rig=r, seed=seed, seconds=seconds, fps=fps, identity=identity,
+                                  depth_gain=relief, progress=bar.update)
         except (ScenarioError, ValueError, OSError) as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(2)

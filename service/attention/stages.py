@@ -20,10 +20,13 @@ from gazetable.core.rig import Rig, SensorSpec
 from gazetable.core.types import ELSEWHERE, AttentionEstimate, FrameSet, TableObject
 from gazetable.service.attention.episodes import EpisodeTracker
 from gazetable.service.attention.events import EventInbox
+from gazetable.service.attention.gaze_error import ErrorModels
 from gazetable.service.attention.heatmap import attention_heatmap, mean_in_boxes
 from gazetable.service.attention.posterior import GazeErrorModel, TargetSet, posterior
 from gazetable.service.attention.prepared import boxes_key
 from gazetable.service.attention.prior import PriorBook, features
+from gazetable.service.attention.robot_pose import RobotPoseInput
+from gazetable.service.attention.saccades import SaccadeGate
 from gazetable.service.attention.table import Blob, TablePlane, segment_objects, table_points
 from gazetable.service.attention.tracker import ObjectTracker
 from gazetable.service.attention.visibility import attended_points
@@ -158,8 +161,13 @@ class AttentionStage:
 
     def __init__(self, *, priors: PriorBook | None = None, model: GazeErrorModel = GazeErrorModel(),
                  epsilon_deg: float = 15.0, theta_deg: float = 2.0, map_voxel_mm: float = 6.0,
-                 heatmap_sensor: str | None = None) -> None:
+                 heatmap_sensor: str | None = None, robot_pose: RobotPoseInput | None = None,
+                 error_models: ErrorModels | None = None, saccades: SaccadeGate | None = None) -> None:
         self.priors = priors or PriorBook()
+        self.robot_pose = robot_pose  # the robot's head from the bus (else the rig's point)
+        # the gaze error by child and camera-relative yaw (None: ``model`` at the table yaw)
+        self.error_models = error_models
+        self.saccades = saccades  # "elsewhere" while the gaze is in flight (None: decided as any ray)
         self.model = model
         self.epsilon_deg, self.theta_deg = epsilon_deg, theta_deg
         self.map_voxel_mm = map_voxel_mm  # occluders must be 2 voxels nearer (see visibility.gap_mm)
@@ -200,7 +208,10 @@ class AttentionStage:
                                  labels=labels)
 
     def process(self, frameset: FrameSet, ctx: FrameContext) -> None:
-        objs = ctx.objects
+        objs = list(ctx.objects)
+        if self.robot_pose is not None:  # the robot target where the robot says its head is
+            objs = self.robot_pose.apply(objs)
+            ctx.objects = objs
         if not objs:
             raise ValueError("no targets: nothing mapped yet and no static targets in the rig")
         prior_p = np.ones(len(objs))
@@ -213,14 +224,19 @@ class AttentionStage:
                        np.array([0.5 * max(o.extent_mm) for o in objs]),
                        self._saliency(ctx.saliency, ctx.rig, objs), prior_p)
         g = ctx.gaze
-        est = posterior(g, ts, model=self.model, t_ns=g.t_ns if g is not None else frameset.t_ref_ns)
+        em = self.error_models
+        model = em.for_child(ctx.child_code) if em is not None else self.model
+        ray = em.at_camera_yaw(g, ctx.rig) if em is not None and g is not None else g
+        est = posterior(ray, ts, model=model, t_ns=g.t_ns if g is not None else frameset.t_ref_ns)
+        if self.saccades is not None and self.saccades.in_saccade(g):
+            est = AttentionEstimate(est.t_ns, {ELSEWHERE: 1.0}, ELSEWHERE, 1.0, est.sensor_id, est.gaze_confidence)
         ctx.attention = est
         lab = ctx.map_labels
         if lab is None or not lab.points_mm.size or g is None or est.map_target == ELSEWHERE:
             return
         if lab.boxes_key != boxes_key(objs):
             raise ValueError("the map labels were made for other objects than attention's")
-        sh, _ = self.model.sigma_deg(g.head_yaw_deg)
+        sh, _ = model.sigma_deg(ray.head_yaw_deg)
         w = attended_points(lab.points_mm, np.asarray(g.origin_mm), np.asarray(g.direction),
                             epsilon_deg=self.epsilon_deg, theta_deg=self.theta_deg, sigma_deg=float(sh),
                             gap_mm=2.0 * self.map_voxel_mm, labels=lab.labels)
