@@ -36,8 +36,13 @@ def require_admin(request: Request) -> str:
     return user
 
 
-router = APIRouter(tags=[ADMIN_TAG], dependencies=[Depends(require_admin)],
-                   responses={403: {"description": "admin role needed"}})
+def admin_router() -> APIRouter:
+    """A router whose every route needs the admin role (tagged admin, its 403 documented)."""
+    return APIRouter(tags=[ADMIN_TAG], dependencies=[Depends(require_admin)],
+                     responses={403: {"description": "admin role needed"}})
+
+
+router = admin_router()
 
 
 def _users(request: Request) -> UserDB:

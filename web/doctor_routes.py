@@ -1,7 +1,8 @@
 """``GET /doctor``: the table's checks (the rows of ``gazetable doctor``) on the running service.
 
-Admins only (it names devices, serials, paths and groups). The rows come from ``app.state.controls.doctor_report`` (the
-composition root's hook into the running daemon); without one the answer is 404.
+Admins only (it names devices, serials, paths and groups). The rows come from
+``app.state.controls.doctor_report`` (the composition root's hook into the running daemon);
+without one the answer is 404.
 """
 
 from __future__ import annotations
@@ -9,15 +10,14 @@ from __future__ import annotations
 import logging
 from typing import Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import HTTPException, Request
 from pydantic import BaseModel, ConfigDict, Field
 
-from gazetable.web.admin import ADMIN_TAG, require_admin
+from gazetable.web.admin import admin_router
 
 logger = logging.getLogger(__name__)
 
-router = APIRouter(tags=[ADMIN_TAG], dependencies=[Depends(require_admin)],
-                   responses={403: {"description": "admin role needed"}})
+router = admin_router()
 
 
 class DoctorRow(BaseModel):
