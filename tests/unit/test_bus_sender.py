@@ -20,6 +20,7 @@ from gazetable.service.pipeline_spec import start_workers
 from gazetable.service.stage import FrameContext
 
 FRAMES = 60
+FRAME_GAP_S = 0.002
 
 
 class CongestedBus:
@@ -75,10 +76,13 @@ def _ctx(i: int) -> tuple[FrameSet, FrameContext]:
 
 
 def _frame_loop(stage: BusStage, frames: int) -> float:
-    """Seconds the stage took for ``frames`` contexts, as the analysis thread runs it."""
+    """Seconds the stage took for ``frames`` contexts, as the analysis thread runs it: with a gap
+    after each (the analysis thread's other stages; at 30 Hz a frame has 33 ms), in which a free
+    link's sender thread gets the interpreter."""
     t0 = time.perf_counter()
     for i in range(frames):
         stage.process(*_ctx(i))
+        time.sleep(FRAME_GAP_S)
     return time.perf_counter() - t0
 
 
